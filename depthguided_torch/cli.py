@@ -277,7 +277,7 @@ def _match_pairs(args, matcher) -> int:
     if args.json:
         print(json.dumps(summary.as_dict()))
     else:
-        print(f"{summary.succeeded} succeeded, {summary.failed} failed, {summary.skipped} skipped -> {args.out_dir}")
+        print(summary.line(args.out_dir))
         for name, err in summary.errors.items():
             print(f"  failed {name}: {err}", file=sys.stderr)
     return 0 if summary.failed == 0 else 1

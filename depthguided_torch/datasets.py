@@ -20,7 +20,10 @@ dataset has them the images and depth maps.
 - ``pairs:FILE.json``: a generic MegaDepth-like list of pairs with images, depth maps, intrinsics and
   relative pose; labels from reprojection with depth, or the Sampson distance (see :func:`load_pairs`).
 
-:func:`load_dataset` takes the CLI spec string of any of these.
+:func:`load_dataset` takes the CLI spec string of any of these. Each loader reads its pairs one by
+one; with ``load_dataset(..., on_error=fn)`` a pair that cannot be read (corrupt label or matches
+file, unreadable image or depth map, bad entry of a pairs file) is reported to ``fn`` and left out,
+instead of stopping the whole dataset (the ``--keep-going`` of ``depthguided eval``).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Dict, Iterator, List, Optional
+from typing import Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 
@@ -56,6 +59,9 @@ __all__ = [
     "parse_dataset_spec",
     "load_dataset",
 ]
+
+#: one pair of a dataset before it is read: its name and a function that reads it.
+PairItem = Tuple[str, Callable[[], "LabelledPair"]]
 
 #: ``doffs`` of the down-sampled Motorcycle pair (principal point dx, from scikit-image's docstring).
 MOTORCYCLE_DOFFS = 31.086
@@ -220,7 +226,17 @@ def load_suird(root: str, with_images: bool = False, depth_dir: Optional[str] = 
     With ``depth_dir``, each pair's depth maps are read from it (:func:`load_depth_dir`; stems
     ``<pair>_0`` / ``<pair>_1``, or the image stems ``<pair>_l`` / ``<pair>_r``) and resized
     (nearest) to the 800x600 frame.
+
+    Raises:
+        InvalidInputError: a missing folder, or (when its pair is read) an unreadable label file
+            (the message names the file).
     """
+    for _, read in _suird_items(root, with_images, depth_dir):
+        yield read()
+
+
+def _suird_items(root: str, with_images: bool = False, depth_dir: Optional[str] = None) -> List[PairItem]:
+    """The SUIRD pairs of ``root`` as ``(name, read)`` items (:data:`PairItem`)."""
     _check_dir(root, "labels")
     if depth_dir is not None:
         _check_depth_dir(depth_dir)
@@ -228,21 +244,33 @@ def load_suird(root: str, with_images: bool = False, depth_dir: Optional[str] = 
     if os.path.exists(os.path.join(root, "pairs.json")):
         with open(os.path.join(root, "pairs.json")) as f:
             meta = {p["pair"]: p for p in json.load(f).get("pairs", [])}
-    for fname in sorted(os.listdir(os.path.join(root, "labels"))):
-        if not fname.endswith(".npz"):
-            continue
-        name = fname[:-4]
-        with np.load(os.path.join(root, "labels", fname)) as z:
+    names = [f[:-4] for f in sorted(os.listdir(os.path.join(root, "labels"))) if f.endswith(".npz")]
+    return [(n, lambda n=n: _suird_pair(root, n, meta.get(n, {}), with_images, depth_dir)) for n in names]
+
+
+def _read_suird_labels(path: str):
+    try:
+        with np.load(path) as z:
             k0, k1, lab = z["pts1"].astype(np.float32), z["pts2"].astype(np.float32), z["label"].astype(bool)
             wh = tuple(int(v) for v in z["frame_wh"]) if "frame_wh" in z else (800, 600)
-        pair = LabelledPair(name, k0, k1, lab, meta={"frame_wh": wh, **meta.get(name, {})})
-        if with_images and name in meta:
-            imgs = meta[name]["images"]
-            pair.image0 = _resize(_read_image(os.path.join(root, imgs["l"]["file"])), wh)
-            pair.image1 = _resize(_read_image(os.path.join(root, imgs["r"]["file"])), wh)
-        if depth_dir is not None:
-            pair.depth0, pair.depth1 = load_depth_dir(depth_dir, name, (wh, wh), extra_stems=(f"{name}_l", f"{name}_r"))
-        yield pair
+    except Exception as exc:  # corrupt, truncated, not an npz, missing arrays
+        raise InvalidInputError(f"cannot read SUIRD label file {path!r} (an .npz with pts1, pts2, label): {exc}") from exc
+    if k0.ndim != 2 or k0.shape[1:] != (2,) or k0.shape != k1.shape or lab.shape != (len(k0),):
+        raise InvalidInputError(f"SUIRD label file {path!r}: pts1, pts2 must be (N, 2) and label (N,), got "
+                                f"{k0.shape}, {k1.shape} and {lab.shape}")
+    return k0, k1, lab, wh
+
+
+def _suird_pair(root: str, name: str, meta: dict, with_images: bool, depth_dir: Optional[str]) -> LabelledPair:
+    k0, k1, lab, wh = _read_suird_labels(os.path.join(root, "labels", name + ".npz"))
+    pair = LabelledPair(name, k0, k1, lab, meta={"frame_wh": wh, **meta})
+    if with_images and meta:
+        imgs, where = meta["images"], f"SUIRD pair {name!r}"
+        pair.image0 = _resize(_read_pair_image(os.path.join(root, imgs["l"]["file"]), where), wh)
+        pair.image1 = _resize(_read_pair_image(os.path.join(root, imgs["r"]["file"]), where), wh)
+    if depth_dir is not None:
+        pair.depth0, pair.depth1 = load_depth_dir(depth_dir, name, (wh, wh), extra_stems=(f"{name}_l", f"{name}_r"))
+    return pair
 
 
 def _image_wh(path: str):
@@ -258,31 +286,49 @@ def load_adelaide(root: str, with_images: bool = False, depth_dir: Optional[str]
     With ``depth_dir``, each pair's depth maps are read from it (:func:`load_depth_dir`; stems
     ``<pair>_0`` / ``<pair>_1``, or the image stems ``<pair>A`` / ``<pair>B``) and resized
     (nearest) to the images' sizes.
+
+    Raises:
+        InvalidInputError: a missing folder, no ``<pair>_pts.txt`` file, or (when its pair is read)
+            an unreadable or malformed points file (the message names it).
     """
+    for _, read in _adelaide_items(root, with_images, depth_dir):
+        yield read()
+
+
+def _adelaide_items(root: str, with_images: bool = False, depth_dir: Optional[str] = None) -> List[PairItem]:
+    """The AdelaideRMF pairs of ``root`` as ``(name, read)`` items (:data:`PairItem`)."""
     _check_dir(root, ".")
     if depth_dir is not None:
         _check_depth_dir(depth_dir)
     names = sorted(f[: -len("_pts.txt")] for f in os.listdir(root) if f.endswith("_pts.txt"))
     if not names:
         raise InvalidInputError(f"{root!r} holds no <pair>_pts.txt files")
-    for name in names:
-        rows = np.loadtxt(os.path.join(root, f"{name}_pts.txt"), ndmin=2)
-        if rows.shape[1] != 7:
-            raise InvalidInputError(f"{name}_pts.txt must have 7 columns (x1 y1 1 x2 y2 1 label), got {rows.shape[1]}")
-        pair = LabelledPair(
-            name,
-            rows[:, 0:2].astype(np.float32),
-            rows[:, 3:5].astype(np.float32),
-            rows[:, 6] > 0,
-            meta={"plane": rows[:, 6].astype(int)},
-        )
-        if with_images:
-            pair.image0 = _read_image(os.path.join(root, f"{name}A.png"))
-            pair.image1 = _read_image(os.path.join(root, f"{name}B.png"))
-        if depth_dir is not None:
-            whs = tuple(_image_wh(os.path.join(root, f"{name}{v}.png")) for v in "AB")
-            pair.depth0, pair.depth1 = load_depth_dir(depth_dir, name, whs, extra_stems=(f"{name}A", f"{name}B"))
-        yield pair
+    return [(n, lambda n=n: _adelaide_pair(root, n, with_images, depth_dir)) for n in names]
+
+
+def _adelaide_pair(root: str, name: str, with_images: bool, depth_dir: Optional[str]) -> LabelledPair:
+    path = os.path.join(root, f"{name}_pts.txt")
+    try:
+        rows = np.loadtxt(path, ndmin=2)
+    except Exception as exc:  # unreadable, not numbers
+        raise InvalidInputError(f"cannot read AdelaideRMF points file {path!r}: {exc}") from exc
+    if rows.shape[1] != 7:
+        raise InvalidInputError(f"{name}_pts.txt must have 7 columns (x1 y1 1 x2 y2 1 label), got {rows.shape[1]}")
+    pair = LabelledPair(
+        name,
+        rows[:, 0:2].astype(np.float32),
+        rows[:, 3:5].astype(np.float32),
+        rows[:, 6] > 0,
+        meta={"plane": rows[:, 6].astype(int)},
+    )
+    where = f"AdelaideRMF pair {name!r}"
+    if with_images:
+        pair.image0 = _read_pair_image(os.path.join(root, f"{name}A.png"), where)
+        pair.image1 = _read_pair_image(os.path.join(root, f"{name}B.png"), where)
+    if depth_dir is not None:
+        whs = tuple(_image_wh(os.path.join(root, f"{name}{v}.png")) for v in "AB")
+        pair.depth0, pair.depth1 = load_depth_dir(depth_dir, name, whs, extra_stems=(f"{name}A", f"{name}B"))
+    return pair
 
 
 # ----------------------------------------------------------------------------- depth maps
@@ -522,27 +568,40 @@ def load_synthetic(num_pairs: int = 20, *, first_seed: int = 0, size=(800, 600),
         :class:`LabelledPair` with ``(H, W, 3)`` uint8 images, ``(H, W)`` float32 depth (NaN = sky),
         ``meta`` with the seed, the cameras ``K0 R0 t0 K1 R1 t1``, the survey ``info`` and ``sift``.
     """
-    from .synthetic import label_matches, render_pair
+    for _, read in _synthetic_items(num_pairs, first_seed=first_seed, size=size, num_features=num_features, ratio=ratio,
+                                    sift=sift, depth_noise=depth_noise, label_threshold=label_threshold):
+        yield read()
+
+
+def _synthetic_items(num_pairs: int = 20, *, first_seed: int = 0, **kwargs) -> List[PairItem]:
+    """The synthetic pairs as ``(name, read)`` items (:data:`PairItem`); ``kwargs`` as :func:`load_synthetic`."""
     from .validation import check_positive
 
     check_positive("num_pairs", num_pairs, integer=True)
-    for seed in range(first_seed, first_seed + num_pairs):
-        sp = render_pair(seed, size=size)
-        sm = sift_matches(sp.image0, sp.image1, num_features=num_features, ratio=ratio, backend=sift)
-        truth = label_matches(sp, sm.kpts0, sm.kpts1, threshold=label_threshold) if len(sm.kpts0) else np.zeros(0, bool)
-        pair = LabelledPair(
-            name=f"urban_{seed:03d}",
-            kpts0=sm.kpts0,
-            kpts1=sm.kpts1,
-            truth=truth,
-            image0=_to_uint8(sp.image0),
-            image1=_to_uint8(sp.image1),
-            depth0=sp.depth0,
-            depth1=sp.depth1,
-            meta={"seed": seed, "K0": sp.K0, "R0": sp.R0, "t0": sp.t0, "K1": sp.K1, "R1": sp.R1, "t1": sp.t1,
-                  "info": dict(sp.info), "sift": sm.meta()},
-        )
-        yield pair if depth_noise is None else with_monocular_depth(pair, depth_noise, seed=seed)
+    seeds = range(first_seed, first_seed + num_pairs)
+    return [(f"urban_{seed:03d}", lambda seed=seed: _synthetic_pair(seed, **kwargs)) for seed in seeds]
+
+
+def _synthetic_pair(seed: int, *, size=(800, 600), num_features: int = 4000, ratio: float = 0.8, sift: str = "kornia",
+                    depth_noise: Optional[float] = None, label_threshold: float = 3.0) -> LabelledPair:
+    from .synthetic import label_matches, render_pair
+
+    sp = render_pair(seed, size=size)
+    sm = sift_matches(sp.image0, sp.image1, num_features=num_features, ratio=ratio, backend=sift)
+    truth = label_matches(sp, sm.kpts0, sm.kpts1, threshold=label_threshold) if len(sm.kpts0) else np.zeros(0, bool)
+    pair = LabelledPair(
+        name=f"urban_{seed:03d}",
+        kpts0=sm.kpts0,
+        kpts1=sm.kpts1,
+        truth=truth,
+        image0=_to_uint8(sp.image0),
+        image1=_to_uint8(sp.image1),
+        depth0=sp.depth0,
+        depth1=sp.depth1,
+        meta={"seed": seed, "K0": sp.K0, "R0": sp.R0, "t0": sp.t0, "K1": sp.K1, "R1": sp.R1, "t1": sp.t1,
+              "info": dict(sp.info), "sift": sm.meta()},
+    )
+    return pair if depth_noise is None else with_monocular_depth(pair, depth_noise, seed=seed)
 
 
 # ----------------------------------------------------------------------------- posed pairs
@@ -729,6 +788,13 @@ def load_pairs(path: str, *, num_features: int = 4000, ratio: float = 0.8, sift:
     Raises:
         InvalidInputError: unreadable JSON, a missing key or file, a malformed matrix.
     """
+    for _, read in _pairs_items(path, num_features=num_features, ratio=ratio, sift=sift,
+                                label_threshold=label_threshold, depth_tolerance=depth_tolerance):
+        yield read()
+
+
+def _pairs_items(path: str, **kwargs) -> List[PairItem]:
+    """The entries of a pairs file as ``(name, read)`` items (:data:`PairItem`); ``kwargs`` as :func:`load_pairs`."""
     if not isinstance(path, str) or not os.path.isfile(path):
         raise InvalidInputError(f"pairs file (pairs:FILE) {path!r} does not exist")
     try:
@@ -739,36 +805,42 @@ def load_pairs(path: str, *, num_features: int = 4000, ratio: float = 0.8, sift:
     entries = doc.get("pairs") if isinstance(doc, dict) else doc
     if not isinstance(entries, list) or not entries:
         raise InvalidInputError(f"pairs file {path!r} must hold a non-empty list 'pairs' of pair objects")
+    name = lambda i, e: str(e.get("name", f"pair_{i}")) if isinstance(e, dict) else f"pair_{i}"
+    return [(name(i, e), lambda i=i, e=e: _posed_pair(path, i, e, **kwargs)) for i, e in enumerate(entries)]
+
+
+def _posed_pair(path: str, i: int, entry, *, num_features: int = 4000, ratio: float = 0.8, sift: str = "kornia",
+                label_threshold: float = 3.0, depth_tolerance: float = 0.1) -> LabelledPair:
+    """Entry ``i`` of the pairs file ``path`` (see :func:`load_pairs`)."""
     base = os.path.dirname(os.path.abspath(path))
-    for i, entry in enumerate(entries):
-        where = f"{path} pair {i}"
-        if not isinstance(entry, dict):
-            raise InvalidInputError(f"{where} must be an object, got {type(entry).__name__}")
-        for key in ("K0", "K1"):
-            if key not in entry:
-                raise InvalidInputError(f"{where}: missing {key!r} (3x3 intrinsics)")
-        K0, K1 = _matrix(entry, "K0", [(3, 3)], where), _matrix(entry, "K1", [(3, 3)], where)
-        R, t = _relative_pose(entry, where)
-        p_im0, p_im1 = _pair_path(base, entry, "image0", where), _pair_path(base, entry, "image1", where)
-        im0 = _read_pair_image(p_im0, where) if p_im0 else None
-        im1 = _read_pair_image(p_im1, where) if p_im1 else None
-        d0 = _read_pair_depth(_pair_path(base, entry, "depth0", where), im0)
-        d1 = _read_pair_depth(_pair_path(base, entry, "depth1", where), im1)
-        if (d0 is None) != (d1 is None):
-            raise InvalidInputError(f"{where}: give both depth0 and depth1 or neither")
-        meta = {"K0": K0, "K1": K1, "R": R, "t": t}
-        p_m = _pair_path(base, entry, "matches", where)
-        if p_m is not None:
-            k0, k1 = _read_matches_npz(p_m, where)
-        elif im0 is not None and im1 is not None:
-            sm = sift_matches(im0, im1, num_features=num_features, ratio=ratio, backend=sift)
-            k0, k1 = sm.kpts0, sm.kpts1
-            meta["sift"] = sm.meta()
-        else:
-            raise InvalidInputError(f"{where}: give a 'matches' file or both images ('image0', 'image1') to match")
-        truth, source = label_by_pose(k0, k1, K0, K1, R, t, d0, d1, label_threshold, depth_tolerance)
-        meta["label_source"] = source
-        yield LabelledPair(str(entry.get("name", f"pair_{i}")), k0, k1, truth, im0, im1, d0, d1, meta)
+    where = f"{path} pair {i}"
+    if not isinstance(entry, dict):
+        raise InvalidInputError(f"{where} must be an object, got {type(entry).__name__}")
+    for key in ("K0", "K1"):
+        if key not in entry:
+            raise InvalidInputError(f"{where}: missing {key!r} (3x3 intrinsics)")
+    K0, K1 = _matrix(entry, "K0", [(3, 3)], where), _matrix(entry, "K1", [(3, 3)], where)
+    R, t = _relative_pose(entry, where)
+    p_im0, p_im1 = _pair_path(base, entry, "image0", where), _pair_path(base, entry, "image1", where)
+    im0 = _read_pair_image(p_im0, where) if p_im0 else None
+    im1 = _read_pair_image(p_im1, where) if p_im1 else None
+    d0 = _read_pair_depth(_pair_path(base, entry, "depth0", where), im0)
+    d1 = _read_pair_depth(_pair_path(base, entry, "depth1", where), im1)
+    if (d0 is None) != (d1 is None):
+        raise InvalidInputError(f"{where}: give both depth0 and depth1 or neither")
+    meta = {"K0": K0, "K1": K1, "R": R, "t": t}
+    p_m = _pair_path(base, entry, "matches", where)
+    if p_m is not None:
+        k0, k1 = _read_matches_npz(p_m, where)
+    elif im0 is not None and im1 is not None:
+        sm = sift_matches(im0, im1, num_features=num_features, ratio=ratio, backend=sift)
+        k0, k1 = sm.kpts0, sm.kpts1
+        meta["sift"] = sm.meta()
+    else:
+        raise InvalidInputError(f"{where}: give a 'matches' file or both images ('image0', 'image1') to match")
+    truth, source = label_by_pose(k0, k1, K0, K1, R, t, d0, d1, label_threshold, depth_tolerance)
+    meta["label_source"] = source
+    return LabelledPair(str(entry.get("name", f"pair_{i}")), k0, k1, truth, im0, im1, d0, d1, meta)
 
 
 # ----------------------------------------------------------------------------- by name
@@ -805,20 +877,41 @@ def parse_dataset_spec(spec: str):
     return kind, arg
 
 
+def _dataset_items(kind: str, arg, depth_dir: Optional[str], kwargs: dict) -> List[PairItem]:
+    """The pairs of a parsed dataset spec as ``(name, read)`` items (:data:`PairItem`)."""
+    if kind in ("middlebury", "synthetic", "pairs"):
+        kwargs = {k: v for k, v in kwargs.items() if k != "with_images"}
+    if kind == "middlebury":
+        return [("motorcycle", lambda: motorcycle_pair(**kwargs))]
+    if kind == "synthetic":
+        return _synthetic_items(arg, **kwargs)
+    if kind == "suird":
+        return _suird_items(arg, depth_dir=depth_dir, **kwargs)
+    if kind == "adelaide":
+        return _adelaide_items(arg, depth_dir=depth_dir, **kwargs)
+    return _pairs_items(arg, **kwargs)
+
+
 def load_dataset(spec: str, *, depth_noise: Optional[float] = None, depth_dir: Optional[str] = None,
-                 **kwargs) -> List[LabelledPair]:
+                 on_error: Optional[Callable[[str, Exception], None]] = None, **kwargs) -> List[LabelledPair]:
     """Load a dataset by its CLI spec (see :func:`parse_dataset_spec`).
 
     Args:
         spec: ``middlebury``, ``synthetic[:N]``, ``suird:DIR``, ``adelaide:DIR`` or ``pairs:FILE``.
         depth_noise: strength of simulated monocular depth applied to the depth maps
-            (:func:`with_monocular_depth`); None keeps the dataset's depth.
+            (:func:`with_monocular_depth`; seeds from the pair's ``meta["seed"]``, else its position
+            in the dataset); None keeps the dataset's depth.
         depth_dir: depth maps for ``suird`` / ``adelaide`` (:func:`load_depth_dir`).
+        on_error: None (default): the first pair that cannot be read raises. Otherwise called as
+            ``on_error(pair_name, exception)`` for each such pair (any ``Exception`` but an
+            ``ImportError``), which is left out; it may raise to stop. Errors of the dataset as a
+            whole (a missing folder, an unreadable pairs file) always raise.
         **kwargs: passed to the loader (``with_images`` for suird/adelaide, ``num_features``,
             ``ratio``, ``sift`` for the datasets the project matches itself, ...).
 
     Raises:
-        InvalidInputError: bad spec, missing folder or file, depth noise without depth.
+        InvalidInputError: bad spec, missing folder or file, depth noise without depth, an
+            unreadable pair (without ``on_error``).
     """
     kind, arg = parse_dataset_spec(spec)
     if depth_dir is not None and kind not in ("suird", "adelaide"):
@@ -827,23 +920,23 @@ def load_dataset(spec: str, *, depth_noise: Optional[float] = None, depth_dir: O
         from .validation import check_positive
 
         check_positive("--depth-noise", depth_noise, allow_zero=True)
-    if kind == "middlebury":
-        kwargs.pop("with_images", None)
-        pairs = [motorcycle_pair(**kwargs)]
-    elif kind == "synthetic":
-        kwargs.pop("with_images", None)
-        pairs = list(load_synthetic(arg, **kwargs))
-    elif kind == "suird":
-        pairs = list(load_suird(arg, depth_dir=depth_dir, **kwargs))
-    elif kind == "adelaide":
-        pairs = list(load_adelaide(arg, depth_dir=depth_dir, **kwargs))
-    else:
-        kwargs.pop("with_images", None)
-        pairs = list(load_pairs(arg, **kwargs))
+    pairs, positions = [], []
+    for position, (name, read) in enumerate(_dataset_items(kind, arg, depth_dir, kwargs)):
+        try:
+            pair = read()
+        except ImportError:
+            raise
+        except Exception as exc:
+            if on_error is None:
+                raise
+            on_error(name, exc)
+            continue
+        pairs.append(pair)
+        positions.append(position)
     if depth_noise is not None:
         missing = [p.name for p in pairs if p.depth0 is None]
         if missing:
             raise InvalidInputError(f"--depth-noise needs depth maps, but {len(missing)} pair(s) of {spec!r} have none "
                                     f"(e.g. {missing[0]!r}); give --depth-dir for suird/adelaide")
-        pairs = [with_monocular_depth(p, depth_noise, seed=int(p.meta.get("seed", i))) for i, p in enumerate(pairs)]
+        pairs = [with_monocular_depth(p, depth_noise, seed=int(p.meta.get("seed", i))) for i, p in zip(positions, pairs)]
     return pairs

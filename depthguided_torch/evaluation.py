@@ -12,6 +12,14 @@
 
 Depth-guided variants on a pair without depth maps run the 2D-local mode (the filter's behaviour
 without depth); the tables say so.
+
+Long runs (:class:`EvalBatch`, the CLI's ``--work-dir``, ``--resume``, ``--keep-going``): every
+(pair, method) result (kept mask, metrics, seconds) is written atomically to the work folder as
+soon as it is computed (``DIR/<method>/<pair>.npz``, a :class:`~depthguided_torch.batch.PartStore`,
+with the run's options and a fingerprint of the pair's matches, labels and depth); a resumed run
+reads them back instead of recomputing, refuses parts made with other options, and recomputes a
+part whose pair changed. A pair whose loading or method raises either stops the run with its name
+or, with ``keep_going``, is reported and left out of every table.
 """
 
 from __future__ import annotations
@@ -22,11 +30,12 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 
+from .batch import BatchSummary, PartStore, atomic_write, atomic_write_text
 from .metrics import format_value, macro_average, pair_metrics, paired_ttest
 from .peers import MethodUnavailable
 from .validation import InvalidInputError, check_positive
@@ -38,6 +47,7 @@ __all__ = [
     "register_method",
     "resolve_methods",
     "project_filter",
+    "EvalBatch",
     "evaluate",
     "sweep_depth_range",
     "SWEEP_RANGES",
@@ -201,24 +211,183 @@ def _describe_pairs(pairs) -> List[dict]:
              "depth_noise": p.meta.get("depth_noise")} for p in pairs]
 
 
-def _run_method(method: Method, pairs, threshold: float, seed: int, progress=None):
-    """Per-pair metric dicts (``None`` where unavailable), kept masks, reasons and seconds."""
-    rows, kept, reasons, seconds = [], [], {}, 0.0
+@dataclass
+class _Cell:
+    """One method on one pair: the kept mask (None where unavailable), the reason, the seconds."""
+
+    kept: Optional[np.ndarray]
+    reason: Optional[str] = None
+    seconds: float = 0.0
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _pair_keys(pairs) -> List[str]:
+    """A unique key per pair: its name, ``name~2``, ``name~3`` ... for repeated names."""
+    seen: Dict[str, int] = {}
+    keys = []
     for p in pairs:
-        t0 = time.perf_counter()
-        try:
-            k = method(p, threshold, seed)
-        except MethodUnavailable as exc:
-            rows.append(None)
-            kept.append(None)
-            reasons[p.name] = str(exc)
+        seen[p.name] = seen.get(p.name, 0) + 1
+        keys.append(p.name if seen[p.name] == 1 else f"{p.name}~{seen[p.name]}")
+    return keys
+
+
+def _fingerprint(pair) -> str:
+    """SHA-1 of what a method's result depends on: the matches, the labels and the depth maps."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for a in (pair.kpts0, pair.kpts1, pair.truth, pair.depth0, pair.depth1):
+        if a is None:
+            h.update(b"none;")
             continue
-        seconds += time.perf_counter() - t0
-        rows.append(pair_metrics(k, p.truth))
-        kept.append(k)
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@dataclass
+class EvalBatch:
+    """How :func:`evaluate` and :func:`sweep_depth_range` treat a long run.
+
+    Attributes:
+        store: where each (pair, method) result is written atomically as soon as it is computed
+            (the CLI's ``--work-dir``); None keeps them in memory only.
+        resume: reuse the results already in ``store`` (``--resume``); parts made with other
+            options raise :class:`InvalidInputError`, parts whose pair changed are recomputed.
+        keep_going: a pair whose method (or loading) raises is reported with ``warn`` and left
+            out of every table; otherwise (default) the run stops with an
+            :class:`InvalidInputError` naming the pair and the method. :class:`MethodUnavailable`
+            is not a failure (the tables say "n/a").
+        warn: called with a line per reported failure (default: stderr).
+
+    Filled during the run: ``failures`` (``[(pair name, message)]``) and which pairs had a result
+    computed (not resumed); :meth:`summary` counts them.
+    """
+
+    store: Optional[PartStore] = None
+    resume: bool = False
+    keep_going: bool = False
+    warn: Callable[[str], None] = _stderr
+    failures: List[Tuple[str, str]] = field(default_factory=list)
+    _failed: Set[str] = field(default_factory=set)
+    _computed: Set[str] = field(default_factory=set)
+    _fingerprints: Dict[int, tuple] = field(default_factory=dict)
+
+    def fail(self, key: Optional[str], name: str, what: str, exc: BaseException) -> None:
+        """Record that pair ``name`` failed in ``what`` (``"loading"``, ``"method NAME"``); raise
+        :class:`InvalidInputError` naming it unless ``keep_going``. ``key``: its pair key, None
+        for a pair that was never loaded."""
+        message = f"{what}: {exc}" if isinstance(exc, InvalidInputError) else f"{what}: {type(exc).__name__}: {exc}"
+        if not self.keep_going:
+            raise InvalidInputError(f"pair {name!r} failed ({message}); --keep-going leaves it out and goes on") from exc
+        self.failures.append((name, message))
+        if key is not None:
+            self._failed.add(key)
+        self.warn(f"depthguided: warning: pair {name!r} failed ({message}); left out (--keep-going)")
+
+    def has_failed(self, key: str) -> bool:
+        return key in self._failed
+
+    def fingerprint(self, pair) -> str:
+        hit = self._fingerprints.get(id(pair))
+        if hit is None or hit[0] is not pair:
+            hit = self._fingerprints[id(pair)] = (pair, _fingerprint(pair))
+        return hit[1]
+
+    def load(self, group: str, key: str, pair) -> Optional[_Cell]:
+        """The stored result of ``group`` (a method) on ``pair``, or None (not resuming, none stored, stale)."""
+        if not self.resume or self.store is None:
+            return None
+        part = self.store.load(group, key, self.fingerprint(pair))
+        if part is None:
+            return None
+        arrays, info = part
+        kept = arrays.get("kept")
+        if kept is not None and kept.shape != (len(pair.kpts0),):
+            return None
+        return _Cell(None if kept is None else kept.astype(bool), info.get("unavailable"), float(info.get("seconds", 0.0)))
+
+    def save(self, group: str, key: str, pair, cell: _Cell) -> None:
+        """Write a computed result (atomically) and count its pair as computed in this run."""
+        self._computed.add(key)
+        if self.store is None:
+            return
+        info = {"pair": pair.name, "method": group, "unavailable": cell.reason, "seconds": cell.seconds,
+                "metrics": None if cell.kept is None else _json_safe(pair_metrics(cell.kept, pair.truth).as_dict())}
+        arrays = {} if cell.kept is None else {"kept": np.asarray(cell.kept, bool)}
+        self.store.save(group, key, self.fingerprint(pair), arrays, info)
+
+    def kept_indices(self, pairs) -> List[int]:
+        """Positions of the pairs that did not fail."""
+        return [i for i, k in enumerate(_pair_keys(pairs)) if k not in self._failed]
+
+    def summary(self, pairs) -> BatchSummary:
+        """Pairs succeeded (something computed in this run, nothing failed), failed (loading or a
+        method; ``failures``) and skipped (every result resumed)."""
+        keys = [k for k in _pair_keys(pairs) if k not in self._failed]
+        done = sum(k in self._computed for k in keys)
+        return BatchSummary(succeeded=done, failed=len(self.failures), skipped=len(keys) - done,
+                            errors={name: msg for name, msg in self.failures})
+
+
+def _compute_cell(method: Method, pair, threshold: float, seed: int) -> _Cell:
+    t0 = time.perf_counter()
+    try:
+        kept = method(pair, threshold, seed)
+    except MethodUnavailable as exc:
+        return _Cell(None, str(exc), 0.0)
+    return _Cell(kept, None, time.perf_counter() - t0)
+
+
+def _run_method(method: Method, pairs, threshold: float, seed: int, progress=None, batch: Optional[EvalBatch] = None,
+                group: Optional[str] = None) -> List[Optional[_Cell]]:
+    """``method`` on every pair: a :class:`_Cell` per pair, None where the pair failed (now or in
+    an earlier method). Results are read from / written to ``batch`` under ``group`` (default the
+    method's name)."""
+    batch = batch if batch is not None else EvalBatch()
+    group = group or method.name
+    cells: List[Optional[_Cell]] = []
+    resumed = 0
+    for p, key in zip(pairs, _pair_keys(pairs)):
+        cell = None if batch.has_failed(key) else batch.load(group, key, p)
+        if cell is not None:
+            resumed += 1
+        elif not batch.has_failed(key):
+            try:
+                cell = _compute_cell(method, p, threshold, seed)
+            except Exception as exc:  # any failure of the method on this pair
+                batch.fail(key, p.name, f"method {method.name}", exc)
+            else:
+                batch.save(group, key, p, cell)
+        cells.append(cell)
     if progress:
-        progress(f"{method.name}: {seconds:.1f} s")
-    return rows, kept, reasons, seconds
+        seconds = sum(c.seconds for c in cells if c is not None)
+        progress(f"{method.name}: {seconds:.1f} s" + (f" ({resumed} pair(s) resumed)" if resumed else ""))
+    return cells
+
+
+def _method_entry(m: Method, cells: List[Optional[_Cell]], pairs, keep: List[int]):
+    """The result entry of one method over the kept pairs, and its kept masks."""
+    rows, masks, reasons, seconds = [], [], {}, 0.0
+    for i in keep:
+        c = cells[i]
+        masks.append(c.kept)
+        if c.kept is None:
+            rows.append(None)
+            reasons[pairs[i].name] = c.reason
+        else:
+            rows.append(pair_metrics(c.kept, pairs[i].truth))
+            seconds += c.seconds
+    entry = {
+        "label": m.label, "group": m.group, "estimator": m.estimator, "variant": m.variant, "baseline": m.baseline,
+        "note": m.note, "summary": _summary(rows), "per_pair": [None if r is None else r.as_dict() for r in rows],
+        "unavailable": reasons, "seconds": seconds,
+    }
+    return entry, masks
 
 
 def _f1s(rows) -> List[float]:
@@ -232,7 +401,8 @@ def _summary(rows) -> dict:
 
 
 def evaluate(pairs, methods: Optional[Sequence[str]] = None, threshold: float = 3.0, seed: int = 0,
-             progress: Optional[Callable[[str], None]] = None, keep_masks: bool = False) -> dict:
+             progress: Optional[Callable[[str], None]] = None, keep_masks: bool = False, *,
+             batch: Optional[EvalBatch] = None) -> dict:
     """Run methods on pairs; metrics, macro averages and paired t-tests on F1.
 
     Args:
@@ -242,29 +412,49 @@ def evaluate(pairs, methods: Optional[Sequence[str]] = None, threshold: float = 
         seed: seed of every robust fit.
         progress: called with a line per method (e.g. ``print`` to stderr).
         keep_masks: also return the kept masks (``result["masks"][name]``, a list per pair).
+        batch: an :class:`EvalBatch` (work folder, resume, keep-going); None: in memory, the first
+            failing pair raises.
 
     Returns:
         a JSON-ready dict: ``pairs`` (name, counts, depth), ``methods`` (name -> label, group,
         summary = macro averages, per_pair metric dicts or None where unavailable, unavailable
         reasons, seconds), ``tests`` (paired t-tests: each variant vs its global baseline and the
-        best project method vs each peer) and ``best_project_method``.
+        best project method vs each peer) and ``best_project_method``; with failed pairs
+        (``batch.keep_going``) ``failed_pairs`` (name -> message), and the rest leave them out.
+
+    Raises:
+        InvalidInputError: bad threshold, no pairs, unknown method; a failing pair without
+            ``keep_going``; every pair failed.
     """
+    batch = batch if batch is not None else EvalBatch()
+    chosen, cells = _evaluate_cells(pairs, methods, threshold, seed, progress, batch)
+    if not batch.kept_indices(pairs):
+        raise InvalidInputError(f"every pair failed: {dict(batch.failures)}")
+    return _assemble(chosen, cells, pairs, threshold, seed, keep_masks, batch)
+
+
+def _evaluate_cells(pairs, methods, threshold, seed, progress, batch: EvalBatch):
+    """The methods and their cells (``name -> [cell per pair]``)."""
     check_positive("threshold", threshold)
     if not pairs:
         raise InvalidInputError("the dataset holds no pairs")
     chosen = resolve_methods(methods)
-    out = {"threshold": float(threshold), "seed": int(seed), "pairs": _describe_pairs(pairs), "methods": {}, "tests": []}
+    return chosen, {m.name: _run_method(m, pairs, threshold, seed, progress, batch) for m in chosen}
+
+
+def _assemble(chosen: List[Method], cells: dict, pairs, threshold: float, seed: int, keep_masks: bool,
+              batch: EvalBatch) -> dict:
+    """The result dict of :func:`evaluate` from the cells, over the pairs that did not fail."""
+    keep = batch.kept_indices(pairs)
+    kept_pairs = [pairs[i] for i in keep]
+    out = {"threshold": float(threshold), "seed": int(seed), "pairs": _describe_pairs(kept_pairs), "methods": {}, "tests": []}
     masks = {}
     for m in chosen:
-        rows, kept, reasons, secs = _run_method(m, pairs, threshold, seed, progress)
-        masks[m.name] = kept
-        out["methods"][m.name] = {
-            "label": m.label, "group": m.group, "estimator": m.estimator, "variant": m.variant, "baseline": m.baseline,
-            "note": m.note, "summary": _summary(rows), "per_pair": [None if r is None else r.as_dict() for r in rows],
-            "unavailable": reasons, "seconds": secs,
-        }
-    any_depth = any(p.depth0 is not None and p.depth1 is not None for p in pairs)
+        out["methods"][m.name], masks[m.name] = _method_entry(m, cells[m.name], pairs, keep)
+    any_depth = any(p.depth0 is not None and p.depth1 is not None for p in kept_pairs)
     out["tests"], out["best_project_method"] = _tests(out["methods"], prefer_2d=not any_depth)
+    if batch.failures:
+        out["failed_pairs"] = {name: msg for name, msg in batch.failures}
     if keep_masks:
         out["masks"] = masks
     return out
@@ -294,28 +484,45 @@ def _tests(methods: dict, prefer_2d: bool = False):
 
 
 def sweep_depth_range(pairs, methods: Optional[Sequence[str]] = None, threshold: float = 3.0, seed: int = 0,
-                      ranges: Sequence[float] = SWEEP_RANGES, progress=None) -> List[dict]:
+                      ranges: Sequence[float] = SWEEP_RANGES, progress=None, *, batch: Optional[EvalBatch] = None) -> List[dict]:
     """Table 1: the depth-guided variants with depth normalised to ``0-R`` and DBSCAN eps ``R / 3``.
 
     Args:
         methods: names; only the depth-guided ones are swept (all three when none is given).
+        batch: as for :func:`evaluate` (results stored under ``sweep-0-R-<method>``).
 
     Returns:
-        rows ``{"depth_range", "eps", "method", "label", "summary", "f1": per-pair F1}``.
+        rows ``{"depth_range", "eps", "method", "label", "summary", "f1": per-pair F1}`` over the
+        pairs that did not fail.
     """
+    batch = batch if batch is not None else EvalBatch()
+    runs = _sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch)
+    return _sweep_rows(runs, pairs, batch.kept_indices(pairs))
+
+
+def _sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch: EvalBatch):
+    """``[(range, method, cells)]`` of the sweep."""
     chosen = [m for m in resolve_methods(methods) if m.variant == "depth-guided"] if methods else []
     if not chosen:
         chosen = [METHODS["dg-" + e] for e in _ESTIMATORS]
-    rows = []
+    runs = []
     for r in ranges:
         for m in chosen:
             tmp = Method(m.name, _project_fn(m.estimator, "depth-guided", depth_range=float(r), eps=float(r) / 3.0),
                          m.label, "project", m.estimator, "depth-guided")
-            per, _, _, secs = _run_method(tmp, pairs, threshold, seed, None)
-            rows.append({"depth_range": float(r), "eps": float(r) / 3.0, "method": m.name, "label": m.label,
-                         "summary": _summary(per), "f1": _f1s(per), "seconds": secs})
+            runs.append((float(r), m, _run_method(tmp, pairs, threshold, seed, None, batch, group=f"sweep-0-{r:g}-{m.name}")))
         if progress:
             progress(f"sweep 0-{r:g}: done")
+    return runs
+
+
+def _sweep_rows(runs, pairs, keep: List[int]) -> List[dict]:
+    rows = []
+    for r, m, cells in runs:
+        per = [None if cells[i].kept is None else pair_metrics(cells[i].kept, pairs[i].truth) for i in keep]
+        seconds = sum(cells[i].seconds for i in keep if cells[i].kept is not None)
+        rows.append({"depth_range": r, "eps": r / 3.0, "method": m.name, "label": m.label,
+                     "summary": _summary(per), "f1": _f1s(per), "seconds": seconds})
     return rows
 
 
@@ -423,6 +630,10 @@ def _sweep_table(rows: List[dict]) -> List[str]:
 
 def _notes(result: dict) -> List[str]:
     notes = []
+    failed = result.get("failed_pairs") or {}
+    if failed:
+        notes.append(f"- {len(failed)} pair(s) failed and are left out of every table (--keep-going): "
+                     + "; ".join(f"{name} ({msg})" for name, msg in failed.items()) + ".")
     for name, m in result["methods"].items():
         if m["unavailable"]:
             reason = next(iter(m["unavailable"].values()))
@@ -488,8 +699,11 @@ def save_figures(result: dict, pairs, folder: str) -> List[str]:
             continue
         path = os.path.join(folder, f"{p.name}_fig8.png")
         fig = plot_match_comparison(p.image0, p.image1, p.kpts0, p.kpts1, p.truth, ka, kb,
-                                    names=(result["methods"][a]["label"], result["methods"][b]["label"]), save=path)
-        plt.close(fig)
+                                    names=(result["methods"][a]["label"], result["methods"][b]["label"]))
+        try:
+            atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+        finally:
+            plt.close(fig)
         paths.append(path)
     return paths
 
@@ -519,6 +733,15 @@ def add_eval_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="FILE.json", help="write the results as JSON")
     p.add_argument("--table", default=None, metavar="FILE.md", help="write the tables as Markdown")
     p.add_argument("--figures", default=None, metavar="DIR", help="write the Figure 8 comparison per pair with images")
+    p.add_argument("--work-dir", default=None, metavar="DIR",
+                   help="folder of the per-(pair, method) results, each written atomically as soon as it is computed "
+                        "(default: OUT.json.d next to --out, else TABLE.md.d next to --table; none without either)")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse the finished results in the work folder instead of recomputing them; refused if they "
+                        "were computed with other options (dataset, threshold, seed, depth noise, ...)")
+    p.add_argument("--keep-going", action="store_true",
+                   help="report a pair that fails (loading or a method) and leave it out of the tables (exit code 1); "
+                        "default: stop with its name (exit code 2)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run_eval)
     return p
@@ -557,23 +780,18 @@ def _check_args(args) -> None:
     resolve_methods(args.methods)
 
 
-def _write(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    with open(path, "w") as f:
-        f.write(text)
+def _write(path: str, text: str, option: str) -> None:
+    """Write ``text`` atomically (temporary file, then rename); OS errors name the option."""
+    try:
+        atomic_write_text(path, text)
+    except OSError as exc:
+        raise InvalidInputError(f"cannot write {option} {path!r}: {exc.strerror or exc}") from exc
 
 
-def run_eval(args) -> int:
-    """The ``eval`` command: load, evaluate, print the tables, write JSON / Markdown / figures.
+def _loader_kwargs(args) -> dict:
+    """The dataset loader's options for this command line."""
+    from .datasets import parse_dataset_spec
 
-    Raises:
-        InvalidInputError: bad options (dataset spec, missing folder or file, unknown method, ...).
-    """
-    from .datasets import load_dataset, parse_dataset_spec
-
-    _check_args(args)
-    log = (lambda msg: None) if args.quiet else (lambda msg: print(f"[eval] {msg}", file=sys.stderr, flush=True))
     kind, _ = parse_dataset_spec(args.dataset)
     kwargs = {}
     if kind in ("middlebury", "synthetic", "pairs"):
@@ -582,25 +800,122 @@ def run_eval(args) -> int:
             kwargs["sift"] = args.sift
     if kind in ("suird", "adelaide"):
         kwargs["with_images"] = args.figures is not None
+    return kwargs
+
+
+def _run_options(args, kwargs: dict) -> dict:
+    """What every stored result depends on besides its pair: checked when resuming."""
+    from . import __version__
+    from .datasets import parse_dataset_spec
+
+    kind, arg = parse_dataset_spec(args.dataset)
+    dataset = kind if arg is None else f"{kind}:{arg if kind == 'synthetic' else os.path.abspath(arg)}"
+    options = {"dataset": dataset, "threshold": float(args.threshold), "seed": int(args.seed),
+               "depth_noise": None if args.depth_noise is None else float(args.depth_noise),
+               "depth_dir": None if args.depth_dir is None else os.path.abspath(args.depth_dir),
+               "version": __version__}
+    options.update({k: v for k, v in kwargs.items() if k != "with_images"})
+    return options
+
+
+def _work_dir(args) -> Optional[str]:
+    """``--work-dir``, else ``OUT.d`` (``--out``), else ``TABLE.d`` (``--table``), else None."""
+    if args.work_dir:
+        return args.work_dir
+    base = args.out or args.table
+    return base + ".d" if base else None
+
+
+def _make_batch(args, kwargs: dict) -> EvalBatch:
+    folder = _work_dir(args)
+    if args.resume and folder is None:
+        raise InvalidInputError("--resume needs the work folder of the earlier run: give --work-dir DIR, or the same "
+                                "--out / --table (their OUT.d folder is the default)")
+    store = None
+    if folder is not None:
+        store = PartStore(folder, _run_options(args, kwargs), warn=lambda msg: _stderr(f"depthguided: warning: {msg}"))
+        if args.resume:
+            store.check_manifest()
+        try:
+            store.write_manifest()
+        except OSError as exc:
+            raise InvalidInputError(f"cannot write to the work folder {folder!r}: {exc.strerror or exc}") from exc
+    return EvalBatch(store=store, resume=args.resume, keep_going=args.keep_going)
+
+
+def _report(summary: BatchSummary, args, batch: EvalBatch) -> None:
+    """The closing line (as ``depthguided match --pairs``) and the failures, on stderr."""
+    where = args.out or args.table or "stdout"
+    if batch.store is not None:
+        where += f" (results per pair in {batch.store.folder})"
+    _stderr(summary.line(where))
+    for name, err in summary.errors.items():
+        _stderr(f"  failed {name}: {err}")
+
+
+def run_eval(args) -> int:
+    """The ``eval`` command: load, evaluate, print the tables, write JSON / Markdown / figures.
+
+    Every (pair, method) result goes to the work folder as it is computed (see
+    :func:`_work_dir`); ``--resume`` reads them back; ``--keep-going`` leaves failing pairs out.
+    Ends with the line ``N succeeded, M failed, K skipped -> OUT`` on stderr.
+
+    Returns:
+        0, or 1 when a pair failed (``--keep-going``).
+
+    Raises:
+        InvalidInputError: bad options (dataset spec, missing folder or file, unknown method, ...);
+            ``--resume`` with results of other options; a failing pair without ``--keep-going``.
+    """
+    _check_args(args)
+    kwargs = _loader_kwargs(args)
+    batch = _make_batch(args, kwargs)
+    try:
+        return _run_eval(args, kwargs, batch)
+    except KeyboardInterrupt:
+        if batch.store is not None:
+            _stderr(f"depthguided: interrupted; the finished results are in {batch.store.folder}: "
+                    "rerun the same command with --resume to go on")
+        raise
+
+
+def _run_eval(args, kwargs: dict, batch: EvalBatch) -> int:
+    from .datasets import load_dataset
+
+    log = (lambda msg: None) if args.quiet else (lambda msg: _stderr(f"[eval] {msg}"))
     t0 = time.perf_counter()
-    pairs = load_dataset(args.dataset, depth_noise=args.depth_noise, depth_dir=args.depth_dir, **kwargs)
+    pairs = load_dataset(args.dataset, depth_noise=args.depth_noise, depth_dir=args.depth_dir,
+                         on_error=lambda name, exc: batch.fail(None, name, "loading", exc), **kwargs)
     log(f"loaded {len(pairs)} pair(s) of {args.dataset} in {time.perf_counter() - t0:.1f} s")
+    if not pairs and not batch.failures:
+        raise InvalidInputError(f"--dataset {args.dataset!r} holds no pairs")
+    if pairs:
+        chosen, cells = _evaluate_cells(pairs, args.methods, args.threshold, args.seed, log, batch)
+        sweep = _sweep_cells(pairs, args.methods, args.threshold, args.seed, SWEEP_RANGES, log, batch) \
+            if args.sweep_depth_range else None
+    keep = batch.kept_indices(pairs)
+    summary = batch.summary(pairs)
+    if not keep:
+        _stderr("depthguided: error: every pair failed; no tables written")
+        _report(summary, args, batch)
+        return 1
     result = {"dataset": args.dataset, "command": _command_line(args)}
-    result.update(evaluate(pairs, args.methods, args.threshold, args.seed, progress=log, keep_masks=args.figures is not None))
-    if args.sweep_depth_range:
-        result["sweep"] = sweep_depth_range(pairs, args.methods, args.threshold, args.seed, progress=log)
+    result.update(_assemble(chosen, cells, pairs, args.threshold, args.seed, args.figures is not None, batch))
+    if sweep is not None:
+        result["sweep"] = _sweep_rows(sweep, pairs, keep)
     if args.figures:
-        result["figures"] = save_figures(result, pairs, args.figures)
+        result["figures"] = save_figures(result, [pairs[i] for i in keep], args.figures)
         if not result["figures"]:
             print("depthguided: warning: no figures written (they need images and a global method with its "
                   "depth-guided variant in --methods, e.g. ransac dg-ransac)", file=sys.stderr)
     text = to_markdown(result)
     print(text)
     if args.out:
-        _write(args.out, to_json(result) + "\n")
+        _write(args.out, to_json(result) + "\n", "--out")
     if args.table:
-        _write(args.table, text)
-    return 0
+        _write(args.table, text, "--table")
+    _report(summary, args, batch)
+    return 0 if summary.failed == 0 else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -615,9 +930,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (InvalidInputError, FileNotFoundError, ImportError) as exc:
+    except (InvalidInputError, OSError, ImportError) as exc:
         print(f"depthguided: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("depthguided: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -103,6 +103,35 @@ def test_suird_depth_dir_resized_to_frame(suird_dir, tmp_path_factory):
         D.load_dataset(f"suird:{suird_dir}", depth_dir=str(ddir))
 
 
+def test_on_error_leaves_out_an_unreadable_pair_without_shifting_the_others(suird_dir, tmp_path_factory):
+    ddir = tmp_path_factory.mktemp("depth_on_error")
+    for name in ("Broken_0", "Extreme_1", "Scaling_2"):
+        for view in (0, 1):
+            np.save(ddir / f"{name}_{view}.npy", np.linspace(1, 5, 60 * 80, dtype=np.float32).reshape(60, 80))
+    (suird_dir / "labels" / "Broken_0.npz").write_bytes(b"not an npz")
+    with pytest.raises(InvalidInputError, match="Broken_0.npz"):
+        D.load_dataset(f"suird:{suird_dir}")
+    seen = []
+    pairs = D.load_dataset(f"suird:{suird_dir}", depth_dir=str(ddir), depth_noise=0.5,
+                           on_error=lambda name, exc: seen.append((name, type(exc))))
+    assert [p.name for p in pairs] == ["Extreme_1", "Scaling_2"] and seen == [("Broken_0", InvalidInputError)]
+    with np.load(suird_dir / "labels" / "Extreme_1.npz") as z:  # repaired: the others keep their depth-noise seeds
+        np.savez(suird_dir / "labels" / "Broken_0.npz", **z)
+    fixed = D.load_dataset(f"suird:{suird_dir}", depth_dir=str(ddir), depth_noise=0.5)
+    assert [p.name for p in fixed] == ["Broken_0", "Extreme_1", "Scaling_2"]
+    np.testing.assert_array_equal(fixed[2].depth1, pairs[1].depth1)
+
+
+def test_adelaide_unreadable_points_file_names_it(adelaide_dir):
+    folder, _ = adelaide_dir
+    (folder / "bad_pts.txt").write_text("x y z\n")
+    with pytest.raises(InvalidInputError, match="cannot read AdelaideRMF points file .*bad_pts.txt"):
+        D.load_dataset(f"adelaide:{folder}")
+    seen = []
+    (pair,) = D.load_dataset(f"adelaide:{folder}", on_error=lambda name, exc: seen.append(name))
+    assert pair.name == "hall" and seen == ["bad"]
+
+
 # ----------------------------------------------------------------------------- AdelaideRMF
 @pytest.fixture()
 def adelaide_dir(tmp_path):

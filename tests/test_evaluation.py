@@ -1,8 +1,12 @@
 """The evaluation harness: metrics edge cases, the method registry, evaluate(), tables, the eval CLI."""
 
 import argparse
+import dataclasses
 import json
 import math
+import os
+import re
+import shutil
 
 import numpy as np
 import pytest
@@ -204,6 +208,7 @@ def test_eval_cli_end_to_end(pairs_file, tmp_path, capsys):
     (["--dataset", "middlebury", "--threshold", "0"], "--threshold"),
     (["--dataset", "middlebury", "--depth-noise", "-1"], "--depth-noise"),
     (["--dataset", "middlebury", "--depth-dir", "/no/such/folder"], "--depth-dir"),
+    (["--dataset", "middlebury", "--resume"], "--resume needs the work folder"),
 ])
 def test_eval_cli_user_errors(argv, message):
     args = _parse(["eval", *argv, "--quiet"])
@@ -230,3 +235,243 @@ def test_eval_cli_motorcycle(tmp_path, capsys):
     assert args.func(args) == 0
     doc = json.loads((tmp_path / "m.json").read_text())
     assert doc["methods"]["dg-ransac"]["summary"]["recall"] > doc["methods"]["ransac"]["summary"]["recall"]
+
+
+# ----------------------------------------------------------------------------- eval as a batch run
+EVAL_METHODS = ("ransac", "dg-ransac")
+
+
+def _instrument(monkeypatch, calls, fail=None):
+    """Count the calls of ransac and dg-ransac as (method, pair); ``fail``: (method, pair) -> exception to raise."""
+    for name in EVAL_METHODS:
+        m = E.METHODS[name]
+        base = getattr(m.fn, "original", m.fn)
+
+        def fn(pair, t, s, base=base, name=name):
+            calls.append((name, pair.name))
+            exc = (fail or {}).get((name, pair.name))
+            if exc is not None:
+                raise exc
+            return base(pair, t, s)
+
+        fn.original = base
+        monkeypatch.setitem(E.METHODS, name, dataclasses.replace(m, fn=fn))
+
+
+def _eval(pairs_path, out_dir, *extra):
+    """``depthguided eval`` through the real CLI: (exit code, --out path, --table path)."""
+    from depthguided_torch.cli import main
+
+    out, table = out_dir / "res.json", out_dir / "res.md"
+    rc = main(["eval", "--dataset", f"pairs:{pairs_path}", "--methods", *EVAL_METHODS, "--out", str(out),
+               "--table", str(table), "--quiet", *extra])
+    return rc, out, table
+
+
+def _temp_files(folder):
+    return [os.path.join(d, f) for d, _, files in os.walk(folder) for f in files if f.endswith(".tmp")]
+
+
+def _without_seconds(doc):
+    if isinstance(doc, dict):
+        return {k: _without_seconds(v) for k, v in doc.items() if k != "seconds"}
+    if isinstance(doc, list):
+        return [_without_seconds(v) for v in doc]
+    return doc
+
+
+def _mask_seconds(md):
+    """Table 2 without its last column (s / pair, a timing)."""
+    return re.sub(r"\| [0-9.]+ \|$", "| s |", md, flags=re.M)
+
+
+def test_atomic_write_interrupted_keeps_the_old_file(tmp_path):
+    from depthguided_torch.batch import atomic_write, atomic_write_text
+
+    target = tmp_path / "r.json"
+    atomic_write_text(str(target), "old\n")
+
+    def half_then_ctrl_c(f):
+        f.write(b"{\"half\": ")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(str(target), half_then_ctrl_c)
+    assert target.read_text() == "old\n" and sorted(os.listdir(tmp_path)) == ["r.json"]
+    from depthguided_torch.batch import _umask
+
+    assert target.stat().st_mode & 0o777 == 0o666 & ~_umask()  # not mkstemp's 0o600
+
+
+def test_safe_name_keeps_plain_names_and_separates_the_others():
+    from depthguided_torch.batch import safe_name
+
+    assert safe_name("urban_003") == "urban_003" and safe_name("magsac++") == "magsac++"
+    odd = [safe_name(n) for n in ("a/b", "a_b", "a?b", "..", "x" * 300)]
+    assert len(set(odd)) == 5 and all("/" not in n and not n.startswith(".") and len(n) <= 120 for n in odd)
+
+
+def test_eval_cli_writes_parts_and_resume_skips_them(pairs_file, tmp_path, monkeypatch, capsys):
+    calls = []
+    _instrument(monkeypatch, calls)
+    rc, out, table = _eval(pairs_file, tmp_path)
+    assert rc == 0 and len(calls) == 4
+    assert "2 succeeded, 0 failed, 0 skipped" in capsys.readouterr().err
+    work = tmp_path / "res.json.d"  # the default work folder
+    assert sorted(os.listdir(work)) == ["dg-ransac", "options.json", "ransac"]
+    assert sorted(os.listdir(work / "dg-ransac")) == ["p0.npz", "p1.npz"] and not _temp_files(tmp_path)
+    with np.load(work / "dg-ransac" / "p1.npz") as z:
+        info = json.loads(str(z["_info"]))
+        assert z["kept"].dtype == bool and info["pair"] == "p1"
+        assert info["metrics"]["f1"] == pytest.approx(json.loads(out.read_text())["methods"]["dg-ransac"]["per_pair"][1]["f1"])
+    first_json, first_md = out.read_text(), table.read_text()
+
+    calls.clear()
+    rc, out, table = _eval(pairs_file, tmp_path, "--resume")
+    assert rc == 0 and calls == []  # every (pair, method) read back
+    assert "0 succeeded, 0 failed, 2 skipped" in capsys.readouterr().err
+    assert out.read_text() == first_json and table.read_text() == first_md  # seconds are stored with the parts
+
+    rc, _, _ = _eval(pairs_file, tmp_path)  # without --resume: recomputed
+    assert rc == 0 and len(calls) == 4
+
+
+def test_eval_cli_interrupted_then_resumed_equals_an_uninterrupted_run(pairs_file, tmp_path, monkeypatch, capsys):
+    calls = []
+    _instrument(monkeypatch, calls)
+    rc, ref_out, ref_table = _eval(pairs_file, tmp_path / "ref")
+    assert rc == 0
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "res.json").write_text("previous run\n")
+
+    _instrument(monkeypatch, calls, fail={("dg-ransac", "p1"): KeyboardInterrupt()})  # Ctrl-C mid-run
+    rc, out, table = _eval(pairs_file, run)
+    assert rc == 130 and "--resume" in capsys.readouterr().err
+    assert out.read_text() == "previous run\n" and not table.exists() and not _temp_files(run)
+    parts = sorted(os.path.relpath(os.path.join(d, f), run) for d, _, fs in os.walk(run) for f in fs if f.endswith(".npz"))
+    assert parts == ["res.json.d/dg-ransac/p0.npz", "res.json.d/ransac/p0.npz", "res.json.d/ransac/p1.npz"]
+    for part in parts:
+        with np.load(run / part) as z:
+            assert "kept" in z.files  # complete files only
+
+    # a Ctrl-C while the final JSON is being renamed into place leaves the old one and no temporary file
+    real_replace = os.replace
+
+    def replace(src, dst):
+        if str(dst).endswith("res.json"):
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    _instrument(monkeypatch, calls)
+    monkeypatch.setattr(os, "replace", replace)
+    calls.clear()
+    assert _eval(pairs_file, run, "--resume")[0] == 130
+    assert calls == [("dg-ransac", "p1")] and (run / "res.json.d" / "dg-ransac" / "p1.npz").exists()
+    assert out.read_text() == "previous run\n" and not table.exists() and not _temp_files(run)
+    monkeypatch.setattr(os, "replace", real_replace)
+
+    calls.clear()
+    capsys.readouterr()
+    rc, out, table = _eval(pairs_file, run, "--resume")
+    assert rc == 0 and calls == []  # everything was finished by the interrupted runs
+    assert "0 succeeded, 0 failed, 2 skipped" in capsys.readouterr().err
+    assert _without_seconds(json.loads(out.read_text())) == _without_seconds(json.loads(ref_out.read_text()))
+    assert _mask_seconds(table.read_text()) == _mask_seconds(ref_table.read_text())
+    assert "p1" in table.read_text() and not _temp_files(tmp_path)
+
+
+def test_eval_cli_failing_method_stops_or_is_left_out(pairs_file, tmp_path, monkeypatch, capsys):
+    calls = []
+    _instrument(monkeypatch, calls, fail={("dg-ransac", "p1"): RuntimeError("boom")})
+    rc, out, table = _eval(pairs_file, tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 2 and "pair 'p1' failed (method dg-ransac: RuntimeError: boom)" in err and "Traceback" not in err
+    assert not out.exists() and not table.exists()
+
+    rc, out, table = _eval(pairs_file, tmp_path, "--keep-going")
+    err = capsys.readouterr().err
+    assert rc == 1 and "1 succeeded, 1 failed, 0 skipped" in err and "failed p1: method dg-ransac: RuntimeError: boom" in err
+    doc = json.loads(out.read_text())
+    assert [p["name"] for p in doc["pairs"]] == ["p0"] and set(doc["failed_pairs"]) == {"p1"}
+    assert [len(m["per_pair"]) for m in doc["methods"].values()] == [1, 1]  # p1 left out of every method
+    md = table.read_text()
+    assert "1 pair(s) failed and are left out" in md and "| p1 |" not in md and "| p0 |" in md
+
+    _instrument(monkeypatch, calls)  # fixed: --resume recomputes only the failed pair
+    calls.clear()
+    rc, out, _ = _eval(pairs_file, tmp_path, "--keep-going", "--resume")
+    assert rc == 0 and sorted(calls) == [("dg-ransac", "p1")]
+    assert "1 succeeded, 0 failed, 1 skipped" in capsys.readouterr().err
+    assert [p["name"] for p in json.loads(out.read_text())["pairs"]] == ["p0", "p1"]
+
+
+def test_eval_cli_unreadable_pair_stops_or_is_left_out(pairs_file, tmp_path, capsys):
+    doc = json.loads(pairs_file.read_text())
+    bad = dict(doc["pairs"][0], name="broken", matches="broken_matches.npz")
+    (pairs_file.parent / "broken_matches.npz").write_bytes(b"not a zip")
+    path = pairs_file.parent / "with_broken.json"
+    path.write_text(json.dumps({"pairs": [doc["pairs"][0], bad, doc["pairs"][1]]}))
+    rc, out, _ = _eval(path, tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 2 and "pair 'broken' failed (loading:" in err and "cannot read matches file" in err and not out.exists()
+    rc, out, _ = _eval(path, tmp_path, "--keep-going")
+    err = capsys.readouterr().err
+    assert rc == 1 and "2 succeeded, 1 failed, 0 skipped" in err
+    res = json.loads(out.read_text())
+    assert [p["name"] for p in res["pairs"]] == ["p0", "p1"] and "cannot read matches" in res["failed_pairs"]["broken"]
+
+
+@pytest.mark.parametrize("change, message", [
+    (["--threshold", "2"], "threshold 3.0 there, 2.0 now"),
+    (["--seed", "1"], "seed 0 there, 1 now"),
+    (["--depth-noise", "0.5"], "depth_noise None there, 0.5 now"),
+])
+def test_eval_cli_resume_refuses_other_options(pairs_file, tmp_path, monkeypatch, capsys, change, message):
+    calls = []
+    _instrument(monkeypatch, calls)
+    assert _eval(pairs_file, tmp_path)[0] == 0
+    calls.clear()
+    capsys.readouterr()
+    rc, out, _ = _eval(pairs_file, tmp_path, "--resume", *change)
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "--resume" in err and calls == []  # refused before any work
+    (tmp_path / "res.json.d" / "options.json").unlink()  # the parts themselves carry their options too
+    rc, _, _ = _eval(pairs_file, tmp_path, "--resume", *change)
+    assert rc == 2 and message in capsys.readouterr().err and calls == []
+
+
+def test_eval_cli_resume_recomputes_a_pair_whose_input_changed(pairs_file, tmp_path, monkeypatch, capsys):
+    data = tmp_path / "data"
+    shutil.copytree(pairs_file.parent, data)
+    calls = []
+    _instrument(monkeypatch, calls)
+    assert _eval(data / "pairs.json", tmp_path / "r")[0] == 0
+    with np.load(data / "m1.npz") as z:
+        np.savez(data / "m1.npz", kpts0=z["kpts0"][:-20], kpts1=z["kpts1"][:-20])
+    calls.clear()
+    capsys.readouterr()
+    rc, out, _ = _eval(data / "pairs.json", tmp_path / "r", "--resume")
+    err = capsys.readouterr().err
+    assert rc == 0 and sorted(calls) == [("dg-ransac", "p1"), ("ransac", "p1")] and "input changed" in err
+    assert "1 succeeded, 0 failed, 1 skipped" in err
+    with np.load(pairs_file.parent / "m1.npz") as z:
+        assert json.loads(out.read_text())["pairs"][1]["num_putative"] == len(z["kpts0"]) - 20
+
+
+def test_evaluate_api_keep_going_batch():
+    pairs = [_plane_pair(0, n=200), _plane_pair(1, n=200)]
+    boom = E.Method("boom", lambda p, t, s: (_ for _ in ()).throw(RuntimeError("bad")) if p.name == "planes1" else
+                    np.ones(len(p.kpts0), bool), "boom", "peer")
+    E.register_method(boom)
+    try:
+        with pytest.raises(InvalidInputError, match="pair 'planes1' failed \\(method boom: RuntimeError: bad\\)"):
+            E.evaluate(pairs, ["ransac", "boom"])
+        batch = E.EvalBatch(keep_going=True, warn=lambda msg: None)
+        res = E.evaluate(pairs, ["ransac", "boom"], batch=batch)
+        assert [p["name"] for p in res["pairs"]] == ["planes0"] and list(res["failed_pairs"]) == ["planes1"]
+        assert res["methods"]["ransac"]["summary"]["pairs"] == 1
+        assert batch.summary(pairs).as_dict() == {"succeeded": 1, "failed": 1, "skipped": 0,
+                                                  "errors": {"planes1": "method boom: RuntimeError: bad"}}
+    finally:
+        del E.METHODS["boom"]

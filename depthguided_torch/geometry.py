@@ -14,7 +14,7 @@ padding holds finite zeros).
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 
@@ -26,6 +26,7 @@ __all__ = [
     "transfer_error_terms",
     "homography_from_4",
     "sample_is_good",
+    "solve_minimal",
     "weighted_dlt",
     "denormalize_homography",
 ]
@@ -43,6 +44,24 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
     return torch.cumsum(x, dim=-1)[..., -1]
 
 
+def _hartley(points: torch.Tensor, weights: torch.Tensor):
+    """Hartley-normalised points ``(P, K, 2)``, weighted centroids ``(P, 2)`` and scales ``(P,)``
+    (see :func:`normalization_transform`); ``weights`` are in the points' dtype."""
+    total = row_sum(weights).clamp_min(torch.finfo(points.dtype).tiny)
+    centre = row_sum((points * weights[..., None]).transpose(-1, -2)) / total[:, None]  # (P, 2)
+    diff = points - centre[:, None]
+    mean_dist = row_sum(diff.norm(dim=-1) * weights) / total  # norm: no overflow of the squares
+    scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), torch.ones_like(mean_dist))
+    return diff * scale[:, None, None], centre, scale
+
+
+def _similarity(centre: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """``(P, 3, 3)`` matrices ``[[s, 0, -s cx], [0, s, -s cy], [0, 0, 1]]``."""
+    zero, one = torch.zeros_like(scale), torch.ones_like(scale)
+    shift = -scale[:, None] * centre
+    return torch.stack([scale, zero, shift[:, 0], zero, scale, shift[:, 1], zero, zero, one], dim=-1).reshape(-1, 3, 3)
+
+
 def normalization_transform(points: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Hartley normalisation of weighted point sets.
 
@@ -55,19 +74,8 @@ def normalization_transform(points: torch.Tensor, weights: torch.Tensor) -> torc
         the weighted mean distance to ``sqrt(2)``. Empty or single-point sets get a pure
         translation (scale 1), so ``T`` is always finite and invertible.
     """
-    w = weights.to(points.dtype)
-    total = row_sum(w)[:, None].clamp_min(torch.finfo(points.dtype).tiny)
-    centre = row_sum((points * w[..., None]).transpose(-1, -2)) / total  # (P, 2)
-    dist = (points - centre[:, None]).norm(dim=-1)
-    mean_dist = row_sum(dist * w) / total[:, 0]
-    scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), torch.ones_like(mean_dist))
-    T = torch.zeros(points.shape[0], 3, 3, dtype=points.dtype, device=points.device)
-    T[:, 0, 0] = scale
-    T[:, 1, 1] = scale
-    T[:, 0, 2] = -scale * centre[:, 0]
-    T[:, 1, 2] = -scale * centre[:, 1]
-    T[:, 2, 2] = 1.0
-    return T
+    _, centre, scale = _hartley(points, weights.to(points.dtype))
+    return _similarity(centre, scale)
 
 
 def apply_transform(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -77,13 +85,10 @@ def apply_transform(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 
 def project(H: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Project ``(..., K, 2)`` points with ``(..., 3, 3)`` homographies (broadcast over ``...``)."""
-    x, y = points[..., 0], points[..., 1]
-    h = H[..., None, :, :]
-    u = h[..., 0, 0] * x + h[..., 0, 1] * y + h[..., 0, 2]
-    v = h[..., 1, 0] * x + h[..., 1, 1] * y + h[..., 1, 2]
-    w = h[..., 2, 0] * x + h[..., 2, 1] * y + h[..., 2, 2]
+    uvw = torch.matmul(points, H[..., :, :2].transpose(-1, -2)) + H[..., None, :, 2]  # (..., K, 3)
+    w = uvw[..., 2:]
     w = torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
-    return torch.stack([u / w, v / w], dim=-1)
+    return uvw[..., :2] / w
 
 
 def transfer_error_sq(H: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
@@ -96,88 +101,124 @@ def transfer_error_sq(H: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> 
     if H.ndim == 4:
         num, den = transfer_error_terms(H, src, dst)
         return num / den.clamp_min(1e-24)
-    proj = project(H, src)
-    diff = proj - dst
-    return (diff * diff).sum(-1)
+    diff = project(H, src) - dst
+    return diff[..., 0].square() + diff[..., 1].square()
 
 
-def transfer_error_terms(H: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+def transfer_error_terms(
+    H: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, den_scale: Optional[torch.Tensor] = None
+) -> Tuple[torch.Tensor, torch.Tensor]:
     """Numerator and denominator of the squared transfer error of many hypotheses.
 
     ``err^2 = num / den`` with ``num = (u - x' w)^2 + (v - y' w)^2`` and ``den = w^2`` where
-    ``(u, v, w) = H @ (x, y, 1)``; comparing ``num <= t^2 den`` avoids a division. One batched
-    matrix product evaluates all hypotheses on all rows.
+    ``(u, v, w) = H @ (x, y, 1)``; comparing ``num <= t^2 den`` avoids a division. The residuals
+    ``u - x' w`` and ``v - y' w`` are linear in the row features
+    ``(x, y, 1, x'x, x'y, x', y'x, y'y, y')``, so one batched matrix product evaluates them and
+    ``w`` for all hypotheses on all rows.
 
     Shapes:
-        H ``(P, C, 3, 3)``, src, dst ``(P, K, 2)`` -> num, den ``(P, C, K)``.
+        H ``(P, C, 3, 3)``, src, dst ``(P, K, 2)`` -> num, den ``(P, C, K)``. ``den_scale``
+        ``(P,)``, optional: ``den`` becomes ``(den_scale * w)^2`` (pass ``t`` to compare
+        ``num <= den`` against the threshold ``t`` without another pass over the rows).
     """
     P, C = H.shape[:2]
-    src_h = torch.cat([src, torch.ones_like(src[..., :1])], dim=-1)  # (P, K, 3)
-    uvw = (H.reshape(P, C * 3, 3) @ src_h.transpose(1, 2)).reshape(P, C, 3, -1)
-    u, v, w = uvw[:, :, 0], uvw[:, :, 1], uvw[:, :, 2]
-    eu = torch.addcmul(u, dst[:, None, :, 0], w, value=-1.0)
-    ev = torch.addcmul(v, dst[:, None, :, 1], w, value=-1.0)
-    num = eu.square_().add_(ev.square_())
-    return num, w.square()
+    K = src.shape[1]
+    p = torch.cat([src, torch.ones_like(src[..., :1])], dim=-1)  # (P, K, 3)
+    feats = torch.cat([p, p * dst[..., :1], p * dst[..., 1:]], dim=-1).transpose(1, 2)  # (P, 9, K)
+    h0, h1, h2 = H.unbind(-2)  # (P, C, 3) rows of every hypothesis
+    z = torch.zeros_like(h0)
+    hw = h2 if den_scale is None else h2 * den_scale[:, None, None]
+    coef = torch.cat([h0, -h2, z, h1, z, -h2, hw, z, z], dim=-1)  # (P, C, 27): 3 rows of 9 coefficients
+    e = (coef.reshape(P, C * 3, 9) @ feats).reshape(P, C, 3, K)
+    eu, ev, w = e.unbind(2)
+    if torch.is_grad_enabled() and e.requires_grad:
+        return eu.square().addcmul_(ev, ev), w.square()
+    # no autograd: square in place, so that a chunk of hypotheses allocates one large buffer
+    return eu.square_().addcmul_(ev, ev), w.square_()
 
 
-def _cross2(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """Signed doubled area of triangles ``(a, b, c)``; inputs ``(..., 2)``."""
-    return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+def _triple_areas(p4: torch.Tensor) -> torch.Tensor:
+    """Signed doubled areas ``(..., 4)`` of the triples (0,1,2), (0,1,3), (0,2,3), (1,2,3) of
+    4-point samples ``(..., 4, 2)`` (the determinants of their homogeneous coordinates)."""
+    p0, p1, p2, p3 = p4.unbind(-2)
+    d1, d2, d3 = p1 - p0, p2 - p0, p3 - p0
+    e2, e3 = p2 - p1, p3 - p1
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    return torch.stack([cross(d1, d2), cross(d1, d3), cross(d2, d3), cross(e2, e3)], dim=-1)
 
 
-_TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+def _sample_scale_sq(p4: torch.Tensor) -> torch.Tensor:
+    """Squared size ``(...)`` of 4-point samples: the largest squared distance from point 0."""
+    d = p4[..., 1:, :] - p4[..., :1, :]
+    d2 = d[..., 0].square() + d[..., 1].square()
+    return torch.maximum(torch.maximum(d2[..., 0], d2[..., 1]), d2[..., 2])
+
+
+def _good_from_areas(src4, dst4, area_s, area_d, rel_eps):
+    tiny = torch.finfo(src4.dtype).tiny
+    tol_s = (rel_eps * _sample_scale_sq(src4) + tiny)[..., None]
+    tol_d = (rel_eps * _sample_scale_sq(dst4) + tiny)[..., None]
+    ok = (area_s.abs() > tol_s) & (area_d.abs() > tol_d) & (area_s * area_d > 0)
+    return ok.all(-1)
 
 
 def sample_is_good(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6) -> torch.Tensor:
     """Reject degenerate minimal samples.
 
     A sample of 4 correspondences ``(..., 4, 2)`` is good when no three points are collinear in
-    either image (triangle area above ``rel_eps`` times the squared extent) and every triple keeps
-    its orientation (the homography does not fold the plane, as OpenCV's sample check requires).
+    either image (triangle area above ``rel_eps`` times the squared size of the sample) and every
+    triple keeps its orientation (the homography does not fold the plane, as OpenCV's sample
+    check requires).
 
     Returns:
         ``(...)`` bool.
     """
-    good = torch.ones(src4.shape[:-2], dtype=torch.bool, device=src4.device)
-    for pts, other in ((src4, dst4), (dst4, src4)):
-        extent = (pts - pts.mean(-2, keepdim=True)).abs().amax(dim=(-1, -2))
-        tol = rel_eps * extent * extent + torch.finfo(pts.dtype).tiny
-        for i, j, k in _TRIPLES:
-            good &= _cross2(pts[..., i, :], pts[..., j, :], pts[..., k, :]).abs() > tol
-    for i, j, k in _TRIPLES:
-        a = _cross2(src4[..., i, :], src4[..., j, :], src4[..., k, :])
-        b = _cross2(dst4[..., i, :], dst4[..., j, :], dst4[..., k, :])
-        good &= (a * b) > 0
-    return good
+    return _good_from_areas(src4, dst4, _triple_areas(src4), _triple_areas(dst4), rel_eps)
 
 
-def _adjugate(M: torch.Tensor) -> torch.Tensor:
-    """Adjugate of ``(..., 3, 3)`` matrices (rows are cross products of columns)."""
-    c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
-    return torch.stack(
-        [torch.linalg.cross(c1, c2), torch.linalg.cross(c2, c0), torch.linalg.cross(c0, c1)], dim=-2
-    )
+def _columns_adjugate(p4: torch.Tensor) -> torch.Tensor:
+    """Adjugate ``(..., 3, 3)`` of ``M = [c0 c1 c2]`` with columns the homogeneous points 0-2:
+    its rows are ``c1 x c2``, ``c2 x c0`` and ``c0 x c1``."""
+    x, y = p4[..., :3, 0], p4[..., :3, 1]
+    xs, ys = x.roll(-1, -1), y.roll(-1, -1)  # point i + 1
+    xt, yt = x.roll(-2, -1), y.roll(-2, -1)  # point i + 2
+    return torch.stack([ys - yt, xt - xs, xs * yt - xt * ys], dim=-1)  # row i = c_{i+1} x c_{i+2}
 
 
-def _basis(p4: torch.Tensor) -> torch.Tensor:
-    """Projective basis matrix mapping e1, e2, e3, (1, 1, 1) to the 4 points ``(..., 4, 2)``."""
-    ones = torch.ones_like(p4[..., :1])
-    ph = torch.cat([p4, ones], dim=-1)  # (..., 4, 3)
-    M = ph[..., :3, :].transpose(-1, -2)  # columns p1, p2, p3
-    lam = (_adjugate(M) @ ph[..., 3, :, None])[..., 0]  # proportional to M^-1 p4
-    return M * lam[..., None, :]
+def _homography_from_areas(src4, dst4, area_s, area_d):
+    """``H = B_dst adj(B_src)`` with the projective bases ``B = M diag(lambda)``,
+    ``lambda = adj(M) p3 = (A123, -A023, A013)``: ``H = M_dst diag(g) adj(M_src)`` with
+    ``g_i = lambda_dst_i * prod_{j != i} lambda_src_j``."""
+    ls = torch.stack([area_s[..., 3], -area_s[..., 2], area_s[..., 1]], dim=-1)
+    ld = torch.stack([area_d[..., 3], -area_d[..., 2], area_d[..., 1]], dim=-1)
+    g = ld * ls.roll(-1, -1) * ls.roll(-2, -1)  # (..., 3)
+    Md = torch.cat([dst4[..., :3, :], torch.ones_like(dst4[..., :3, :1])], dim=-1).transpose(-1, -2)
+    H = (Md * g[..., None, :]) @ _columns_adjugate(src4)
+    return H / H.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
 
 
 def homography_from_4(src4: torch.Tensor, dst4: torch.Tensor) -> torch.Tensor:
     """Closed-form homography from 4 correspondences ``(..., 4, 2)`` -> ``(..., 3, 3)``.
 
-    Uses the projective-basis construction ``H = B_dst @ adj(B_src)`` (no SVD, fully batched).
-    The result is scaled to unit Frobenius norm. Degenerate samples give non-finite or
-    meaningless matrices; filter them with :func:`sample_is_good` first.
+    Uses the projective-basis construction ``H = B_dst @ adj(B_src)`` written out with the
+    samples' triangle areas (no SVD, fully batched). The result is scaled to unit Frobenius norm.
+    Degenerate samples give non-finite or meaningless matrices; filter them with
+    :func:`sample_is_good` first.
     """
-    H = _basis(dst4) @ _adjugate(_basis(src4))
-    return H / H.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
+    return _homography_from_areas(src4, dst4, _triple_areas(src4), _triple_areas(dst4))
+
+
+def solve_minimal(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`homography_from_4` and :func:`sample_is_good` in one pass (they share the samples'
+    triangle areas). Returns ``H (..., 3, 3)`` and ``good (...)``; ``good`` also requires a
+    finite ``H``."""
+    area_s, area_d = _triple_areas(src4), _triple_areas(dst4)
+    H = _homography_from_areas(src4, dst4, area_s, area_d)
+    good = _good_from_areas(src4, dst4, area_s, area_d, rel_eps) & torch.isfinite(H.flatten(-2).sum(-1))
+    return H, good
 
 
 def weighted_dlt(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -198,37 +239,47 @@ def weighted_dlt(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor) ->
     """
     out_dtype = src.dtype
     src64, dst64, w64 = src.double(), dst.double(), weights.double()
-    Ts = normalization_transform(src64, w64)
-    Td = normalization_transform(dst64, w64)
-    s = apply_transform(Ts, src64)
-    d = apply_transform(Td, dst64)
+    s, cs, ss = _hartley(src64, w64)
+    d, cd, sd = _hartley(dst64, w64)
+    # DLT rows per correspondence with q = (x, y, 1): a = (-q, 0, u q), b = (0, -q, v q), so the
+    # normal matrix M = sum_k w_k (a a^T + b b^T) has 3x3 blocks that are weighted sums of q q^T
+    # with the weights w, w u, w v and w (u^2 + v^2): one batched product gives all four
     x, y = s[..., 0], s[..., 1]
     u, v = d[..., 0], d[..., 1]
-    one, zero = torch.ones_like(x), torch.zeros_like(x)
-    # two DLT rows a_k, b_k per correspondence; normal matrix M = sum_k w_k (a_k a_k^T + b_k b_k^T)
-    row_u = torch.stack([-x, -y, -one, zero, zero, zero, u * x, u * y, u], dim=-1)
-    row_v = torch.stack([zero, zero, zero, -x, -y, -one, v * x, v * y, v], dim=-1)
-    M = (row_u * w64[..., None]).transpose(-1, -2) @ row_u + (row_v * w64[..., None]).transpose(-1, -2) @ row_v
+    one = torch.ones_like(x)
+    xy = x * y
+    qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K): q q^T, row-major
+    coef = torch.stack([w64, w64 * u, w64 * v, w64 * (u * u + v * v)], dim=1)  # (P, 4, K)
+    S = (coef @ qq.transpose(1, 2)).reshape(-1, 4, 3, 3)  # (P, 4, 3, 3)
+    S1, Su, Sv, Suv = S.unbind(1)
+    zero = torch.zeros_like(S1)
+    M = torch.cat(
+        [torch.cat([S1, zero, -Su], -1), torch.cat([zero, S1, -Sv], -1), torch.cat([-Su, -Sv, Suv], -1)], dim=-2
+    )  # (P, 9, 9)
     # coordinates whose squares overflow float64 (|x| > 1e150) give 0 * inf = nan: eigh would raise
     finite = torch.isfinite(M).all(dim=(-1, -2))
     M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
     _, vecs = torch.linalg.eigh(M)
     Hn = vecs[..., 0].reshape(-1, 3, 3)
-    H = denormalize_homography(Hn, Ts, Td)
+    H = _denormalize(Hn, _similarity(cs, ss), cd, sd)
     count = (weights > 0).sum(-1)
     ok = (count >= 4) & finite & torch.isfinite(H).all(dim=(-1, -2))
     return H.to(out_dtype), ok
 
 
 def denormalize_homography(Hn: torch.Tensor, Ts: torch.Tensor, Td: torch.Tensor) -> torch.Tensor:
-    """``H = Td^-1 @ Hn @ Ts``, scaled so that ``H[2, 2] = 1`` (unit norm if ``H[2, 2] ~ 0``)."""
-    Td_inv = torch.zeros_like(Td)
+    """``H = Td^-1 @ Hn @ Ts``, scaled so that ``H[2, 2] = 1`` (unit norm if ``H[2, 2] ~ 0``).
+
+    ``Ts``, ``Td``: similarities of :func:`normalization_transform`."""
     scale = Td[:, 0, 0]
-    Td_inv[:, 0, 0] = 1.0 / scale
-    Td_inv[:, 1, 1] = 1.0 / scale
-    Td_inv[:, 0, 2] = -Td[:, 0, 2] / scale
-    Td_inv[:, 1, 2] = -Td[:, 1, 2] / scale
-    Td_inv[:, 2, 2] = 1.0
+    return _denormalize(Hn, Ts, -Td[:, :2, 2] / scale[:, None], scale)
+
+
+def _denormalize(Hn, Ts, centre_d, scale_d):
+    """``Td^-1 @ Hn @ Ts`` with ``Td^-1 = [[1/s, 0, cx], [0, 1/s, cy], [0, 0, 1]]``, normalised."""
+    inv = 1.0 / scale_d
+    zero, one = torch.zeros_like(inv), torch.ones_like(inv)
+    Td_inv = torch.stack([inv, zero, centre_d[:, 0], zero, inv, centre_d[:, 1], zero, zero, one], dim=-1).reshape(-1, 3, 3)
     H = Td_inv @ Hn @ Ts
     h22 = H[:, 2, 2]
     norm = H.flatten(-2).norm(dim=-1)

@@ -39,7 +39,7 @@ from .geometry import (
     homography_from_4,
     normalization_transform,
     row_sum,
-    sample_is_good,
+    solve_minimal,
     transfer_error_sq,
     transfer_error_terms,
     weighted_dlt,
@@ -123,15 +123,17 @@ def _sample_indices(seed: int, n: torch.Tensor, first: int, count: int, m: int =
     base = _hash32(_hash32(torch.full_like(n, seed & _M32) ^ salt) ^ (n & _M32))  # (Pa,)
     g = torch.arange(first, first + count, device=device, dtype=torch.long)
     stream = _hash32(base[:, None] ^ _hash32(g)[None, :])  # (Pa, C)
-    picks: List[torch.Tensor] = []
-    for k in range(m):
-        draw = _hash32(stream ^ ((k + 1) * 0x27D4EB2F & _M32))
-        r = (draw * (n[:, None] - k)) >> 32  # uniform in [0, n - k)
-        if picks:
-            taken = torch.sort(torch.stack(picks, dim=-1), dim=-1).values
-            for j in range(k):
-                r = r + (r >= taken[..., j]).long()
-        picks.append(r)
+    salts = ((torch.arange(1, m + 1, device=device) * 0x27D4EB2F) & _M32)
+    draws = _hash32(stream[..., None] ^ salts)  # (Pa, C, m)
+    r = (draws * (n[:, None, None] - torch.arange(m, device=device))) >> 32  # pick k uniform in [0, n - k)
+    picks: List[torch.Tensor] = [r[..., 0]]
+    for k in range(1, m):
+        # skip the k rows taken already: the pick is the r_k-th of the n - k rows left
+        rk = r[..., k]
+        taken = torch.sort(torch.stack(picks, dim=-1), dim=-1).values
+        for j in range(k):
+            rk = rk + (rk >= taken[..., j]).long()
+        picks.append(rk)
     return torch.stack(picks, dim=-1)
 
 
@@ -251,16 +253,24 @@ def _magsac_loss_table(device, dtype) -> torch.Tensor:
     return table.to(device=device, dtype=dtype)
 
 
-def _score_chunk(method, num, den, rows, thr2, sigma, n, table):
-    """Scores (higher is better) and inlier counts ``(Pa, C)`` of a chunk of hypotheses."""
+def _score_chunk(method, num, den, rows, sigma, n, table):
+    """Scores (higher is better) and inlier counts ``(Pa, C)`` of a chunk of hypotheses.
+
+    ``rows`` ``(Pa, 1, K)`` marks real rows (None: all real). For RANSAC ``den`` already holds
+    the squared threshold (inliers: ``num <= den``); MAGSAC++ counts rows within ``sigma``.
+    """
     if method == "lmeds":
-        e = torch.where(rows, num / den.clamp_min(1e-24), torch.full_like(num, float("inf")))
+        e = num / den.clamp_min(1e-24)
+        if rows is not None:
+            e = torch.where(rows, e, torch.full_like(num, float("inf")))
         # the median, but never one of the 4 residuals the minimal sample fits exactly (n < 8)
         k = torch.minimum((n // 2).clamp_min(4), n - 1)
         med = torch.sort(e, dim=-1).values.gather(-1, k[:, None, None].expand(-1, e.shape[1], 1))[..., 0]
         return -med, torch.zeros_like(med, dtype=torch.long)
-    inl = torch.le(num, den * thr2[:, None, None]).logical_and_(rows)
-    count = inl.sum(-1)
+    inl = torch.le(num, den) if method == "ransac" else torch.le(num, den * (sigma * sigma)[:, None, None])
+    if rows is not None:
+        inl.logical_and_(rows)
+    count = inl.sum(-1, dtype=torch.int32).long()
     if method == "ransac":
         return count.to(num.dtype), count
     scale = (_LOSS_TABLE_SIZE - 1) / _K2_HALF / (2.0 * sigma * sigma)
@@ -268,7 +278,9 @@ def _score_chunk(method, num, den, rows, thr2, sigma, n, table):
     # 0 * inf (sigma_n^2 underflows: threshold far below the coordinates' resolution) -> outlier
     pos = pos.nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(0, _LOSS_TABLE_SIZE)
     loss = torch.take(table, pos.long())
-    loss = row_sum(torch.where(rows, loss, torch.zeros((), dtype=loss.dtype, device=loss.device)))
+    if rows is not None:
+        loss = torch.where(rows, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
+    loss = row_sum(loss)
     return -loss, count
 
 
@@ -281,6 +293,7 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
     Pb, Kb, _ = src.shape
     device = src.device
     rows_all = torch.arange(Kb, device=device)[None, :] < n[:, None]
+    all_real = bool(rows_all.all())  # one host sync per block: no padding to mask in the scores
     best_score = torch.full((Pb,), -float("inf"), dtype=src.dtype, device=device)
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
     L = _LO_CANDIDATES
@@ -303,11 +316,12 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
         idx = _sample_indices(seed, na, done, C)  # (Pa, C, 4)
         s4 = s.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
         d4 = d.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
-        Hc = homography_from_4(s4, d4)
-        good = sample_is_good(s4, d4) & torch.isfinite(Hc).all(dim=(-1, -2))
+        Hc, good = solve_minimal(s4, d4)
         Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=device))
-        num, den = transfer_error_terms(Hc, s, d)  # (Pa, C, Kb) each
-        score, count = _score_chunk(method, num, den, rows[:, None, :], thr2[act], sigma[act], na, table)
+        # RANSAC compares num <= den directly: the threshold scales den inside the product
+        t = thr2[act].sqrt().clamp_max(torch.finfo(s.dtype).max) if method == "ransac" else None  # 0 * inf = nan
+        num, den = transfer_error_terms(Hc, s, d, den_scale=t)
+        score, count = _score_chunk(method, num, den, None if all_real else rows[:, None, :], sigma[act], na, table)
         score = torch.where(good, score, torch.full_like(score, -float("inf")))
         count = torch.where(good, count, torch.zeros_like(count))
         # sequential semantics: running best (previous chunks included) after every hypothesis
@@ -452,9 +466,8 @@ def fit_homographies(
     eye = torch.eye(3, dtype=f64, device=device).expand(P, 3, 3)
     H = _minimal_model(src_n.to(f64), dst_n.to(f64), Ts.to(f64), Td.to(f64), best_rows, found)
     src, dst = src.to(f64), dst.to(f64)
-    H, thr2, _ = _refine(method, src, dst, mask, H, found, threshold, n)
+    H, thr2, _, err2 = _refine(method, src, dst, mask, H, found, threshold, n)
 
-    err2 = transfer_error_sq(H, src, dst)
     inliers = ((err2 < thr2[:, None]) if method == "magsac++" else (err2 <= thr2[:, None])) & mask & found[:, None]
     if method == "magsac++":
         weights = magsac_weight(err2, _const(threshold, P, f64, device)[:, None])
@@ -523,27 +536,27 @@ def _minimal_model(src_n, dst_n, Ts, Td, rows4, found):
 
 
 def _refine(method, src, dst, mask, H, found, threshold, n):
-    """Refine models; returns ``H``, the squared inlier threshold ``(P,)`` and a quality (higher
-    is better): the inlier count (RANSAC), minus the median squared error (LMedS), minus the
-    MAGSAC++ loss."""
+    """Refine models; returns ``H``, the squared inlier threshold ``(P,)``, a quality (higher
+    is better: the inlier count (RANSAC), minus the median squared error (LMedS), minus the
+    MAGSAC++ loss) and the squared errors ``(P, K)`` of the refined ``H``."""
     P = src.shape[0]
     if method == "magsac++":
         t2 = _const(threshold, P, src.dtype, src.device).square()
-        H = _refit_inliers(src, dst, mask, H, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
-        H, thr2, loss = _sigma_consensus(src, dst, mask, H, found, threshold)
-        return H, thr2, -loss
+        H, err2 = _refit_inliers(src, dst, mask, H, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
+        H, thr2, loss, err2 = _sigma_consensus(src, dst, mask, H, found, threshold, err2)
+        return H, thr2, -loss, err2
     if method == "lmeds":
         thr2 = _lmeds_threshold_sq(H, src, dst, mask, n)
     else:
         thr2 = _const(threshold, P, src.dtype, src.device).square()
-    H = _refit_inliers(src, dst, mask, H, found, thr2, schedule=_LO_SCHEDULE)
-    err2 = transfer_error_sq(H, src, dst).detach()
+    H, err2 = _refit_inliers(src, dst, mask, H, found, thr2, schedule=_LO_SCHEDULE)
+    e = err2.detach()
     if method == "lmeds":
-        e = torch.sort(torch.where(mask, err2, torch.full_like(err2, float("inf"))), dim=-1).values
+        e = torch.sort(torch.where(mask, e, torch.full_like(e, float("inf"))), dim=-1).values
         quality = -e.gather(1, (n // 2).clamp_max(e.shape[1] - 1)[:, None])[:, 0]
     else:
-        quality = ((err2 <= thr2[:, None]) & mask).sum(-1).to(src.dtype)
-    return H, thr2, torch.where(found, quality, torch.full_like(quality, -float("inf")))
+        quality = ((e <= thr2[:, None]) & mask).sum(-1).to(src.dtype)
+    return H, thr2, torch.where(found, quality, torch.full_like(quality, -float("inf"))), err2
 
 
 def _select_candidate(src, dst, mask, src_n, dst_n, Ts, Td, cand_rows, n, method, threshold, chunk_budget):
@@ -561,7 +574,7 @@ def _select_candidate(src, dst, mask, src_n, dst_n, Ts, Td, cand_rows, n, method
         rows4 = cand_rows[sl].reshape(p * L, 4)
         found = rows4[:, 0] >= 0
         H = _minimal_model(rep(src_n), rep(dst_n), rep(Ts), rep(Td), rows4, found)
-        _, _, q = _refine(method, rep(src), rep(dst), rep(mask), H, found, threshold, rep(n))
+        _, _, q, _ = _refine(method, rep(src), rep(dst), rep(mask), H, found, threshold, rep(n))
         quality[sl] = q.reshape(p, L)
     return quality.argmax(1)
 
@@ -578,38 +591,39 @@ def _lmeds_threshold_sq(H, src, dst, mask, n):
 
 def _refit_inliers(src, dst, mask, H, found, thr2, schedule=()):
     """Local optimisation: re-fit on the inliers at each multiple of the threshold in
-    ``schedule``, then at the threshold itself, keeping a step only if the number of inliers at
-    the threshold does not drop."""
-    inl = (transfer_error_sq(H, src, dst) <= thr2[:, None]) & mask
-    for factor in schedule:
-        wide = (transfer_error_sq(H, src, dst) <= (factor * factor) * thr2[:, None]) & mask
-        H2, ok = weighted_dlt(src, dst, wide.to(src.dtype))
-        inl2 = (transfer_error_sq(H2, src, dst) <= thr2[:, None]) & mask
+    ``schedule``, then ``_REFINE_ITERS`` times at the threshold itself, keeping a step only if
+    the number of inliers at the threshold does not drop. Returns ``H`` and its squared errors."""
+    err2 = transfer_error_sq(H, src, dst)
+    inl = (err2 <= thr2[:, None]) & mask
+    for factor in tuple(schedule) + (1.0,) * _REFINE_ITERS:
+        fit_on = inl if factor == 1.0 else (err2 <= (factor * factor) * thr2[:, None]) & mask
+        H2, ok = weighted_dlt(src, dst, fit_on.to(src.dtype))
+        err2_new = transfer_error_sq(H2, src, dst)
+        inl2 = (err2_new <= thr2[:, None]) & mask
         better = ok & found & (inl2.sum(-1) >= inl.sum(-1))
         H = torch.where(better[:, None, None], H2, H)
+        err2 = torch.where(better[:, None], err2_new, err2)
         inl = torch.where(better[:, None], inl2, inl)
-    for _ in range(_REFINE_ITERS):
-        H2, ok = weighted_dlt(src, dst, inl.to(src.dtype))
-        inl2 = (transfer_error_sq(H2, src, dst) <= thr2[:, None]) & mask
-        better = ok & found & (inl2.sum(-1) >= inl.sum(-1))
-        H = torch.where(better[:, None, None], H2, H)
-        inl = torch.where(better[:, None], inl2, inl)
-    return H
+    return H, err2
 
 
-def _sigma_consensus(src, dst, mask, H, found, threshold):
-    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops."""
+def _sigma_consensus(src, dst, mask, H, found, threshold, err2):
+    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
+    ``err2``: squared errors of ``H``; returns ``H``, ``sigma^2``, the loss and the errors."""
     sigma = _const(threshold, src.shape[0], src.dtype, src.device)[:, None]
+    zero = torch.zeros((), dtype=src.dtype, device=src.device)
 
-    def total_loss(model):
-        return row_sum(torch.where(mask, magsac_loss(transfer_error_sq(model, src, dst), sigma), torch.zeros_like(src[..., 0])))
+    def total_loss(e2):
+        return row_sum(torch.where(mask, magsac_loss(e2, sigma), zero))
 
-    loss = total_loss(H)
+    loss = total_loss(err2)
     for _ in range(_IRLS_ITERS):
-        w = magsac_weight(transfer_error_sq(H, src, dst), sigma) * mask
+        w = magsac_weight(err2, sigma) * mask
         H2, ok = weighted_dlt(src, dst, w)
-        loss2 = total_loss(H2)
+        err2_new = transfer_error_sq(H2, src, dst)
+        loss2 = total_loss(err2_new)
         better = ok & found & (loss2 < loss)
         H = torch.where(better[:, None, None], H2, H)
+        err2 = torch.where(better[:, None], err2_new, err2)
         loss = torch.where(better, loss2, loss)
-    return H, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf")))
+    return H, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

@@ -56,7 +56,7 @@ MAGSAC_SIGMA_QUANTILE = 3.64
 _SQRT_PI_2 = math.sqrt(math.pi) / 2.0
 _REFINE_ITERS = 2
 _IRLS_ITERS = 5
-_FIRST_CHUNK = 64
+_FIRST_CHUNK = 128
 _MAX_CHUNK = 1024
 #: best minimal models per problem that are locally optimised; the best after refinement wins
 #: (1: only the best; more candidates did not help measurably on SUIRD's hardest pair)

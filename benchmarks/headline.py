@@ -10,6 +10,7 @@ RESULTS = os.path.join(os.path.dirname(__file__), "results")
 DATASETS = [
     ("eval_motorcycle_gt", "Motorcycle, GT depth"),
     ("eval_motorcycle_mono_s0.5", "Motorcycle, mono depth S=0.5"),
+    ("eval_motorcycle_mono_s1", "Motorcycle, mono depth S=1"),
     ("eval_synthetic20", "Synthetic urban UAV (20)"),
     ("eval_suird", "SUIRD (22, no depth)"),
     ("eval_adelaide", "AdelaideRMF (8, no depth)"),

@@ -1,6 +1,6 @@
 #!/bin/bash
 # regenerate every committed evaluation result (run from the repo root)
-cd /work/main
+cd "$(dirname "$0")/.."
 R=benchmarks/results
 run() { name=$1; shift; echo "=== $name $(date +%T)"; python -m depthguided_torch.evaluation eval --quiet "$@" --out $R/$name.json --table $R/$name.md || echo "FAILED $name"; }
 run eval_motorcycle_gt --dataset middlebury

@@ -155,7 +155,7 @@ def _register_defaults() -> None:
         register_method(Method(
             "el-" + est, _project_fn(est, "depth-guided", strategy="epipolar_local"), f"epipolar-local {_EST_LABEL[est]}",
             "project", est, "depth-guided", baseline=est,
-            note="strategy='epipolar_local': fundamental-matrix gate + depth-guided local affine consistency, united with the paper recipe",
+            note="strategy='epipolar_local': consensus-seeded fundamental-matrix gate + depth-guided local plane-plus-parallax consistency",
         ))
     cv_h = {"cv2-ransac": ("ransac", "OpenCV RANSAC (H)", "cv2.findHomography, confidence 0.999, maxIters 2000"),
             "cv2-lmeds": ("lmeds", "OpenCV LMedS (H)", "the mask OpenCV returns counts the matches within the threshold "

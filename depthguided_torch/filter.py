@@ -37,9 +37,9 @@ __all__ = ["STRATEGIES", "FilterResult", "DepthGuidedFilter", "depth_guided_filt
 #: Available strategies of :class:`DepthGuidedFilter`:
 #:
 #: - ``"paper"``: the published recipe (per-image clusters, per-cluster models, intersection).
-#: - ``"epipolar_local"``: a global epipolar gate (batched robust fundamental matrix) whose
-#:   candidates must also agree with the local affine motion of their depth-guided pseudo-3D
-#:   neighbours, united with the paper recipe's cluster-verified matches (see
+#: - ``"epipolar_local"``: a global epipolar gate (batched robust fundamental matrix and
+#:   homography, seeded by neighbourhood consensus) whose candidates must also agree with the
+#:   local plane-plus-parallax motion of their depth-guided pseudo-3D neighbours (see
 #:   :func:`_run_epipolar_local`).
 STRATEGIES: Tuple[str, ...] = ("paper", "epipolar_local")
 
@@ -58,11 +58,13 @@ default_conf = {
     "min_cluster_size": 4,  # clusters smaller than this are rejected (a homography needs 4)
     "chunk_budget": 2**23,  # memory bound of the per-cluster fits (fit_homographies' chunk_budget)
     # --- "epipolar_local" only
-    "f_threshold": None,  # Sampson-distance gate in px; None = 2/3 * threshold (2 px at the default)
+    "f_threshold": None,  # Sampson-distance gate in px; None = threshold / 2 with depth, 2/3 threshold without
     "neighbors": 12,  # neighbours in pseudo-3D that vote on a match's local motion
-    "local_tolerance": None,  # px a match may deviate from its neighbours' affine motion; None = 8/3 * threshold
+    "local_tolerance": None,  # px a match may deviate from its neighbours' local motion; None = 4/3 threshold with depth, 8/3 without
     "depth_weight": 5.0,  # stretch of the normalised depth axis in the neighbour search (pixels per depth unit)
     "planar_ratio": 0.95,  # a pair whose global homography explains this share of the epipolar candidates is planar
+    "consensus_k": 20,  # neighbours per image whose overlap makes a match a seed of the global fits
+    "seed_shared": 2,  # shared neighbours that make a seed
 }
 
 
@@ -121,6 +123,8 @@ def _check_conf(conf: dict) -> dict:
         if conf[key] is not None:
             check_positive(key, conf[key])
     check_positive("neighbors", conf["neighbors"], integer=True)
+    check_positive("consensus_k", conf["consensus_k"], integer=True)
+    check_positive("seed_shared", conf["seed_shared"], integer=True, allow_zero=True)
     check_positive("depth_weight", conf["depth_weight"], allow_zero=True)
     pr = conf["planar_ratio"]
     if isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1:
@@ -302,47 +306,94 @@ def _run(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1) -
     return _unbatch(result) if unbatched else result
 
 
+#: a seeded global model replaces the one fitted on all matches when it has this many times more inliers
+_SEED_GAIN = 1.1
+
+
+def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
+    """Per pair, whether the second half of a ``(2B, N)`` inlier batch (the seeded fits) wins."""
+    return inliers2[B:].sum(-1) > _SEED_GAIN * inliers2[:B].sum(-1)
+
+
 def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1, point_depth0, point_depth1, t_start) -> FilterResult:
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
-    1. Epipolar gate: a robust fundamental matrix per pair (one batched call); candidates are the
-       matches within ``f_threshold`` (Sampson distance), plus the inliers of the global
-       homography. A pair whose global homography already explains ``planar_ratio`` of the
-       candidates is treated as planar (the fundamental matrix is degenerate there): its
-       candidates are the homography's inliers and step 3 is skipped.
-    2. Local consistency: every candidate must agree, within ``local_tolerance`` px (or 3 times
-       its neighbours' own residual), with the local affine motion of its ``neighbors`` nearest
-       candidates in pseudo-3D ``(x, y, depth_weight * d)``; depth keeps neighbourhoods on one
-       surface.
-    3. Union with the paper recipe's result (matches verified by their cluster models in both
-       images are kept).
+    1. Seeds: matches that share at least ``seed_shared`` of their ``consensus_k`` nearest
+       neighbours in image 0 and in image 1 (:func:`~depthguided_torch.consistency.neighbour_consensus`).
+       The global homography and fundamental matrix are fitted twice in one batched call each,
+       on all matches and on the seeds (all matches where a pair has fewer than 16 seeds); the
+       seeded model wins where it has 10 % more inliers among all matches. Seeds rescue pairs
+       with few inliers (SUIRD's hardest pair: 11 % inliers), all matches keep the pairs whose
+       seeds miss a plane.
+    2. Epipolar gate: candidates are the matches within ``f_threshold`` (Sampson distance) of
+       the fundamental matrix, plus the inliers of the global homography. A pair whose global
+       homography already explains ``planar_ratio`` of the candidates is planar (the
+       fundamental matrix is degenerate there): its matches are the homography's inliers.
+    3. Local consistency: every candidate must agree, within ``local_tolerance`` px (or 3 times
+       its neighbours' own residual), with the local motion of its ``neighbors`` nearest
+       candidates in pseudo-3D ``(x, y, depth_weight * d)``. With depth the local model is affine
+       in ``(x, y)`` plus a term in depth (plane plus parallax: in a rigid scene the
+       displacement is affine in position plus a parallax term in depth), so a neighbourhood
+       that straddles a depth edge still predicts well. The check runs from image 0 (with
+       depth 0) and from image 1 (with depth 1); a candidate passes if either agrees.
+
+    The recipe's clustering still runs and fills ``labels0``/``labels1``, ``homographies`` and
+    ``cluster_ids`` of the result; the kept matches are decided by steps 1-3.
     """
-    from .consistency import local_affine_consistency
-    from .epipolar import fit_fundamentals
+    from .consistency import local_affine_residuals, neighbour_consensus
+    from .epipolar import fit_fundamentals, sampson_distance_sq
+    from .geometry import transfer_error_sq
 
     paper_conf = {**conf, "strategy": "paper"}
     paper = _run(paper_conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1)
     t_cluster = time.perf_counter()
+    B = kpts0.shape[0]
     thr = conf["threshold"]
-    f_thr = conf["f_threshold"] if conf["f_threshold"] is not None else 2.0 / 3.0 * thr
-    tol = conf["local_tolerance"] if conf["local_tolerance"] is not None else 8.0 / 3.0 * thr
+    with_depth = d0 is not None
+    # with depth the parallax-aware local check is sharp: a tight gate and tolerance; without
+    # depth the local model is a plain affine map and needs more room
+    f_thr = conf["f_threshold"] if conf["f_threshold"] is not None else (0.5 if with_depth else 2.0 / 3.0) * thr
+    tol = conf["local_tolerance"] if conf["local_tolerance"] is not None else (4.0 / 3.0 if with_depth else 8.0 / 3.0) * thr
     fit_kw = dict(method=conf["method"], threshold=thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"],
                   chunk_budget=conf["chunk_budget"])
-    glob = fit_homographies(kpts0, kpts1, mask, **fit_kw)
-    epi = fit_fundamentals(kpts0, kpts1, mask, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
-    candidates = (epi.inliers | glob.inliers) & mask
-    # near-planar pairs: the fundamental matrix is degenerate there and only adds risk
-    explained = (glob.inliers & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
+
+    # 1. seeds, and the global models fitted on all matches and on the seeds
+    shared = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"])
+    seeds = mask & (shared >= conf["seed_shared"])
+    seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
+    k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
+    fit_masks = torch.cat([mask, seeds], 0)
+    glob2 = fit_homographies(k0x2, k1x2, fit_masks, **fit_kw)
+    h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
+    h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
+    seeded_h = _best_of_two(h_inl2, B)[:, None]
+    h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
+    glob_weights = torch.where(seeded_h, glob2.weights[B:], glob2.weights[:B])
+    epi2 = fit_fundamentals(k0x2, k1x2, fit_masks, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
+    f_inl2 = (sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double()) <= f_thr * f_thr) & real2 & epi2.success[:, None]
+    f_inl = torch.where(_best_of_two(f_inl2, B)[:, None], f_inl2[B:], f_inl2[:B])
+
+    # 2. the epipolar gate; near-planar pairs keep the homography's inliers
+    candidates = (f_inl | h_inl) & mask
+    explained = (h_inl & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
     planar = explained >= conf["planar_ratio"]
-    candidates = torch.where(planar[:, None], glob.inliers & mask, candidates)
-    features = kpts0
-    if d0 is not None:
-        features = torch.cat([kpts0, conf["depth_weight"] * d0[..., None].to(kpts0.dtype)], -1)
-    consistent = local_affine_consistency(kpts0, kpts1, candidates, features, k=conf["neighbors"], tau=tol)
-    # the recipe's cluster-verified matches join, except on planar pairs, where one model says it all
-    keep = (consistent | (paper.inliers & ~planar[:, None])) & mask
+    candidates = torch.where(planar[:, None], h_inl, candidates)
+
+    # 3. depth-guided local motion, from both images
+    if with_depth:
+        da, db = d0[..., None].to(torch.float64), d1[..., None].to(torch.float64)
+        x0, x1 = kpts0.double(), kpts1.double()
+        views = ((x0, x1, torch.cat([x0, conf["depth_weight"] * da], -1), torch.cat([x0, da], -1)),
+                 (x1, x0, torch.cat([x1, conf["depth_weight"] * db], -1), torch.cat([x1, db], -1)))
+    else:
+        views = ((kpts0, kpts1, kpts0, None), (kpts1, kpts0, kpts1, None))
+    consistent = torch.zeros_like(mask)
+    for src, dst, feats, regress_on in views:
+        err, spread, enough = local_affine_residuals(src, dst, candidates, feats, k=conf["neighbors"], regress_on=regress_on)
+        consistent = consistent | (enough & (err < torch.clamp(3.0 * spread, min=tol)))
+    keep = consistent & candidates & mask
     timings = {"clustering": paper.timings.get("clustering", 0.0), "fit": paper.timings.get("fit", 0.0) + time.perf_counter() - t_cluster}
-    weights = torch.where(keep, torch.maximum(paper.weights, glob.weights), torch.zeros_like(paper.weights))
+    weights = torch.where(keep, glob_weights, torch.zeros_like(glob_weights))
     return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings)
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import depthguided_torch as dg
-from depthguided_torch.consistency import knn_indices, local_affine_consistency
+from depthguided_torch.consistency import knn_indices, local_affine_consistency, local_affine_residuals, neighbour_consensus
 from depthguided_torch.epipolar import fit_fundamentals, sampson_distance_sq
 from depthguided_torch.metrics import pair_metrics
 
@@ -78,17 +78,88 @@ def test_epipolar_local_options_are_checked():
         dg.DepthGuidedFilter(strategy="epipolar_local", f_threshold=-1.0)
 
 
+def test_neighbour_consensus_separates_true_from_random_matches():
+    g = torch.Generator().manual_seed(1)
+    k0 = torch.rand(1, 600, 2, generator=g) * 500
+    k1 = k0 * 0.9 + torch.tensor([20.0, 5.0])
+    false = torch.arange(600) % 3 == 0  # a third of the matches point anywhere
+    k1[0, false] = torch.rand(int(false.sum()), 2, generator=g) * 500
+    mask = torch.ones(1, 600, dtype=torch.bool)
+    shared = neighbour_consensus(k0, k1, mask, k=20)[0]
+    assert shared[~false].float().median() >= 8 and shared[false].float().median() <= 1
+    padded = neighbour_consensus(k0, k1, torch.arange(600)[None] < 590, k=20)
+    assert (padded[0, 590:] == 0).all()
+
+
+def test_parallax_term_predicts_across_a_depth_edge():
+    """Rectified stereo with a depth step: the disparity is affine in (normalised) depth. With a
+    small depth weight, neighbourhoods straddle the step; the plane-plus-parallax model
+    predicts the matches there, a plain affine map does not."""
+    g = torch.Generator().manual_seed(2)
+    x0 = torch.rand(1, 400, 2, generator=g) * 200
+    depth = torch.where(x0[..., 0] > 100, torch.tensor(60.0), torch.tensor(40.0))
+    x1 = x0.clone()
+    x1[..., 0] -= 50.0 - 0.5 * depth  # disparity 30 px in front, 20 px behind
+    cand = torch.ones(1, 400, dtype=torch.bool)
+    feats = torch.cat([x0, 0.5 * depth[..., None]], -1)
+    edge = (x0[0, :, 0] - 100).abs() < 8
+    err_plain, _, _ = local_affine_residuals(x0, x1, cand, feats, k=12)
+    err_parallax, _, enough = local_affine_residuals(x0, x1, cand, feats, k=12, regress_on=torch.cat([x0, depth[..., None]], -1))
+    assert enough.all() and torch.quantile(err_parallax[0, edge], 0.95) < 0.1
+    assert err_plain[0, edge].median() > 2.0
+
+
+def test_seeded_global_fit_rescues_a_pair_with_few_inliers():
+    """12 % inliers: 2000 hypotheses on all matches rarely find the homography; the
+    neighbourhood-consensus seeds lift the inlier ratio."""
+    g = torch.Generator().manual_seed(5)
+    n_in, n_out = 96, 704
+    x0 = torch.rand(n_in + n_out, 2, generator=g) * torch.tensor([790.0, 590.0])
+    H = torch.tensor([[0.9, 0.05, 30.0], [-0.04, 1.1, -20.0], [1e-4, 5e-5, 1.0]])
+    x1 = dg.geometry.project(H[None], x0[None])[0]
+    x1[:n_in] += 0.5 * torch.randn(n_in, 2, generator=g)
+    x0[:n_in] = x0[:n_in] * 0.3 + torch.tensor([100.0, 100.0])  # true matches on one textured region
+    x1[:n_in] = dg.geometry.project(H[None], x0[None, :n_in])[0] + 0.5 * torch.randn(n_in, 2, generator=g)
+    x1[n_in:] = torch.rand(n_out, 2, generator=g) * torch.tensor([790.0, 590.0])
+    truth = torch.arange(n_in + n_out) < n_in
+    depth = torch.ones(1, 600, 800)
+    out = dg.depth_guided_filter(x0, x1, depth, depth, strategy="epipolar_local", method="magsac++", seed=0)
+    m = pair_metrics(out.inliers.numpy(), truth.numpy())
+    assert m.recall >= 0.9 and m.precision >= 0.95
+
+
 @pytest.mark.slow
-def test_epipolar_local_does_not_regress_on_motorcycle():
+def test_epipolar_local_beats_the_fundamental_peer_on_motorcycle():
     pytest.importorskip("skimage")
+    pytest.importorskip("cv2")
     from depthguided_torch.datasets import motorcycle_pair
+    from depthguided_torch.peers import opencv_fundamental
 
     p = motorcycle_pair()
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
     ours = pair_metrics(dg.depth_guided_filter(t(p.kpts0), t(p.kpts1), t(p.depth0), t(p.depth1), strategy="epipolar_local",
                                                method="magsac++", seed=0).inliers, p.truth)
     paper = pair_metrics(dg.depth_guided_filter(t(p.kpts0), t(p.kpts1), t(p.depth0), t(p.depth1), method="magsac++", seed=0).inliers, p.truth)
-    # measured: paper recipe F1 0.886; epipolar_local 0.965 (P 93.9, R 99.1); the fundamental-matrix
-    # peer (OpenCV USAC_MAGSAC, 1.5 px) 0.971 (P 94.5): within 0.01 of it, far above the recipe
+    peer = pair_metrics(opencv_fundamental(p, 1.5, 0), p.truth)
+    # measured: paper recipe F1 0.887; epipolar_local 0.9745 (P 95.4, R 99.6); the best peer,
+    # OpenCV's USAC_MAGSAC fundamental matrix at 1.5 px, 0.9715 (P 94.5, R 100)
+    assert ours.f1 >= peer.f1 and ours.precision >= peer.precision - 0.005
     assert ours.f1 >= paper.f1 + 0.05
-    assert ours.f1 >= 0.955 and ours.precision >= 0.93
+
+
+@pytest.mark.slow
+def test_epipolar_local_stays_near_the_fundamental_peer_on_synthetic_scenes():
+    pytest.importorskip("cv2")
+    from depthguided_torch.datasets import load_dataset
+    from depthguided_torch.metrics import macro_average
+    from depthguided_torch.peers import opencv_fundamental
+
+    pairs = load_dataset("synthetic:3")
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
+    ours = macro_average([pair_metrics(dg.depth_guided_filter(t(p.kpts0), t(p.kpts1), t(p.depth0), t(p.depth1),
+                                                              strategy="epipolar_local", method="magsac++", seed=0).inliers, p.truth)
+                          for p in pairs])
+    peer = macro_average([pair_metrics(opencv_fundamental(p, 1.5, 0), p.truth) for p in pairs])
+    # the issue-8 goal is missed here (20 scenes: 0.9969 vs the peer's 0.9995, see README); this
+    # guards the measured gap from growing
+    assert ours["f1"] >= peer["f1"] - 0.005 and ours["precision"] >= peer["precision"] - 0.005

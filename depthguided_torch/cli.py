@@ -340,8 +340,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    return run_parsed(build_parser().parse_args(argv))
+
+
+def run_parsed(args) -> int:
+    """Run a parsed sub-command: user errors print one line and return 2, Ctrl-C returns 130."""
     try:
         return args.func(args)
     except (CLIError, InvalidInputError, OSError, ImportError) as exc:

@@ -12,6 +12,8 @@ the motion of its neighbours.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 
 __all__ = ["knn_indices", "neighbour_consensus", "local_affine_residuals", "local_affine_consistency"]
@@ -81,7 +83,7 @@ def local_affine_residuals(
     features: torch.Tensor,
     *,
     k: int = 16,
-    regress_on: torch.Tensor = None,
+    regress_on: Optional[torch.Tensor] = None,
 ):
     """Transfer error of every match to the local motion of its neighbours.
 
@@ -128,7 +130,7 @@ def local_affine_consistency(
     k: int = 16,
     tau: float = 3.0,
     c: float = 3.0,
-    regress_on: torch.Tensor = None,
+    regress_on: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     """Candidates consistent with the local affine motion of their pseudo-3D neighbours.
 

@@ -927,15 +927,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run ``eval`` stand-alone; user errors print one line and return 2, as ``depthguided``."""
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (InvalidInputError, OSError, ImportError) as exc:
-        print(f"depthguided: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("depthguided: interrupted", file=sys.stderr)
-        return 130
+    from .cli import run_parsed
+
+    return run_parsed(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,11 +12,28 @@ the motion of its neighbours.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 
-__all__ = ["knn_indices", "neighbour_consensus", "local_affine_residuals", "local_affine_consistency"]
+__all__ = ["knn_indices", "neighbour_consensus", "LocalResiduals", "local_affine_residuals", "local_affine_consistency"]
+
+
+class LocalResiduals(NamedTuple):
+    """Output of :func:`local_affine_residuals`, every field ``(B, N)``.
+
+    Attributes:
+        err: distance in px from the match's ``kpts1`` to its neighbours' prediction.
+        spread: the neighbours' median residual (px) under their own fit.
+        enough: bool, at least 4 neighbours kept by the refit.
+        radius: median distance from the match to its ``k`` neighbours in ``features``
+            (how far the local model extrapolates).
+    """
+
+    err: torch.Tensor
+    spread: torch.Tensor
+    enough: torch.Tensor
+    radius: torch.Tensor
 
 
 def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 1024) -> torch.Tensor:
@@ -84,7 +101,7 @@ def local_affine_residuals(
     *,
     k: int = 16,
     regress_on: Optional[torch.Tensor] = None,
-):
+) -> LocalResiduals:
     """Transfer error of every match to the local motion of its neighbours.
 
     The ``k`` nearest candidates of match ``i`` in ``features`` (e.g. ``(x, y, w d)``) fit an
@@ -93,13 +110,13 @@ def local_affine_residuals(
     depth) to ``kpts1`` by least squares, refitted on the better half of the neighbours.
 
     Returns:
-        ``err (B, N)`` distance in px from ``kpts1`` to the prediction, ``spread (B, N)`` the
-        neighbours' median residual and ``enough (B, N)`` bool: at least 4 neighbours kept.
+        :class:`LocalResiduals` ``(err, spread, enough, radius)``, each ``(B, N)``.
     """
     B, N, _ = kpts0.shape
     x1 = kpts1.double()
     reg = (kpts0 if regress_on is None else regress_on).double()
-    nn = knn_indices(features.double(), candidates, k)  # (B, N, k)
+    feats = features.double()
+    nn = knn_indices(feats, candidates, k)  # (B, N, k)
     kk = nn.shape[-1]
 
     def gather(t):
@@ -107,6 +124,7 @@ def local_affine_residuals(
 
     # regressors relative to the query match: its prediction is the fitted intercept
     n0, n1 = gather(reg) - reg[:, :, None, :], gather(x1)
+    radius = (gather(feats) - feats[:, :, None, :]).norm(dim=-1).median(-1).values
     nvalid = candidates.gather(1, nn.reshape(B, -1)).reshape(B, N, kk).double()
     w = nvalid
     for _ in range(2):  # fit, then refit on the better half of the neighbours
@@ -118,7 +136,7 @@ def local_affine_residuals(
     pred = T[..., -1, :]
     err = (pred - x1).norm(dim=-1)
     spread = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0)
-    return err, spread, w.sum(-1) >= 4
+    return LocalResiduals(err, spread, w.sum(-1) >= 4, radius)
 
 
 def local_affine_consistency(
@@ -146,5 +164,5 @@ def local_affine_consistency(
     """
     if kpts0.shape[1] == 0:
         return candidates.clone()
-    err, spread, enough = local_affine_residuals(kpts0, kpts1, candidates, features, k=k, regress_on=regress_on)
-    return candidates & enough & (err < torch.clamp(c * spread, min=tau))
+    r = local_affine_residuals(kpts0, kpts1, candidates, features, k=k, regress_on=regress_on)
+    return candidates & r.enough & (r.err < torch.clamp(c * r.spread, min=tau))

@@ -62,7 +62,9 @@ default_conf = {
     "neighbors": 12,  # neighbours in pseudo-3D that vote on a match's local motion
     "local_tolerance": None,  # px a match may deviate from its neighbours' local motion; None = 4/3 threshold with depth, 8/3 without
     "depth_weight": 5.0,  # stretch of the normalised depth axis in the neighbour search (pixels per depth unit)
-    "planar_ratio": 0.95,  # a pair whose global homography explains this share of the epipolar candidates is planar
+    "planar_ratio": None,  # a pair whose global homography explains this share of the epipolar candidates is planar; None = 0.99 with depth, 0.95 without
+    "parallax_gain": 1.2,  # with depth: the depth term must cut a pair's median local prediction error by this factor, else depth is blunt there
+    "extrapolation_ratio": 0.5,  # where depth is blunt, a rejected match also deviates by more than this share of its neighbourhood radius
     "consensus_k": 20,  # neighbours per image whose overlap makes a match a seed of the global fits
     "seed_shared": 2,  # shared neighbours that make a seed
 }
@@ -126,9 +128,11 @@ def _check_conf(conf: dict) -> dict:
     check_positive("consensus_k", conf["consensus_k"], integer=True)
     check_positive("seed_shared", conf["seed_shared"], integer=True, allow_zero=True)
     check_positive("depth_weight", conf["depth_weight"], allow_zero=True)
+    check_positive("parallax_gain", conf["parallax_gain"])
+    check_positive("extrapolation_ratio", conf["extrapolation_ratio"], allow_zero=True)
     pr = conf["planar_ratio"]
-    if isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1:
-        raise InvalidInputError(f"planar_ratio must be a number in (0, 1], got {pr!r}")
+    if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1):
+        raise InvalidInputError(f"planar_ratio must be None or a number in (0, 1], got {pr!r}")
     if not isinstance(conf["local"], bool):
         raise InvalidInputError(f"local must be a bool, got {describe(conf['local'])}")
     c = conf["confidence"]
@@ -315,6 +319,11 @@ def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
     return inliers2[B:].sum(-1) > _SEED_GAIN * inliers2[:B].sum(-1)
 
 
+def _median_over(values: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+    """Per row of ``(B, N)`` values, the median over ``where`` (NaN for an empty row)."""
+    return torch.where(where, values, torch.full_like(values, float("nan"))).nanmedian(-1).values
+
+
 def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1, point_depth0, point_depth1, t_start) -> FilterResult:
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
@@ -336,9 +345,17 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        displacement is affine in position plus a parallax term in depth), so a neighbourhood
        that straddles a depth edge still predicts well. The check runs from image 0 (with
        depth 0) and from image 1 (with depth 1); a candidate passes if either agrees.
+    4. Sharp or blunt depth, per pair: depth is sharp where the depth term cuts the median
+       local prediction error of the candidates by ``parallax_gain`` (compared with a plain
+       affine map on the same neighbours). Where it is blunt (monocular depth, or a scene
+       without parallax), the tolerance of step 3 also grows to ``extrapolation_ratio`` times
+       the match's median distance to its neighbours in pseudo-3D, so only decisive outliers
+       are rejected and isolated true matches, whose local model extrapolates, are kept.
+       ``planar_ratio`` defaults to 0.99 with depth (the depth-guided check verifies the
+       off-plane candidates) and 0.95 without.
 
     The recipe's clustering still runs and fills ``labels0``/``labels1``, ``homographies`` and
-    ``cluster_ids`` of the result; the kept matches are decided by steps 1-3.
+    ``cluster_ids`` of the result; the kept matches are decided by steps 1-4.
     """
     from .consistency import local_affine_residuals, neighbour_consensus
     from .epipolar import fit_fundamentals, sampson_distance_sq
@@ -376,7 +393,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # 2. the epipolar gate; near-planar pairs keep the homography's inliers
     candidates = (f_inl | h_inl) & mask
     explained = (h_inl & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
-    planar = explained >= conf["planar_ratio"]
+    planar_ratio = conf["planar_ratio"] if conf["planar_ratio"] is not None else (0.99 if with_depth else 0.95)
+    planar = explained >= planar_ratio
     candidates = torch.where(planar[:, None], h_inl, candidates)
 
     # 3. depth-guided local motion, from both images
@@ -387,10 +405,23 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
                  (x1, x0, torch.cat([x1, conf["depth_weight"] * db], -1), torch.cat([x1, db], -1)))
     else:
         views = ((kpts0, kpts1, kpts0, None), (kpts1, kpts0, kpts1, None))
+    k = conf["neighbors"]
+    local = [local_affine_residuals(src, dst, candidates, feats, k=k, regress_on=reg) for src, dst, feats, reg in views]
+    # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
+    # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
+    # is blunt, a match is rejected only when it also misses by extrapolation_ratio of its
+    # neighbourhood radius: isolated true matches survive, decisive outliers do not.
+    slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
+    if with_depth:
+        plain = [local_affine_residuals(src, dst, candidates, feats, k=k) for src, dst, feats, _ in views]
+        gain = torch.stack([_median_over(p.err, candidates) / _median_over(r.err, candidates).clamp_min(1e-9)
+                            for p, r in zip(plain, local)]).mean(0)
+        blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
+        slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]
     consistent = torch.zeros_like(mask)
-    for src, dst, feats, regress_on in views:
-        err, spread, enough = local_affine_residuals(src, dst, candidates, feats, k=conf["neighbors"], regress_on=regress_on)
-        consistent = consistent | (enough & (err < torch.clamp(3.0 * spread, min=tol)))
+    for r in local:
+        limit = torch.maximum(torch.clamp(3.0 * r.spread, min=tol), slack * r.radius)
+        consistent = consistent | (r.enough & (r.err < limit))
     keep = consistent & candidates & mask
     timings = {"clustering": paper.timings.get("clustering", 0.0), "fit": paper.timings.get("fit", 0.0) + time.perf_counter() - t_cluster}
     weights = torch.where(keep, glob_weights, torch.zeros_like(glob_weights))

@@ -105,3 +105,31 @@ def two_plane_scene(n_inliers=1400, front_fraction=0.3, outlier_fraction=0.3, no
         "depth0": as_t(d0),
         "depth1": as_t(d1),
     }
+
+
+def scattered_depth_scene(n_inliers=500, n_outliers=25, depth_noise=0.3, seed=0):
+    """Points at random depths (8 to 16) in one 300 px patch plus 3 isolated true matches far from
+    it, seen by a camera translated by (0.5, 0.05, 0.1); outliers slide 60 to 120 px along their
+    epipolar lines, so they pass an epipolar check.
+
+    Returns a dict of float32 tensors: kpts0, kpts1 ``(N, 2)``; depth (exact, per match),
+    noisy0, noisy1 (depth times ``exp(depth_noise * n)``, drawn per image); truth ``(N,)`` bool
+    (outliers first, the isolated matches last).
+    """
+    g = torch.Generator().manual_seed(seed)
+    f64 = dict(generator=g, dtype=torch.float64)
+    uv = torch.cat([torch.rand(n_inliers, 2, **f64) * 300 + 100, torch.tensor([[700.0, 520], [730, 90], [640, 560]], dtype=torch.float64)])
+    z = torch.cat([8 + 8 * torch.rand(n_inliers, **f64), torch.tensor([9.0, 10, 11], dtype=torch.float64)])
+    Kt = torch.tensor([[F, 0, 400], [0, F, 300], [0, 0, 1]], dtype=torch.float64)
+    X = torch.cat([uv, torch.ones(len(uv), 1, dtype=torch.float64)], 1) @ torch.linalg.inv(Kt).T * z[:, None]
+    p = (X + torch.tensor([0.5, 0.05, 0.1], dtype=torch.float64)) @ Kt.T
+    uv1 = p[:, :2] / p[:, 2:]
+    kpts0 = uv + 0.3 * torch.randn(uv.shape, **f64)
+    kpts1 = uv1 + 0.3 * torch.randn(uv.shape, **f64)
+    along = (uv1 - uv)[:n_outliers]
+    along = along / along.norm(dim=1, keepdim=True)
+    sign = torch.where(torch.rand(n_outliers, 1, **f64) < 0.5, -1.0, 1.0)
+    kpts1[:n_outliers] += along * (60 + 60 * torch.rand(n_outliers, 1, **f64)) * sign
+    truth = torch.arange(len(uv)) >= n_outliers
+    noisy = lambda: (z * torch.exp(depth_noise * torch.randn(len(z), **f64))).float()
+    return {"kpts0": kpts0.float(), "kpts1": kpts1.float(), "depth": z.float(), "noisy0": noisy(), "noisy1": noisy(), "truth": truth}

@@ -9,7 +9,7 @@ from depthguided_torch.consistency import knn_indices, local_affine_consistency,
 from depthguided_torch.epipolar import fit_fundamentals, sampson_distance_sq
 from depthguided_torch.metrics import pair_metrics
 
-from scenes import two_plane_scene
+from scenes import scattered_depth_scene, two_plane_scene
 
 
 def test_strategies_keep_paper_first_and_default():
@@ -76,6 +76,13 @@ def test_epipolar_local_options_are_checked():
         dg.DepthGuidedFilter(strategy="epipolar_local", neighbors=0)
     with pytest.raises(dg.InvalidInputError, match="f_threshold"):
         dg.DepthGuidedFilter(strategy="epipolar_local", f_threshold=-1.0)
+    with pytest.raises(dg.InvalidInputError, match="parallax_gain"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", parallax_gain=0.0)
+    with pytest.raises(dg.InvalidInputError, match="extrapolation_ratio"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", extrapolation_ratio=-0.5)
+    with pytest.raises(dg.InvalidInputError, match="planar_ratio"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", planar_ratio=1.5)
+    assert dg.DepthGuidedFilter(strategy="epipolar_local", planar_ratio=None, extrapolation_ratio=0.0).conf["planar_ratio"] is None
 
 
 def test_neighbour_consensus_separates_true_from_random_matches():
@@ -103,10 +110,10 @@ def test_parallax_term_predicts_across_a_depth_edge():
     cand = torch.ones(1, 400, dtype=torch.bool)
     feats = torch.cat([x0, 0.5 * depth[..., None]], -1)
     edge = (x0[0, :, 0] - 100).abs() < 8
-    err_plain, _, _ = local_affine_residuals(x0, x1, cand, feats, k=12)
-    err_parallax, _, enough = local_affine_residuals(x0, x1, cand, feats, k=12, regress_on=torch.cat([x0, depth[..., None]], -1))
-    assert enough.all() and torch.quantile(err_parallax[0, edge], 0.95) < 0.1
-    assert err_plain[0, edge].median() > 2.0
+    plain = local_affine_residuals(x0, x1, cand, feats, k=12)
+    parallax = local_affine_residuals(x0, x1, cand, feats, k=12, regress_on=torch.cat([x0, depth[..., None]], -1))
+    assert parallax.enough.all() and torch.quantile(parallax.err[0, edge], 0.95) < 0.1
+    assert plain.err[0, edge].median() > 2.0
 
 
 def test_seeded_global_fit_rescues_a_pair_with_few_inliers():
@@ -129,26 +136,30 @@ def test_seeded_global_fit_rescues_a_pair_with_few_inliers():
 
 
 @pytest.mark.slow
-def test_epipolar_local_beats_the_fundamental_peer_on_motorcycle():
+@pytest.mark.parametrize("depth_noise", [None, 0.5])
+def test_epipolar_local_beats_the_fundamental_peer_on_motorcycle(depth_noise):
     pytest.importorskip("skimage")
     pytest.importorskip("cv2")
     from depthguided_torch.datasets import motorcycle_pair
     from depthguided_torch.peers import opencv_fundamental
 
-    p = motorcycle_pair()
+    p = motorcycle_pair(depth_noise=depth_noise)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
     ours = pair_metrics(dg.depth_guided_filter(t(p.kpts0), t(p.kpts1), t(p.depth0), t(p.depth1), strategy="epipolar_local",
                                                method="magsac++", seed=0).inliers, p.truth)
     paper = pair_metrics(dg.depth_guided_filter(t(p.kpts0), t(p.kpts1), t(p.depth0), t(p.depth1), method="magsac++", seed=0).inliers, p.truth)
     peer = pair_metrics(opencv_fundamental(p, 1.5, 0), p.truth)
-    # measured: paper recipe F1 0.887; epipolar_local 0.9745 (P 95.4, R 99.6); the best peer,
-    # OpenCV's USAC_MAGSAC fundamental matrix at 1.5 px, 0.9715 (P 94.5, R 100)
-    assert ours.f1 >= peer.f1 and ours.precision >= peer.precision - 0.005
+    # measured, ground-truth depth: paper recipe F1 0.887; epipolar_local 0.9745 (P 95.4, R 99.6);
+    # the best peer, OpenCV's USAC_MAGSAC fundamental matrix at 1.5 px, 0.9715 (P 94.5, R 100).
+    # Simulated monocular depth (S = 0.5) is blunt: epipolar_local keeps the peer's matches (a tie).
+    assert ours.f1 >= peer.f1 - 1e-12 and ours.precision >= peer.precision - 0.005
     assert ours.f1 >= paper.f1 + 0.05
+    if depth_noise is None:  # exact depth is sharp: a clear win, not a tie
+        assert ours.f1 >= peer.f1 + 0.002
 
 
 @pytest.mark.slow
-def test_epipolar_local_stays_near_the_fundamental_peer_on_synthetic_scenes():
+def test_epipolar_local_matches_the_fundamental_peer_on_synthetic_scenes():
     pytest.importorskip("cv2")
     from depthguided_torch.datasets import load_dataset
     from depthguided_torch.metrics import macro_average
@@ -160,6 +171,21 @@ def test_epipolar_local_stays_near_the_fundamental_peer_on_synthetic_scenes():
                                                               strategy="epipolar_local", method="magsac++", seed=0).inliers, p.truth)
                           for p in pairs])
     peer = macro_average([pair_metrics(opencv_fundamental(p, 1.5, 0), p.truth) for p in pairs])
-    # the issue-8 goal is missed here (20 scenes: 0.9969 vs the peer's 0.9995, see README); this
-    # guards the measured gap from growing
-    assert ours["f1"] >= peer["f1"] - 0.005 and ours["precision"] >= peer["precision"] - 0.005
+    # measured: equal on these 3 scenes (F1 0.9994 both); on all 20 scenes 0.9997 vs 0.9995 (README)
+    assert ours["f1"] >= peer["f1"] - 1e-12 and ours["precision"] >= peer["precision"] - 0.005
+
+
+def test_blunt_depth_keeps_true_matches_that_sharp_depth_would_reject():
+    """With noisy depth the parallax term hurts the local predictions: the filter notices (its
+    depth term no longer cuts the median error by parallax_gain) and rejects only decisive
+    outliers. Forcing the sharp-depth tolerance (parallax_gain -> 0) loses true matches."""
+    s = scattered_depth_scene()
+    run = lambda d0, d1, **kw: dg.depth_guided_filter(s["kpts0"], s["kpts1"], point_depth0=d0, point_depth1=d1,
+                                                      strategy="epipolar_local", method="magsac++", seed=0, **kw).inliers
+    blunt = pair_metrics(run(s["noisy0"], s["noisy1"]), s["truth"])
+    forced_sharp = pair_metrics(run(s["noisy0"], s["noisy1"], parallax_gain=1e-9), s["truth"])
+    assert blunt.precision == 1.0 and blunt.recall >= 0.99  # measured: P 1.0, R 1.0
+    assert forced_sharp.recall <= blunt.recall - 0.05  # measured: R 0.902
+    # exact depth of a scene with parallax is sharp: the default behaves as the forced sharp mode
+    exact, exact_sharp = run(s["depth"], s["depth"]), run(s["depth"], s["depth"], parallax_gain=1e-9)
+    assert torch.equal(exact, exact_sharp) and not exact[~s["truth"]].any()

@@ -18,6 +18,7 @@ DATASETS = [
     ("eval_motorcycle_mono_s0.5", "Motorcycle, mono depth S=0.5", False),
     ("eval_motorcycle_mono_s1", "Motorcycle, mono depth S=1", False),
     ("eval_synthetic20", "Synthetic urban UAV (20)", False),
+    ("eval_synthetic20_mono_s0.5", "Synthetic urban UAV (20), mono depth S=0.5", False),
     ("eval_suird", "SUIRD (no depth)", True),
     ("eval_adelaide", "AdelaideRMF (no depth)", False),
 ]

@@ -10,7 +10,7 @@ run eval_motorcycle_mono_s0.25 --dataset middlebury --depth-noise 0.25
 run eval_motorcycle_mono_s0.5 --dataset middlebury --depth-noise 0.5
 run eval_motorcycle_mono_s1 --dataset middlebury --depth-noise 1
 run eval_synthetic20 --dataset synthetic:20
-# optional, slow (SIFT on 20 more pairs): run eval_synthetic20_mono_s0.5 --dataset synthetic:20 --depth-noise 0.5
+run eval_synthetic20_mono_s0.5 --dataset synthetic:20 --depth-noise 0.5
 run eval_table1_motorcycle --dataset middlebury --methods dg-ransac dg-lmeds dg-magsac++ --sweep-depth-range
 # optional, slow: run eval_table1_synthetic20 --dataset synthetic:20 --methods dg-ransac dg-lmeds dg-magsac++ --sweep-depth-range
 python benchmarks/goal.py || echo "FAILED goal"

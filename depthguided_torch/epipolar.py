@@ -4,7 +4,8 @@ Used by the ``"epipolar_local"`` strategy of the filter as a global epipolar gat
 as :mod:`depthguided_torch.robust`: every problem's minimal samples come from the counter-based
 hash of ``(seed, real rows, hypothesis index)``, all hypotheses of a chunk are scored on all
 rows in one tensor op, the adaptive stopping rule is evaluated per problem, and the winner is
-refined by weighted 8-point fits on its inliers.
+refined by 8-point fits on its inliers, each kept where it lowers the truncated squared Sampson
+error (MSAC score) of all rows.
 
 The residual is the Sampson distance in pixels (``sqrt`` of the first-order geometric error),
 the quantity OpenCV's ``findFundamentalMat`` thresholds.
@@ -127,17 +128,20 @@ def fit_fundamentals(
             bound = torch.where(p_good > 1e-16, torch.ceil(math.log1p(-confidence) / torch.log1p(-p_good.clamp(max=1 - 1e-16))),
                                 torch.full_like(w, float(max_iters)))
             active[act] = bound.clamp(1, max_iters) > done
-    # refine on inliers (weighted 8-point), a few iterations
+    # refine on the inliers (8-point), a few iterations; a refit replaces the model
+    # when it lowers the truncated squared Sampson error (MSAC score) of all rows
     Fn = best_F.to(dtype)
     everyone = torch.arange(P, device=device)
     pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
-    inl = (sampson_distance_sq(pix(Fn), src, dst) <= thr2[:, None]) & mask
+    err = sampson_distance_sq(pix(Fn), src, dst)
+    msac = lambda e2: torch.where(mask, e2.clamp(max=thr2[:, None]), torch.zeros_like(e2)).sum(-1)
     for _ in range(3):
-        F2 = _eight_point(s, d, inl.to(dtype)).to(dtype)
-        inl2 = (sampson_distance_sq(pix(F2), src, dst) <= thr2[:, None]) & mask
-        ok = (best >= 8) & (inl2.sum(-1) >= inl.sum(-1)) & torch.isfinite(F2).all(-1).all(-1)
+        F2 = _eight_point(s, d, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
+        err2 = sampson_distance_sq(pix(F2), src, dst)
+        ok = (best >= 8) & (msac(err2) <= msac(err)) & torch.isfinite(F2).all(-1).all(-1)
         Fn = torch.where(ok[:, None, None], F2, Fn)
-        inl = torch.where(ok[:, None], inl2, inl)
+        err = torch.where(ok[:, None], err2, err)
+    inl = (err <= thr2[:, None]) & mask
     F = pix(Fn)
     success = (best >= 8) & (inl.sum(-1) >= 8)
     inl = inl & success[:, None]

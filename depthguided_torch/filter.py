@@ -62,7 +62,7 @@ default_conf = {
     "neighbors": 12,  # neighbours in pseudo-3D that vote on a match's local motion
     "local_tolerance": None,  # px a match may deviate from its neighbours' local motion; None = 4/3 threshold with depth, 8/3 without
     "depth_weight": 5.0,  # stretch of the normalised depth axis in the neighbour search (pixels per depth unit)
-    "planar_ratio": None,  # a pair whose global homography explains this share of the epipolar candidates is planar; None = 0.99 with depth, 0.95 without
+    "planar_ratio": None,  # a pair whose global homography explains this share of the epipolar candidates is planar; None = 0.95 without depth, off (1.0) with depth
     "parallax_gain": 1.2,  # with depth: the depth term must cut a pair's median local prediction error by this factor, else depth is blunt there
     "extrapolation_ratio": 0.5,  # where depth is blunt, a rejected match also deviates by more than this share of its neighbourhood radius
     "consensus_k": 20,  # neighbours per image whose overlap makes a match a seed of the global fits
@@ -351,8 +351,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        without parallax), the tolerance of step 3 also grows to ``extrapolation_ratio`` times
        the match's median distance to its neighbours in pseudo-3D, so only decisive outliers
        are rejected and isolated true matches, whose local model extrapolates, are kept.
-       ``planar_ratio`` defaults to 0.99 with depth (the depth-guided check verifies the
-       off-plane candidates) and 0.95 without.
+       ``planar_ratio`` defaults to 0.95 without depth and is off (1.0) with depth: there the
+       depth-guided check verifies the off-plane candidates itself.
 
     The recipe's clustering still runs and fills ``labels0``/``labels1``, ``homographies`` and
     ``cluster_ids`` of the result; the kept matches are decided by steps 1-4.
@@ -393,7 +393,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # 2. the epipolar gate; near-planar pairs keep the homography's inliers
     candidates = (f_inl | h_inl) & mask
     explained = (h_inl & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
-    planar_ratio = conf["planar_ratio"] if conf["planar_ratio"] is not None else (0.99 if with_depth else 0.95)
+    planar_ratio = conf["planar_ratio"] if conf["planar_ratio"] is not None else (1.0 if with_depth else 0.95)
     planar = explained >= planar_ratio
     candidates = torch.where(planar[:, None], h_inl, candidates)
 

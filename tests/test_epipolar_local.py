@@ -189,3 +189,22 @@ def test_blunt_depth_keeps_true_matches_that_sharp_depth_would_reject():
     # exact depth of a scene with parallax is sharp: the default behaves as the forced sharp mode
     exact, exact_sharp = run(s["depth"], s["depth"]), run(s["depth"], s["depth"], parallax_gain=1e-9)
     assert torch.equal(exact, exact_sharp) and not exact[~s["truth"]].any()
+
+
+@pytest.mark.slow
+def test_fundamental_refinement_reaches_ground_truth_accuracy():
+    """On the synthetic scenes the refined F explains the true matches as well as the exact F
+    (90th percentile of their Sampson distances within 10 %). Measured: 0.136-0.198 px vs
+    0.132-0.191 px; before the MSAC-scored refinement urban_004 had 0.403 vs 0.179."""
+    from depthguided_torch.datasets import load_dataset
+
+    skew = lambda t: np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    for p in load_dataset("synthetic:5"):
+        m = p.meta
+        R = m["R1"] @ m["R0"].T
+        F_true = np.linalg.inv(m["K1"]).T @ skew(m["t1"] - R @ m["t0"]) @ R @ np.linalg.inv(m["K0"])
+        k0, k1 = (torch.from_numpy(np.asarray(k, np.float64))[None] for k in (p.kpts0, p.kpts1))
+        fit = fit_fundamentals(k0, k1, threshold=1.5, seed=0)
+        truth = torch.from_numpy(p.truth)
+        p90 = lambda F: sampson_distance_sq(F, k0, k1)[0].sqrt()[truth].quantile(0.9)
+        assert fit.success.all() and p90(fit.F) <= 1.1 * p90(torch.from_numpy(F_true)[None]), p.name

@@ -321,6 +321,8 @@ def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
 
 def _median_over(values: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
     """Per row of ``(B, N)`` values, the median over ``where`` (NaN for an empty row)."""
+    if values.shape[-1] == 0:
+        return values.new_full(values.shape[:-1], float("nan"))
     return torch.where(where, values, torch.full_like(values, float("nan"))).nanmedian(-1).values
 
 

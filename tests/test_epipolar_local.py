@@ -208,3 +208,18 @@ def test_fundamental_refinement_reaches_ground_truth_accuracy():
         truth = torch.from_numpy(p.truth)
         p90 = lambda F: sampson_distance_sq(F, k0, k1)[0].sqrt()[truth].quantile(0.9)
         assert fit.success.all() and p90(fit.F) <= 1.1 * p90(torch.from_numpy(F_true)[None]), p.name
+
+
+@pytest.mark.parametrize("n", [0, 1, 5])
+def test_epipolar_local_degenerate_input_is_well_formed(n):
+    """No matches, one match, too few for a fundamental matrix: shaped results, with and without
+    depth, batched with an empty pair beside a full one."""
+    k0 = torch.rand(n, 2) * 100
+    for kw in ({}, dict(point_depth0=torch.rand(n), point_depth1=torch.rand(n))):
+        r = dg.depth_guided_filter(k0, k0 + 1.0, strategy="epipolar_local", seed=0, **kw)
+        assert r.inliers.shape == (n,) and r.inliers.dtype == torch.bool
+    kb0, mask = torch.zeros(2, 40, 2), torch.zeros(2, 40, dtype=torch.bool)
+    kb0[0], mask[0] = torch.rand(40, 2) * 300, True
+    d = torch.rand(2, 40)
+    r = dg.depth_guided_filter(kb0, kb0 + 5.0, mask=mask, point_depth0=d, point_depth1=d, strategy="epipolar_local", seed=0)
+    assert r.inliers.shape == (2, 40) and not r.inliers[1].any() and r.inliers[0].sum() >= 38

@@ -28,12 +28,15 @@ class LocalResiduals(NamedTuple):
         enough: bool, at least 4 neighbours kept by the refit.
         radius: median distance from the match to its ``k`` neighbours in ``features``
             (how far the local model extrapolates).
+        neighbours: ``(B, N, k)`` long, the neighbours' indices (pass them back as
+            ``neighbours=`` to fit another local model on the same neighbourhoods).
     """
 
     err: torch.Tensor
     spread: torch.Tensor
     enough: torch.Tensor
     radius: torch.Tensor
+    neighbours: torch.Tensor
 
 
 def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 1024) -> torch.Tensor:
@@ -101,6 +104,7 @@ def local_affine_residuals(
     *,
     k: int = 16,
     regress_on: Optional[torch.Tensor] = None,
+    neighbours: Optional[torch.Tensor] = None,
 ) -> LocalResiduals:
     """Transfer error of every match to the local motion of its neighbours.
 
@@ -108,15 +112,16 @@ def local_affine_residuals(
     affine map from ``regress_on`` (default ``kpts0``; pass ``(x, y, d)`` for the plane plus
     parallax form: in a rigid scene the displacement is affine in position plus a term in
     depth) to ``kpts1`` by least squares, refitted on the better half of the neighbours.
+    ``neighbours`` (from an earlier call's result) skips the neighbour search.
 
     Returns:
-        :class:`LocalResiduals` ``(err, spread, enough, radius)``, each ``(B, N)``.
+        :class:`LocalResiduals`.
     """
     B, N, _ = kpts0.shape
     x1 = kpts1.double()
     reg = (kpts0 if regress_on is None else regress_on).double()
     feats = features.double()
-    nn = knn_indices(feats, candidates, k)  # (B, N, k)
+    nn = knn_indices(feats, candidates, k) if neighbours is None else neighbours  # (B, N, k)
     kk = nn.shape[-1]
 
     def gather(t):
@@ -136,7 +141,7 @@ def local_affine_residuals(
     pred = T[..., -1, :]
     err = (pred - x1).norm(dim=-1)
     spread = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0)
-    return LocalResiduals(err, spread, w.sum(-1) >= 4, radius)
+    return LocalResiduals(err, spread, w.sum(-1) >= 4, radius, nn)
 
 
 def local_affine_consistency(

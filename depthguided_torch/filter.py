@@ -415,7 +415,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # neighbourhood radius: isolated true matches survive, decisive outliers do not.
     slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
     if with_depth:
-        plain = [local_affine_residuals(src, dst, candidates, feats, k=k) for src, dst, feats, _ in views]
+        plain = [local_affine_residuals(src, dst, candidates, feats, neighbours=r.neighbours)  # same neighbourhoods
+                 for (src, dst, feats, _), r in zip(views, local)]
         gain = torch.stack([_median_over(p.err, candidates) / _median_over(r.err, candidates).clamp_min(1e-9)
                             for p, r in zip(plain, local)]).mean(0)
         blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt

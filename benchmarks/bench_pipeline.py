@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 import depthguided_torch as dg
-from depthguided_torch.synthetic import render_pair
+from depthguided_torch.evaluation.synthetic import render_pair
 
 
 def _ours(matcher, i0, i1, d0, d1, repeats):

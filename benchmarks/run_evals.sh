@@ -2,7 +2,7 @@
 # regenerate every committed evaluation result (run from the repo root)
 cd "$(dirname "$0")/.."
 R=benchmarks/results
-run() { name=$1; shift; echo "=== $name $(date +%T)"; python -m depthguided_torch.evaluation eval --quiet "$@" --out $R/$name.json --table $R/$name.md || echo "FAILED $name"; }
+run() { name=$1; shift; echo "=== $name $(date +%T)"; python -m depthguided_torch.cli eval --quiet "$@" --out $R/$name.json --table $R/$name.md || echo "FAILED $name"; }
 run eval_motorcycle_gt --dataset middlebury
 run eval_suird --dataset suird:../shared/data/suird_uav
 run eval_adelaide --dataset adelaide:../shared/data/adelaidermf

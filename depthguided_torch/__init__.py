@@ -1,10 +1,14 @@
 """depthguided_torch: depth-guided local outlier rejection for feature matches.
 
 Pixel convention: coordinates are ``(x, y)`` with integer values at pixel centres (OpenCV's);
-see :mod:`depthguided_torch.geometry`.
+see :mod:`depthguided_torch.core.geometry`.
 """
-from .depth_io import DepthFileError, DepthFileNotFoundError, load_depth, save_depth
-from .depth_sources import (
+from .core.check import InvalidInputError
+from .core.filter import STRATEGIES, DepthGuidedFilter, FilterResult, default_conf, depth_guided_filter
+from .core.lifting import normalize_depth, sample_depth
+from .core.robust import METHODS, HomographyFit, fit_homographies
+from .depth.files import DepthFileError, DepthFileNotFoundError, load_depth, save_depth
+from .depth.sources import (
     DEPTH_FAMILIES,
     DepthModelError,
     DepthModelNotFoundError,
@@ -13,7 +17,7 @@ from .depth_sources import (
     build_depth_estimator,
     detect_depth_family,
 )
-from .features import (
+from .matching.features import (
     FEATURE_TYPES,
     ExtractMatchResult,
     Features,
@@ -26,11 +30,7 @@ from .features import (
     matches_from_kornia,
     matches_from_lightglue,
 )
-from .filter import STRATEGIES, DepthGuidedFilter, FilterResult, default_conf, depth_guided_filter
-from .lifting import normalize_depth, sample_depth
-from .pipeline import DepthGuidedMatcher, MatchResult
-from .robust import METHODS, HomographyFit, fit_homographies
-from .validation import InvalidInputError
+from .matching.pipeline import DepthGuidedMatcher, MatchResult
 
 __version__ = "0.1.0"
 

@@ -25,7 +25,7 @@ from typing import IO, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .validation import InvalidInputError
+from .core.check import InvalidInputError
 
 __all__ = [
     "PairSpec",

@@ -3,7 +3,7 @@
 - :func:`plot_pseudo3d` — pseudo-3D points coloured by normalised depth (Figure 5);
 - :func:`plot_clusters` — clusters per image, a colour and marker per cluster (Figure 6);
 - :func:`plot_local_inliers` — local inliers per cluster (Figure 7);
-- :func:`plot_match_comparison` — TP / FN / FP / TN of two methods side by side (Figure 8);
+- :func:`plot_match_comparison` — TP / FN / FP / TN of one or more methods, a panel each (Figure 8);
 - :func:`plot_matches` — kept and rejected matches across the two images.
 
 Every function returns a ``matplotlib.figure.Figure`` and saves a PNG when ``save`` is given.
@@ -15,6 +15,8 @@ from __future__ import annotations
 from typing import Optional, Sequence
 
 import numpy as np
+
+from .core.check import InvalidInputError
 
 __all__ = ["plot_pseudo3d", "plot_clusters", "plot_local_inliers", "plot_match_comparison", "plot_matches"]
 
@@ -128,18 +130,27 @@ def plot_match_comparison(
     kpts0,
     kpts1,
     truth,
-    kept_a,
-    kept_b,
-    names: Sequence[str] = ("global", "depth-guided"),
+    *kept,
+    names: Optional[Sequence[str]] = None,
     save=None,
 ):
-    """TP / FN / FP / TN of two methods side by side (Figure 8): lines across the pair."""
+    """TP / FN / FP / TN of one or more methods, one panel each (the paper's Figure 8): lines across the pair.
+
+    ``kept``: one ``(N,)`` bool mask per method; ``names``: their titles (default ``global``,
+    ``depth-guided``, ``method 3``, ...).
+    """
+    if not kept:
+        raise InvalidInputError("plot_match_comparison needs at least one kept mask, got none")
+    if names is None:
+        names = ("global", "depth-guided", *(f"method {i + 1}" for i in range(2, len(kept))))[: len(kept)]
+    if len(names) != len(kept):
+        raise InvalidInputError(f"names must give one title per kept mask ({len(kept)}), got {len(names)}")
     plt = _plt()
     k0, k1 = _np(kpts0), _np(kpts1)
-    fig, axes = plt.subplots(2, 1, figsize=(12, 9))
-    for ax, kept, name in ((axes[0], kept_a, names[0]), (axes[1], kept_b, names[1])):
+    fig, axes = plt.subplots(len(kept), 1, figsize=(12, 4.5 * len(kept)), squeeze=False)
+    for ax, mask, name in zip(axes[:, 0], kept, names):
         off = _side_by_side(ax, image0, image1)
-        outcome = _outcomes(kept, truth)
+        outcome = _outcomes(mask, truth)
         for key in ("TN", "FN", "FP", "TP"):
             sel = outcome[key]
             if not sel.any():

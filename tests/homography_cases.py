@@ -2,7 +2,7 @@
 
 import torch
 
-from depthguided_torch.geometry import project
+from depthguided_torch.core.geometry import project
 
 SIZE = torch.tensor([800.0, 600.0], dtype=torch.float64)
 

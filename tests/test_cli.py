@@ -5,10 +5,9 @@ import sys
 
 import numpy as np
 import pytest
+from scenes import two_plane_scene
 
 from depthguided_torch.cli import main
-
-from scenes import two_plane_scene
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +82,29 @@ def test_demo_end_to_end(tmp_path, capsys):
     pytest.importorskip("skimage")
     assert main(["demo", "--out-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    for name in ("RANSAC", "depth-guided RANSAC", "2D-local RANSAC", "LMedS", "depth-guided MAGSAC++"):
+    for name in ("RANSAC", "depth-guided RANSAC", "2D-local RANSAC", "LMedS", "depth-guided MAGSAC++",
+                 "**epipolar-local MAGSAC++ (recommended)**", "OpenCV F-MAGSAC++ 1.5 px (peer)", "OpenCV H-MAGSAC++ 3 px (peer)"):
         assert f"| {name} |" in out
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("Recommendation: use strategy='epipolar_local'") and "best peer (OpenCV F-MAGSAC++ 1.5 px" in last
     assert (tmp_path / "motorcycle_tp_fn_fp_tn.png").stat().st_size > 10000
+
+
+def _row(variant, name, f1):
+    return {"method": name, "variant": variant, "f1": f1}
+
+
+def test_demo_recommendation_follows_the_table():
+    from depthguided_torch.evaluation.demo import recommendation
+
+    paper = [_row("depth-guided", "depth-guided RANSAC", 0.88), _row("depth-guided", "depth-guided LMedS", 0.95)]
+    wins = recommendation([_row("recommended", "el", 0.975), _row("peer-f", "OpenCV F (peer)", 0.971),
+                           _row("peer-h", "OpenCV H (peer)", 0.6), *paper])
+    assert wins.startswith("Recommendation: use strategy='epipolar_local'")
+    assert "beats the best peer (OpenCV F, 0.971)" in wins and "(depth-guided LMedS, 0.950)" in wins
+    ties = recommendation([_row("recommended", "el", 0.971), _row("peer-f", "OpenCV F (peer)", 0.971), *paper])
+    assert "ties the best peer" in ties
+    loses = recommendation([_row("recommended", "el", 0.90), _row("peer-f", "OpenCV F (peer)", 0.971), *paper])
+    assert loses.startswith("Recommendation: on this pair the peer OpenCV F (F1 0.971) beats strategy='epipolar_local' (0.900)")
+    alone = recommendation([_row("recommended", "el", 0.975), *paper])
+    assert "install OpenCV" in alone and "beats the paper's recipe" in alone

@@ -1,14 +1,13 @@
-"""Dataset loaders (depthguided_torch.datasets) on small files written by the tests."""
+"""Dataset loaders (depthguided_torch.evaluation.datasets) on small files written by the tests."""
 
 import json
 
 import numpy as np
 import pytest
+from scenes import R1, T1, K, two_plane_scene
 
-from depthguided_torch import datasets as D
-from depthguided_torch.validation import InvalidInputError
-
-from scenes import K, R1, T1, two_plane_scene
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.evaluation import datasets as D
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -235,7 +234,7 @@ def test_pairs_json_not_json(tmp_path):
 def test_pairs_json_with_images_and_sift_matches_synthetic_labels(tmp_path):
     from PIL import Image
 
-    from depthguided_torch.synthetic import label_matches, render_pair
+    from depthguided_torch.evaluation.synthetic import label_matches, render_pair
 
     sp = render_pair(2, size=(240, 180))
     for i, (im, d) in enumerate(((sp.image0, sp.depth0), (sp.image1, sp.depth1))):
@@ -261,7 +260,7 @@ def synthetic_pair():
 
 
 def test_synthetic_labels_and_depth(synthetic_pair):
-    from depthguided_torch.synthetic import label_matches, render_pair
+    from depthguided_torch.evaluation.synthetic import label_matches, render_pair
 
     p = synthetic_pair
     sp = render_pair(4, size=(240, 180))
@@ -285,8 +284,8 @@ def test_synthetic_monocular_depth_keeps_labels(synthetic_pair):
 def test_kornia_sift_matches_equal_extract_and_match():
     import torch
 
-    from depthguided_torch.features import extract_and_match
-    from depthguided_torch.synthetic import render_pair
+    from depthguided_torch.evaluation.synthetic import render_pair
+    from depthguided_torch.matching.features import extract_and_match
 
     sp = render_pair(3, size=(160, 120))
     sm = D.sift_matches(sp.image0, sp.image1, num_features=300)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from depthguided_torch.depth_io import DepthFileError, DepthFileNotFoundError, load_depth, save_depth
-from depthguided_torch.validation import InvalidInputError
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.depth.files import DepthFileError, DepthFileNotFoundError, load_depth, save_depth
 
 FLOAT_FORMATS = [".npy", ".npz", ".pfm", ".tif", ".tiff", ".h5"]
 

@@ -19,8 +19,9 @@ from torch import nn
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from depthguided_torch import depth_sources as ds  # noqa: E402
-from depthguided_torch.depth_sources import (  # noqa: E402
+from depthguided_torch.core.check import InvalidInputError  # noqa: E402
+from depthguided_torch.depth import sources as ds  # noqa: E402
+from depthguided_torch.depth.sources import (  # noqa: E402
     DepthModelError,
     DepthModelNotFoundError,
     OnnxDepth,
@@ -28,7 +29,6 @@ from depthguided_torch.depth_sources import (  # noqa: E402
     build_depth_estimator,
     detect_depth_family,
 )
-from depthguided_torch.validation import InvalidInputError  # noqa: E402
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)

@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from scenes import scattered_depth_scene, two_plane_scene
 
 import depthguided_torch as dg
-from depthguided_torch.consistency import knn_indices, local_affine_consistency, local_affine_residuals, neighbour_consensus
-from depthguided_torch.epipolar import fit_fundamentals, sampson_distance_sq
-from depthguided_torch.metrics import pair_metrics
-
-from scenes import scattered_depth_scene, two_plane_scene
+from depthguided_torch.core.consistency import knn_indices, local_affine_consistency, local_affine_residuals, neighbour_consensus
+from depthguided_torch.core.epipolar import fit_fundamentals, sampson_distance_sq
+from depthguided_torch.evaluation.metrics import pair_metrics
 
 
 def test_strategies_keep_paper_first_and_default():
@@ -123,10 +122,10 @@ def test_seeded_global_fit_rescues_a_pair_with_few_inliers():
     n_in, n_out = 96, 704
     x0 = torch.rand(n_in + n_out, 2, generator=g) * torch.tensor([790.0, 590.0])
     H = torch.tensor([[0.9, 0.05, 30.0], [-0.04, 1.1, -20.0], [1e-4, 5e-5, 1.0]])
-    x1 = dg.geometry.project(H[None], x0[None])[0]
+    x1 = dg.core.geometry.project(H[None], x0[None])[0]
     x1[:n_in] += 0.5 * torch.randn(n_in, 2, generator=g)
     x0[:n_in] = x0[:n_in] * 0.3 + torch.tensor([100.0, 100.0])  # true matches on one textured region
-    x1[:n_in] = dg.geometry.project(H[None], x0[None, :n_in])[0] + 0.5 * torch.randn(n_in, 2, generator=g)
+    x1[:n_in] = dg.core.geometry.project(H[None], x0[None, :n_in])[0] + 0.5 * torch.randn(n_in, 2, generator=g)
     x1[n_in:] = torch.rand(n_out, 2, generator=g) * torch.tensor([790.0, 590.0])
     truth = torch.arange(n_in + n_out) < n_in
     depth = torch.ones(1, 600, 800)
@@ -140,8 +139,8 @@ def test_seeded_global_fit_rescues_a_pair_with_few_inliers():
 def test_epipolar_local_beats_the_fundamental_peer_on_motorcycle(depth_noise):
     pytest.importorskip("skimage")
     pytest.importorskip("cv2")
-    from depthguided_torch.datasets import motorcycle_pair
-    from depthguided_torch.peers import opencv_fundamental
+    from depthguided_torch.evaluation.datasets import motorcycle_pair
+    from depthguided_torch.evaluation.peers import opencv_fundamental
 
     p = motorcycle_pair(depth_noise=depth_noise)
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
@@ -161,9 +160,9 @@ def test_epipolar_local_beats_the_fundamental_peer_on_motorcycle(depth_noise):
 @pytest.mark.slow
 def test_epipolar_local_matches_the_fundamental_peer_on_synthetic_scenes():
     pytest.importorskip("cv2")
-    from depthguided_torch.datasets import load_dataset
-    from depthguided_torch.metrics import macro_average
-    from depthguided_torch.peers import opencv_fundamental
+    from depthguided_torch.evaluation.datasets import load_dataset
+    from depthguided_torch.evaluation.metrics import macro_average
+    from depthguided_torch.evaluation.peers import opencv_fundamental
 
     pairs = load_dataset("synthetic:3")
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
@@ -196,7 +195,7 @@ def test_fundamental_refinement_reaches_ground_truth_accuracy():
     """On the synthetic scenes the refined F explains the true matches as well as the exact F
     (90th percentile of their Sampson distances within 10 %). Measured: 0.136-0.198 px vs
     0.132-0.191 px; before the MSAC-scored refinement urban_004 had 0.403 vs 0.179."""
-    from depthguided_torch.datasets import load_dataset
+    from depthguided_torch.evaluation.datasets import load_dataset
 
     skew = lambda t: np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     for p in load_dataset("synthetic:5"):

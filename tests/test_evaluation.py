@@ -10,13 +10,14 @@ import shutil
 
 import numpy as np
 import pytest
+from scenes import R1, T1, K, two_plane_scene
 
-from depthguided_torch import evaluation as E
-from depthguided_torch.datasets import LabelledPair, load_synthetic
-from depthguided_torch.metrics import format_value, macro_average, metrics_table, pair_metrics, paired_ttest
-from depthguided_torch.validation import InvalidInputError
-
-from scenes import K, R1, T1, two_plane_scene
+from depthguided_torch.cli import evaluate as eval_cli
+from depthguided_torch.cli import main as cli_main
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.evaluation import harness as E
+from depthguided_torch.evaluation.datasets import LabelledPair, load_synthetic
+from depthguided_torch.evaluation.metrics import format_value, macro_average, metrics_table, pair_metrics, paired_ttest
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -177,7 +178,7 @@ def pairs_file(tmp_path_factory):
 
 def _parse(argv):
     parser = argparse.ArgumentParser(prog="depthguided")
-    E.add_eval_parser(parser.add_subparsers(dest="command", required=True))
+    eval_cli.add_parser(parser.add_subparsers(dest="command", required=True))
     return parser.parse_args(argv)
 
 
@@ -185,7 +186,7 @@ def test_eval_cli_end_to_end(pairs_file, tmp_path, capsys):
     out, table = tmp_path / "r" / "res.json", tmp_path / "r" / "res.md"
     args = _parse(["eval", "--dataset", f"pairs:{pairs_file}", "--methods", "ransac,dg-ransac", "cv2-f-magsac",
                    "--out", str(out), "--table", str(table), "--quiet"])
-    assert args.func is E.run_eval
+    assert args.func is eval_cli.run
     assert args.func(args) == 0
     printed = capsys.readouterr().out
     assert "## Table 2" in printed and "depth-guided RANSAC" in printed
@@ -223,7 +224,7 @@ def test_eval_cli_depth_dir_for_wrong_dataset(pairs_file, tmp_path):
 
 
 def test_eval_main_exit_code(capsys):
-    assert E.main(["eval", "--dataset", "nope", "--quiet"]) == 2
+    assert cli_main(["eval", "--dataset", "nope", "--quiet"]) == 2
     assert "depthguided: error:" in capsys.readouterr().err
 
 

@@ -1,4 +1,4 @@
-"""Tests of depthguided_torch.features on the Middlebury Motorcycle pair (scikit-image)."""
+"""Tests of depthguided_torch.matching.features on the Middlebury Motorcycle pair (scikit-image)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import torch
 kornia = pytest.importorskip("kornia")
 skimage_data = pytest.importorskip("skimage.data")
 
-from depthguided_torch.features import (  # noqa: E402
+from depthguided_torch.core.check import InvalidInputError  # noqa: E402
+from depthguided_torch.matching.features import (  # noqa: E402
     FEATURE_TYPES,
     ExtractMatchResult,
     Features,
@@ -22,7 +23,6 @@ from depthguided_torch.features import (  # noqa: E402
     matches_from_kornia,
     matches_from_lightglue,
 )
-from depthguided_torch.validation import InvalidInputError  # noqa: E402
 
 KF = kornia.feature
 

@@ -1,9 +1,8 @@
 import pytest
 import torch
+from scenes import two_plane_scene
 
 import depthguided_torch as dg
-
-from scenes import two_plane_scene
 
 
 def recall_precision(inliers, truth):

@@ -1,13 +1,12 @@
-"""Peer methods (depthguided_torch.peers) on cases with a known answer."""
+"""Peer methods (depthguided_torch.evaluation.peers) on cases with a known answer."""
 
 import numpy as np
 import pytest
-
-from depthguided_torch import peers
-from depthguided_torch.datasets import LabelledPair
-from depthguided_torch.validation import InvalidInputError
-
 from scenes import two_plane_scene
+
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.evaluation import peers
+from depthguided_torch.evaluation.datasets import LabelledPair
 
 pytest.importorskip("cv2")
 

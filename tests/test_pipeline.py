@@ -8,9 +8,9 @@ import torch
 
 import depthguided_torch as dg
 from depthguided_torch.cli import main
-from depthguided_torch.datasets import disparity_labels, disparity_to_depth, load_motorcycle
-from depthguided_torch.images import image_to_tensor
-from depthguided_torch.metrics import pair_metrics
+from depthguided_torch.evaluation.datasets import disparity_labels, disparity_to_depth, load_motorcycle
+from depthguided_torch.evaluation.metrics import pair_metrics
+from depthguided_torch.matching.images import image_to_tensor
 
 pytest.importorskip("skimage")
 

@@ -15,15 +15,14 @@ import types
 import numpy as np
 import pytest
 import torch
-
-import depthguided_torch as dg
-from depthguided_torch import filter as filter_mod
-from depthguided_torch.cli import main
-from depthguided_torch.depth_io import DepthFileError, load_depth, save_depth
-from depthguided_torch.geometry import project
-
 from homography_cases import make_problems
 from scenes import two_plane_scene
+
+import depthguided_torch as dg
+from depthguided_torch.cli import main
+from depthguided_torch.core import filter as filter_mod
+from depthguided_torch.core.geometry import project
+from depthguided_torch.depth.files import DepthFileError, load_depth, save_depth
 
 METHODS = list(dg.METHODS)
 IIE = dg.InvalidInputError
@@ -826,7 +825,7 @@ def _tiny_onnx(path, shape=(1, 3, 28, 28)):
 
 
 def test_depth_model_foreign_and_truncated_files_name_the_file(tmp_path):
-    from depthguided_torch.depth_sources import DepthModelError, build_depth_estimator
+    from depthguided_torch.depth.sources import DepthModelError, build_depth_estimator
 
     good = _tiny_onnx(tmp_path / "tiny.onnx")
     est = build_depth_estimator(good, family="midas")
@@ -846,7 +845,7 @@ def test_depth_model_foreign_and_truncated_files_name_the_file(tmp_path):
 
 
 def test_torch_depth_bad_module_outputs_are_typed():
-    from depthguided_torch.depth_sources import DepthModelError, TorchDepth
+    from depthguided_torch.depth.sources import DepthModelError, TorchDepth
 
     class Net(torch.nn.Module):
         def __init__(self, fn):
@@ -875,7 +874,7 @@ def test_torch_depth_bad_module_outputs_are_typed():
 def test_bug_torch_depth_empty_prediction_is_typed():
     """BUG depth_sources.py:_as_b1hw accepts a (B, 1, 0, w) prediction; F.interpolate then raises
     RuntimeError('Input and output sizes should be greater than 0')."""
-    from depthguided_torch.depth_sources import DepthModelError, TorchDepth
+    from depthguided_torch.depth.sources import DepthModelError, TorchDepth
 
     class Empty(torch.nn.Module):
         def forward(self, x):
@@ -979,7 +978,7 @@ def test_bug_cli_filter_huge_threshold_exits_2_or_0(cli_files, capsys):
 @pytest.fixture
 def fast_demo(monkeypatch):
     """Replace the Motorcycle pair (kornia SIFT on two 3 MP images) by the small analytic scene."""
-    from depthguided_torch import demo as demo_mod
+    from depthguided_torch.evaluation import demo as demo_mod
 
     s = _clamped(two_plane_scene(seed=0, n_inliers=80))
 

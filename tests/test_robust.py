@@ -1,11 +1,10 @@
 import numpy as np
 import pytest
 import torch
+from homography_cases import SIZE, make_problems, random_homographies, recall_precision
 
 import depthguided_torch as dg
-from depthguided_torch.geometry import project, weighted_dlt
-
-from homography_cases import SIZE, make_problems, random_homographies, recall_precision
+from depthguided_torch.core.geometry import project, weighted_dlt
 
 METHODS = ["ransac", "lmeds", "magsac++"]
 

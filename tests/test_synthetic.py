@@ -1,4 +1,4 @@
-"""Tests of the synthetic urban UAV renderer (depthguided_torch.synthetic)."""
+"""Tests of the synthetic urban UAV renderer (depthguided_torch.evaluation.synthetic)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from depthguided_torch import synthetic as S
-from depthguided_torch.validation import InvalidInputError
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.evaluation import synthetic as S
 
 
 # ------------------------------------------------------------------------------ helpers

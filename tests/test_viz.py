@@ -5,10 +5,10 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
+from scenes import two_plane_scene
+
 import depthguided_torch as dg
 from depthguided_torch import viz
-
-from scenes import two_plane_scene
 
 
 @pytest.fixture(scope="module")

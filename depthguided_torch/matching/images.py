@@ -7,7 +7,7 @@ import os
 import numpy as np
 import torch
 
-from .validation import InvalidInputError
+from ..core.check import InvalidInputError
 
 __all__ = ["ImageFileError", "read_image", "image_to_tensor"]
 

@@ -42,7 +42,7 @@ from typing import Any, Optional, Union
 import numpy as np
 import torch
 
-from .validation import InvalidInputError, check_positive, describe
+from ..core.check import InvalidInputError, check_positive, describe
 
 __all__ = [
     "DEPTH_FILE_FORMATS",

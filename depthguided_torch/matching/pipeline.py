@@ -22,9 +22,9 @@ from typing import Dict, Optional, Union
 import torch
 from torch import nn
 
-from .features import FEATURE_TYPES, Features, extract_features, match_descriptors, matched_coordinates, _check_images
-from .filter import DepthGuidedFilter, FilterResult
-from .validation import InvalidInputError, check_choice, check_positive, describe
+from ..core.check import InvalidInputError, check_choice, check_positive, describe
+from ..core.filter import DepthGuidedFilter, FilterResult
+from .features import FEATURE_TYPES, Features, _check_images, extract_features, match_descriptors, matched_coordinates
 
 __all__ = ["MatchResult", "DepthGuidedMatcher"]
 
@@ -37,7 +37,7 @@ class MatchResult:
         kpts0, kpts1: ``(B, M, 2)`` putative matches (padded; pixel centres at integers).
         mask: ``(B, M)`` bool, real putative matches.
         inliers: ``(B, M)`` bool, the matches the filter keeps.
-        filter: the :class:`~depthguided_torch.filter.FilterResult` (clusters, weights, models).
+        filter: the :class:`~depthguided_torch.core.filter.FilterResult` (clusters, weights, models).
         features0, features1: keypoints and descriptors of every image.
         matches0: ``(B, M0)`` index into ``features1`` of each keypoint of image 0, -1 unmatched.
         depth0, depth1: ``(B, 1, H, W)`` depth maps used (None when no depth source was given).

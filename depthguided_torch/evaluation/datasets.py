@@ -1,7 +1,7 @@
 """Datasets of labelled image pairs for evaluation.
 
 Every loader yields :class:`LabelledPair` objects: putative matches ``kpts0, kpts1 (N, 2)``
-(pixel convention of :mod:`depthguided_torch.geometry`), their true/false labels, and where the
+(pixel convention of :mod:`depthguided_torch.core.geometry`), their true/false labels, and where the
 dataset has them the images and depth maps.
 
 - ``middlebury``: scikit-image's Middlebury 2014 Motorcycle stereo pair (real, dense ground-truth
@@ -9,10 +9,10 @@ dataset has them the images and depth maps.
   ``|(xL - xR) - d(xL)| < 2`` px and ``|yL - yR| < 2`` px; matches with unknown disparity are left
   out. Depth up to scale is ``1 / (d + doffs)``.
   With ``depth_noise=S`` the ground-truth depth is degraded by
-  :func:`~depthguided_torch.synthetic.simulate_monocular_depth` at strength ``S``.
-- ``synthetic[:N]``: ``N`` (default 20) rendered urban UAV pairs of :mod:`depthguided_torch.synthetic`
+  :func:`~depthguided_torch.evaluation.synthetic.simulate_monocular_depth` at strength ``S``.
+- ``synthetic[:N]``: ``N`` (default 20) rendered urban UAV pairs of :mod:`depthguided_torch.evaluation.synthetic`
   (seeds ``0 .. N-1``), kornia-SIFT matches, labels from
-  :func:`~depthguided_torch.synthetic.label_matches`, exact depth (or simulated monocular depth).
+  :func:`~depthguided_torch.evaluation.synthetic.label_matches`, exact depth (or simulated monocular depth).
 - ``suird:DIR``: SUIRD v2.2 UAV pairs (``labels/<pair>.npz`` with ``pts1, pts2, label``).
 - ``adelaide:DIR``: AdelaideRMF (``<pair>_pts.txt`` lines ``x1 y1 1 x2 y2 1 label``, label > 0 true).
   SUIRD and AdelaideRMF have no depth; ``depth_dir`` supplies maps ``<pair>_0.<ext>`` and
@@ -36,7 +36,7 @@ from typing import Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 
-from .validation import InvalidInputError
+from ..core.check import InvalidInputError
 
 __all__ = [
     "LabelledPair",
@@ -353,8 +353,8 @@ def load_depth_dir(depth_dir: str, name: str, frame_whs=None, extra_stems=()) ->
 
     Files are looked up by stem, ``<name>_0`` then ``extra_stems[0]`` for image 0 and ``<name>_1``
     then ``extra_stems[1]`` for image 1, with any extension of
-    :data:`depthguided_torch.depth_io.DEPTH_FILE_FORMATS` (``.npy .npz .pfm .png .tif .tiff .h5
-    .hdf5``), and read with :func:`depthguided_torch.depth_io.load_depth` (depth, inverse depth or
+    :data:`depthguided_torch.depth.files.DEPTH_FILE_FORMATS` (``.npy .npz .pfm .png .tif .tiff .h5
+    .hdf5``), and read with :func:`depthguided_torch.depth.files.load_depth` (depth, inverse depth or
     disparity: only the ordering matters to the filter; <= 0 and non-finite values are invalid).
 
     Args:
@@ -370,7 +370,7 @@ def load_depth_dir(depth_dir: str, name: str, frame_whs=None, extra_stems=()) ->
     Raises:
         InvalidInputError: a file is missing (the message lists the names looked for).
     """
-    from .depth_io import DEPTH_FILE_FORMATS, load_depth
+    from ..depth.files import DEPTH_FILE_FORMATS, load_depth
 
     out = []
     for view in (0, 1):
@@ -392,7 +392,7 @@ def load_depth_dir(depth_dir: str, name: str, frame_whs=None, extra_stems=()) ->
 def with_monocular_depth(pair: LabelledPair, strength: float, seed: int = 0) -> LabelledPair:
     """A copy of ``pair`` whose depth maps are degraded like monocular depth predictions.
 
-    Each map goes through :func:`depthguided_torch.synthetic.simulate_monocular_depth` at
+    Each map goes through :func:`depthguided_torch.evaluation.synthetic.simulate_monocular_depth` at
     ``strength`` (seeds ``2 * seed`` and ``2 * seed + 1`` for the two views, so the two images get
     independent errors, as a network run on each image would). Labels and matches are unchanged.
 
@@ -457,14 +457,14 @@ def _as_float_image(image: np.ndarray, name: str) -> np.ndarray:
 
 
 def _kornia_sift(image0, image1, num_features: int, ratio: float) -> SiftMatches:
-    """kornia SIFT with the settings of :func:`depthguided_torch.features.extract_features`
+    """kornia SIFT with the settings of :func:`depthguided_torch.matching.features.extract_features`
     (``SIFTFeatureScaleSpace``, pyramid descriptors, RootSIFT, oriented) and the project's mutual
-    ratio-test matching: the same matches as :func:`~depthguided_torch.features.extract_and_match`,
+    ratio-test matching: the same matches as :func:`~depthguided_torch.matching.features.extract_and_match`,
     plus the LAF orientations and scales."""
     import kornia
     import torch
 
-    from .features import match_descriptors
+    from ..matching.features import match_descriptors
 
     def detect(img):
         t = torch.from_numpy(img).permute(2, 0, 1)[None].contiguous()
@@ -533,13 +533,13 @@ def sift_matches(image0: np.ndarray, image1: np.ndarray, num_features: int = 400
         num_features: keypoints per image at most.
         ratio: ratio-test threshold.
         backend: ``"kornia"`` (the project's SIFT; the same matches as
-            :func:`depthguided_torch.features.extract_and_match`) or ``"opencv"`` (``cv2.SIFT``,
+            :func:`depthguided_torch.matching.features.extract_and_match`) or ``"opencv"`` (``cv2.SIFT``,
             about 10x faster on CPU).
 
     Returns:
         :class:`SiftMatches`.
     """
-    from .validation import check_choice, check_positive
+    from ..core.check import check_choice, check_positive
 
     check_choice("sift backend", backend, ("kornia", "opencv"))
     check_positive("num_features", num_features, integer=True)
@@ -556,11 +556,11 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
 def load_synthetic(num_pairs: int = 20, *, first_seed: int = 0, size=(800, 600), num_features: int = 4000,
                    ratio: float = 0.8, sift: str = "kornia", depth_noise: Optional[float] = None,
                    label_threshold: float = 3.0) -> Iterator[LabelledPair]:
-    """Synthetic urban UAV pairs (:func:`depthguided_torch.synthetic.render_pair`, seeds
+    """Synthetic urban UAV pairs (:func:`depthguided_torch.evaluation.synthetic.render_pair`, seeds
     ``first_seed .. first_seed + num_pairs - 1``) with SIFT matches and exact labels.
 
     Matches: :func:`sift_matches` (kornia SIFT by default) on the rendered images. Labels:
-    :func:`depthguided_torch.synthetic.label_matches` (exact ray-cast depth, visibility check,
+    :func:`depthguided_torch.evaluation.synthetic.label_matches` (exact ray-cast depth, visibility check,
     reprojection within ``label_threshold`` px). Depth: the exact maps, or with ``depth_noise=S``
     simulated monocular depth (:func:`with_monocular_depth`, seeds from the pair's seed).
 
@@ -575,7 +575,7 @@ def load_synthetic(num_pairs: int = 20, *, first_seed: int = 0, size=(800, 600),
 
 def _synthetic_items(num_pairs: int = 20, *, first_seed: int = 0, **kwargs) -> List[PairItem]:
     """The synthetic pairs as ``(name, read)`` items (:data:`PairItem`); ``kwargs`` as :func:`load_synthetic`."""
-    from .validation import check_positive
+    from ..core.check import check_positive
 
     check_positive("num_pairs", num_pairs, integer=True)
     seeds = range(first_seed, first_seed + num_pairs)
@@ -755,7 +755,7 @@ def _read_pair_image(path: str, where: str) -> np.ndarray:
 def _read_pair_depth(path: Optional[str], image: Optional[np.ndarray]) -> Optional[np.ndarray]:
     if path is None:
         return None
-    from .depth_io import load_depth
+    from ..depth.files import load_depth
 
     d = load_depth(path).numpy()
     return d if image is None else np.ascontiguousarray(_resize_nearest(d, (image.shape[1], image.shape[0])))
@@ -917,7 +917,7 @@ def load_dataset(spec: str, *, depth_noise: Optional[float] = None, depth_dir: O
     if depth_dir is not None and kind not in ("suird", "adelaide"):
         raise InvalidInputError(f"--depth-dir is for suird:DIR and adelaide:DIR (they ship no depth), got --dataset {spec!r}")
     if depth_noise is not None:
-        from .validation import check_positive
+        from ..core.check import check_positive
 
         check_positive("--depth-noise", depth_noise, allow_zero=True)
     pairs, positions = [], []

@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .validation import InvalidInputError, check_choice, check_positive, describe
+from ..core.check import InvalidInputError, check_choice, check_positive, describe
 
 __all__ = [
     "DEPTH_FAMILIES",

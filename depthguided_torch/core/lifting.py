@@ -2,7 +2,7 @@
 
 The paper's pseudo-3D point of a keypoint is ``(x, y, d)`` with the image's depth normalised to
 ``[0, depth_range]`` (0-100 in the paper). Coordinates follow the package's pixel convention
-(see :mod:`depthguided_torch.geometry`): integer ``(x, y)`` is the centre of pixel
+(see :mod:`depthguided_torch.core.geometry`): integer ``(x, y)`` is the centre of pixel
 ``depth[y, x]``; bilinear sampling interpolates between the four surrounding pixel centres.
 """
 
@@ -12,7 +12,7 @@ from typing import Optional, Tuple
 
 import torch
 
-from .validation import InvalidInputError, check_mask, check_points, check_positive, describe
+from .check import InvalidInputError, check_mask, check_points, check_positive, describe
 
 __all__ = ["as_depth_batch", "valid_depth", "sample_depth", "depth_range_of_maps", "normalize_depth", "lift_points"]
 

@@ -48,7 +48,7 @@ def pair_metrics(kept, truth) -> PairMetrics:
     """Metrics of one pair; ``kept`` and ``truth`` are bool arrays or tensors of the same length."""
     kept, truth = _as_bool(kept), _as_bool(truth)
     if kept.shape != truth.shape:
-        from .validation import InvalidInputError
+        from ..core.check import InvalidInputError
 
         raise InvalidInputError(f"kept and truth must have the same length, got {kept.shape} and {truth.shape}")
     tp = int((kept & truth).sum())

@@ -8,7 +8,7 @@ Recipe (``strategy="paper"``), for every pair of a batch:
    (``eps``, ``min_samples``); DBSCAN's noise, and matches without valid depth, form one extra
    cluster per image;
 3. a robust homography is fitted inside every cluster of every image of every pair, all in one
-   call of :func:`~depthguided_torch.robust.fit_homographies`; clusters with fewer than 4
+   call of :func:`~depthguided_torch.core.robust.fit_homographies`; clusters with fewer than 4
    matches cannot be verified and their matches are rejected;
 4. a match is kept iff it is an inlier of its image-0 cluster's model AND of its image-1
    cluster's model.
@@ -30,7 +30,7 @@ from torch import nn
 from .clustering import ClusterPack, dbscan_labels, pack_clusters
 from .lifting import as_depth_batch, depth_range_of_maps, lift_points, normalize_depth, sample_depth
 from .robust import METHODS, fit_homographies
-from .validation import InvalidInputError, check_choice, check_positive, describe
+from .check import InvalidInputError, check_choice, check_positive, describe
 
 __all__ = ["STRATEGIES", "FilterResult", "DepthGuidedFilter", "depth_guided_filter", "default_conf"]
 
@@ -330,7 +330,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
     1. Seeds: matches that share at least ``seed_shared`` of their ``consensus_k`` nearest
-       neighbours in image 0 and in image 1 (:func:`~depthguided_torch.consistency.neighbour_consensus`).
+       neighbours in image 0 and in image 1 (:func:`~depthguided_torch.core.consistency.neighbour_consensus`).
        The global homography and fundamental matrix are fitted twice in one batched call each,
        on all matches and on the seeds (all matches where a pair has fewer than 16 seeds); the
        seeded model wins where it has 10 % more inliers among all matches. Seeds rescue pairs

@@ -32,7 +32,7 @@ Batching:
     points or pairs.
 
 All functions are pure, keep the input's device, and raise
-:class:`~depthguided_torch.validation.InvalidInputError` for bad input. Timing of the stages is
+:class:`~depthguided_torch.core.check.InvalidInputError` for bad input. Timing of the stages is
 left to the caller (call :func:`extract_features` and :func:`match_descriptors` separately).
 """
 
@@ -42,7 +42,7 @@ from typing import Any, NamedTuple, Optional, Tuple
 
 import torch
 
-from .validation import (
+from ..core.check import (
     InvalidInputError,
     check_choice,
     check_mask,

@@ -37,7 +37,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .validation import InvalidInputError, check_choice, check_positive, describe
+from ..core.check import InvalidInputError, check_choice, check_positive, describe
 
 __all__ = [
     "UrbanScene",

@@ -1,7 +1,7 @@
 """Batched, masked robust fundamental-matrix estimation (normalised 8-point RANSAC).
 
 Used by the ``"epipolar_local"`` strategy of the filter as a global epipolar gate. Same design
-as :mod:`depthguided_torch.robust`: every problem's minimal samples come from the counter-based
+as :mod:`depthguided_torch.core.robust`: every problem's minimal samples come from the counter-based
 hash of ``(seed, real rows, hypothesis index)``, all hypotheses of a chunk are scored on all
 rows in one tensor op, the adaptive stopping rule is evaluated per problem, and the winner is
 refined by 8-point fits on its inliers, each kept where it lowers the truncated squared Sampson
@@ -21,7 +21,7 @@ import torch
 
 from .geometry import apply_transform, normalization_transform
 from .robust import _resolve_seed, _sample_indices
-from .validation import InvalidInputError, check_positive, describe
+from .check import InvalidInputError, check_positive, describe
 
 __all__ = ["FundamentalFit", "fit_fundamentals", "sampson_distance_sq"]
 

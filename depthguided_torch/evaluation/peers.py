@@ -1,13 +1,13 @@
 """Peer outlier-rejection methods, each run by its own library, with the harness's signature.
 
-Every function takes a :class:`~depthguided_torch.datasets.LabelledPair` (putative matches
+Every function takes a :class:`~depthguided_torch.evaluation.datasets.LabelledPair` (putative matches
 ``kpts0, kpts1 (N, 2)``), an inlier ``threshold`` in pixels and a ``seed``, and returns the kept
 matches as an ``(N,)`` bool numpy array:
 
 - :func:`opencv_homography`: ``cv2.findHomography`` with ``RANSAC``, ``LMEDS`` or ``USAC_MAGSAC``
   (one global homography; confidence 0.999, at most 2000 iterations, as the project's engine);
 - :func:`sequential_homographies`: sequential multi-homography RANSAC on the project's engine
-  (:func:`~depthguided_torch.robust.fit_homographies`): fit, remove the inliers, repeat until a
+  (:func:`~depthguided_torch.core.robust.fit_homographies`): fit, remove the inliers, repeat until a
   model has fewer than ``min_inliers`` inliers; the kept matches are the union of the models'
   inliers;
 - :func:`opencv_fundamental`: ``cv2.findFundamentalMat`` with ``USAC_MAGSAC`` (the epipolar check
@@ -28,7 +28,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .validation import InvalidInputError, check_choice, check_positive
+from ..core.check import InvalidInputError, check_choice, check_positive
 
 __all__ = [
     "MethodUnavailable",
@@ -72,7 +72,7 @@ def opencv_homography(pair, threshold: float = 3.0, seed: int = 0, method: str =
     """``cv2.findHomography`` inliers (one global homography).
 
     Args:
-        pair: the :class:`~depthguided_torch.datasets.LabelledPair`.
+        pair: the :class:`~depthguided_torch.evaluation.datasets.LabelledPair`.
         threshold: ``ransacReprojThreshold`` in pixels (ignored by LMedS, which sets its own).
         seed: ``cv2.setRNGSeed`` before the call (RANSAC, LMedS; USAC has its own fixed state).
         method: ``"ransac"``, ``"lmeds"`` or ``"usac_magsac"``.
@@ -118,14 +118,14 @@ def sequential_homographies(
 ) -> np.ndarray:
     """Sequential multi-homography fitting on the project's engine.
 
-    Fit one homography (:func:`~depthguided_torch.robust.fit_homographies`, seed ``seed + k`` for
+    Fit one homography (:func:`~depthguided_torch.core.robust.fit_homographies`, seed ``seed + k`` for
     the ``k``-th model) to the matches not yet explained, keep its inliers, remove them, and repeat
     while the new model has at least ``min_inliers`` inliers (and at most ``max_models`` times).
 
     Returns:
         ``(N,)`` bool, the union of the accepted models' inliers.
     """
-    from .robust import METHODS, fit_homographies
+    from ..core.robust import METHODS, fit_homographies
 
     check_choice("method", method, METHODS)
     check_positive("threshold", threshold)

@@ -44,7 +44,7 @@ from .geometry import (
     transfer_error_terms,
     weighted_dlt,
 )
-from .validation import InvalidInputError, check_choice, check_positive, check_same_device, describe
+from .check import InvalidInputError, check_choice, check_positive, check_same_device, describe
 
 __all__ = ["HomographyFit", "fit_homographies", "METHODS", "magsac_weight", "magsac_loss"]
 

@@ -1,0 +1,13 @@
+"""The filter core: the batched robust engine and the filters built on it.
+
+- :mod:`.check`: input checks and the typed :class:`~.check.InvalidInputError`;
+- :mod:`.geometry`: normalisation, DLT, transfer errors;
+- :mod:`.robust`: the batched masked robust homography engine (RANSAC, LMedS, MAGSAC++);
+- :mod:`.epipolar`: the batched robust fundamental matrix and Sampson distances;
+- :mod:`.lifting`: depth sampling and normalisation, pseudo-3D points;
+- :mod:`.clustering`: per-image DBSCAN (the one CPU hop) and packing clusters into problems;
+- :mod:`.consistency`: neighbourhoods and local motion checks;
+- :mod:`.filter`: :func:`~.filter.depth_guided_filter` and its strategies.
+
+This layer imports nothing else of the package.
+"""

@@ -542,3 +542,100 @@ def test_cuda_stays_on_device(motorcycle):
         assert t.device.type == "cuda"
     cpu = extract_and_match(l.cpu(), r.cpu(), num_features=1000)
     assert abs(int(res.mask.sum()) - int(cpu.mask.sum())) <= max(5, int(cpu.mask.sum()) // 20)
+
+
+# ----------------------------------------------------------------------------- the way back
+def _lightglue_case(seed=0, batch=3, m0=40, m1=30):
+    g = torch.Generator().manual_seed(seed)
+    kpts0 = torch.rand(batch, m0, 2, generator=g) * 100
+    kpts1 = torch.rand(batch, m1, 2, generator=g) * 100
+    matches0 = torch.randint(0, m1, (batch, m0), generator=g)
+    matches0[torch.rand(batch, m0, generator=g) < 0.4] = -1
+    matches0[2] = -1  # a pair without matches
+    scores = torch.where(matches0 >= 0, torch.rand(batch, m0, generator=g) + 0.1, 0.0)
+    return g, kpts0, kpts1, matches0, scores
+
+
+def test_filtered_lightglue_matches_round_trip():
+    from depthguided_torch import filtered_lightglue_matches, matches_from_lightglue
+
+    g, kpts0, kpts1, matches0, scores = _lightglue_case()
+    pts = matches_from_lightglue(kpts0, kpts1, matches0)
+    inliers = pts.mask & (torch.rand(pts.mask.shape, generator=g) < 0.6)
+    back = filtered_lightglue_matches(matches0, inliers, scores)
+    assert back.matches0.dtype == torch.int64 and back.matches0.shape == matches0.shape
+    # kept matches unchanged, rejected ones -1 with score 0
+    assert ((back.matches0 == matches0) | (back.matches0 == -1)).all()
+    assert ((back.matches0 >= 0) == (back.scores > 0)).all()
+    assert torch.equal(back.scores[back.matches0 >= 0], scores[back.matches0 >= 0])
+    assert int((back.matches0 >= 0).sum()) == int(inliers.sum())
+    # converting the filtered matches0 again gives exactly the kept rows, pair by pair
+    again = matches_from_lightglue(kpts0, kpts1, back.matches0)
+    for b in range(3):
+        assert torch.equal(again.kpts0[b][again.mask[b]], pts.kpts0[b][inliers[b]])
+        assert torch.equal(again.kpts1[b][again.mask[b]], pts.kpts1[b][inliers[b]])
+    # no scores: 1 for kept matches; wider inliers (padding columns) are ignored
+    wide = torch.cat([inliers, torch.ones(3, 5, dtype=torch.bool)], 1)
+    plain = filtered_lightglue_matches(matches0, wide)
+    assert torch.equal(plain.matches0, back.matches0) and set(plain.scores.unique().tolist()) <= {0.0, 1.0}
+
+
+def test_filtered_kornia_matches_round_trip():
+    from depthguided_torch import filtered_kornia_matches, matches_from_kornia
+
+    g = torch.Generator().manual_seed(3)
+    kpts0, kpts1 = torch.rand(2, 25, 2, generator=g) * 50, torch.rand(2, 20, 2, generator=g) * 50
+    idxs = torch.stack([torch.randint(0, 25, (60,), generator=g), torch.randint(0, 20, (60,), generator=g)], 1)
+    idxs[5] = idxs[4]  # a duplicated row
+    batch_indexes = torch.randint(0, 2, (60,), generator=g)
+    batch_indexes[5] = batch_indexes[4]
+    pts = matches_from_kornia(kpts0, kpts1, idxs, batch_indexes)
+    inliers = pts.mask & (torch.rand(pts.mask.shape, generator=g) < 0.5)
+    back = filtered_kornia_matches(idxs, inliers, batch_indexes)
+    assert back.keep.shape == (60,) and int(back.keep.sum()) == int(inliers.sum())
+    assert torch.equal(back.idxs, idxs[back.keep]) and torch.equal(back.batch_indexes, batch_indexes[back.keep])
+    again = matches_from_kornia(kpts0, kpts1, back.idxs, back.batch_indexes)
+    for b in range(2):
+        assert torch.equal(again.kpts0[b][again.mask[b]], pts.kpts0[b][inliers[b]])
+        assert torch.equal(again.kpts1[b][again.mask[b]], pts.kpts1[b][inliers[b]])
+    # (K, 3) rows of match_smnn_batched give the same verdict
+    rows3 = torch.cat([batch_indexes[:, None], idxs], 1)
+    back3 = filtered_kornia_matches(rows3, inliers)
+    assert torch.equal(back3.keep, back.keep) and back3.batch_indexes is None and torch.equal(back3.idxs, rows3[back.keep])
+
+
+def test_round_trip_through_the_filter():
+    """LightGlue-style matches of a two-plane scene with outliers: the filter's verdict in matches0 form."""
+    from depthguided_torch import depth_guided_filter, filtered_lightglue_matches, matches_from_lightglue
+
+    g = torch.Generator().manual_seed(0)
+    n_true, n_false = 300, 100
+    kpts0 = torch.rand(1, n_true + n_false, 2, generator=g) * torch.tensor([600.0, 400.0])
+    kpts1 = kpts0 + torch.tensor([12.0, -3.0])
+    kpts1[0, n_true:] = torch.rand(n_false, 2, generator=g) * torch.tensor([600.0, 400.0])
+    perm = torch.randperm(n_true + n_false, generator=g)
+    matches0 = torch.full((1, 500), -1, dtype=torch.long)
+    keys1 = torch.zeros(1, n_true + n_false, 2)
+    keys1[0, perm] = kpts1[0]
+    matches0[0, : n_true + n_false] = perm
+    pts = matches_from_lightglue(torch.cat([kpts0, torch.zeros(1, 100, 2)], 1), keys1, matches0)
+    out = depth_guided_filter(pts.kpts0, pts.kpts1, mask=pts.mask, local=False, seed=0)
+    back = filtered_lightglue_matches(matches0, out.inliers)
+    kept = back.matches0[0] >= 0
+    assert kept[:n_true].float().mean() > 0.95 and kept[n_true:].float().mean() < 0.05
+    assert not kept[n_true + n_false:].any()
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda f, m: f(m, torch.ones(3, 40)), "inliers must be a .* bool"),
+    (lambda f, m: f(m, torch.ones(2, 40, dtype=torch.bool)), r"inliers must be a \(B, N\) = \(3, N\)"),
+    (lambda f, m: f(m, torch.ones(3, 2, dtype=torch.bool)), "at least"),
+    (lambda f, m: f(m.float(), torch.ones(3, 40, dtype=torch.bool)), "matches0"),
+    (lambda f, m: f(m, torch.ones(3, 40, dtype=torch.bool), torch.ones(3, 7)), "scores must be"),
+])
+def test_filtered_lightglue_matches_bad_input(call, message):
+    from depthguided_torch import InvalidInputError, filtered_lightglue_matches
+
+    _, _, _, matches0, _ = _lightglue_case()
+    with pytest.raises(InvalidInputError, match=message):
+        call(filtered_lightglue_matches, matches0)

@@ -24,4 +24,5 @@ def test_quickstart_notebook_executes(tmp_path):
     client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError if any cell errors
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
-    assert "kept" in text and "depth-guided RANSAC" in text
+    assert "kept" in text and "depth-guided RANSAC" in text and "epipolar-local MAGSAC++" in text
+    assert "kornia idxs:" in text and "matches weigh > 0.5" in text

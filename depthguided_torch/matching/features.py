@@ -24,6 +24,12 @@ Row order of matched coordinates:
     keypoint), followed by padding. So the same matches give identical tensors whichever
     converter produced them. ``N`` is the largest number of matches of any pair in the batch.
 
+The way back:
+    :func:`filtered_lightglue_matches` and :func:`filtered_kornia_matches` take the filter's
+    ``(B, N)`` inliers of those rows back to the matcher's own format: ``matches0`` with ``-1``
+    for every rejected match (its score zeroed), or kornia's ``idxs`` / ``batch_indexes`` with
+    the rejected rows dropped.
+
 Batching:
     The pairs of a batch share one image size per side: ``image0`` is ``(B, C, H0, W0)`` and
     ``image1`` is ``(B, C, H1, W1)``; the two sides may differ. For images of different sizes,
@@ -63,6 +69,9 @@ __all__ = [
     "matched_coordinates",
     "matches_from_lightglue",
     "matches_from_kornia",
+    "IndexMatches",
+    "filtered_lightglue_matches",
+    "filtered_kornia_matches",
     "extract_and_match",
 ]
 
@@ -614,6 +623,116 @@ def matches_from_kornia(
     key = idxs[:, 0] * max(m1, 1) + idxs[:, 1]
     perm, slot, n = _pad_rows(b, key, batch)
     return _scatter_matches(kpts0, kpts1, b[perm], idxs[perm, 0], idxs[perm, 1], slot, n)
+
+
+class IndexMatches(NamedTuple):
+    """kornia-style index matches after filtering (see :func:`filtered_kornia_matches`).
+
+    Shapes:
+        idxs: ``(K', 2)`` or ``(K', 3)`` the kept rows of the input ``idxs``, in their input order.
+        batch_indexes: ``(K',)`` the kept rows' pair indices (None when the input had none).
+        keep: ``(K,)`` bool, True for the input rows that were kept.
+    """
+
+    idxs: torch.Tensor
+    batch_indexes: Optional[torch.Tensor]
+    keep: torch.Tensor
+
+
+def _check_inliers(inliers: Any, batch: int, n: int) -> torch.Tensor:
+    if not isinstance(inliers, torch.Tensor) or inliers.dtype != torch.bool or inliers.ndim != 2 or inliers.shape[0] != batch:
+        raise InvalidInputError(f"inliers must be a (B, N) = ({batch}, N) bool tensor (FilterResult.inliers), got {describe(inliers)}")
+    if inliers.shape[1] < n:
+        raise InvalidInputError(
+            f"inliers must have at least {n} columns (the rows the matches converter produced), got {describe(inliers)}")
+    return inliers
+
+
+def filtered_lightglue_matches(
+    matches0: torch.Tensor, inliers: torch.Tensor, scores: Optional[torch.Tensor] = None
+) -> Matches:
+    """LightGlue's ``matches0`` with the filter's verdict: rejected matches become ``-1``.
+
+    The way back of :func:`matches_from_lightglue`: ``inliers`` is the filter's ``(B, N)`` mask of
+    the rows that function produced from the same ``matches0`` (any ``N`` at least as large;
+    extra columns are ignored).
+
+    Args:
+        matches0: ``(B, M0)`` integer, index into image 1's keypoints, ``-1`` = unmatched.
+        inliers: ``(B, N)`` bool, e.g. ``FilterResult.inliers``.
+        scores: ``(B, M0)`` float match scores (LightGlue's ``matching_scores0``); None = 1 for
+            every match.
+
+    Returns:
+        :class:`Matches` ``(matches0 (B, M0) int64, scores (B, M0))``: kept matches unchanged, the
+        rejected ones ``-1`` with score 0, unmatched rows ``-1`` with score 0. On the input's device.
+
+    Raises:
+        InvalidInputError: wrong shapes, dtypes or devices.
+    """
+    _check_index_tensor("matches0", matches0, "(B, M0)")
+    if matches0.ndim != 2:
+        raise InvalidInputError(f"matches0 must have shape (B, M0), got {describe(matches0)}")
+    matched = matches0 >= 0
+    counts = matched.sum(1)
+    n = int(counts.max()) if counts.numel() else 0
+    inliers = _check_inliers(inliers, matches0.shape[0], n)
+    check_same_device(matches0=matches0, inliers=inliers)
+    # the rows of matches_from_lightglue: per pair, the matched keypoints of image 0 in index order
+    slot = torch.cumsum(matched.long(), 1) - 1
+    kept = matched & inliers.gather(1, slot.clamp(0, max(inliers.shape[1] - 1, 0))) if inliers.shape[1] else matched & False
+    if scores is None:
+        scores = torch.ones(matches0.shape, dtype=torch.float32, device=matches0.device)
+    elif not isinstance(scores, torch.Tensor) or tuple(scores.shape) != tuple(matches0.shape) or not scores.is_floating_point():
+        raise InvalidInputError(f"scores must be a float tensor of the shape of matches0 {tuple(matches0.shape)}, got {describe(scores)}")
+    check_same_device(matches0=matches0, scores=scores)
+    return Matches(torch.where(kept, matches0.long(), -1), torch.where(kept, scores, torch.zeros_like(scores)))
+
+
+def filtered_kornia_matches(
+    idxs: torch.Tensor, inliers: torch.Tensor, batch_indexes: Optional[torch.Tensor] = None
+) -> IndexMatches:
+    """kornia's index matches with the filter's verdict: the rejected rows dropped.
+
+    The way back of :func:`matches_from_kornia` (the same ``idxs`` and ``batch_indexes``;
+    ``inliers`` is the filter's ``(B, N)`` mask of the rows that function produced).
+
+    Args:
+        idxs: ``(K, 2)`` ``(index0, index1)`` or ``(K, 3)`` ``(batch, index0, index1)`` integer.
+        inliers: ``(B, N)`` bool, e.g. ``FilterResult.inliers``.
+        batch_indexes: ``(K,)`` pair of each row, as given to :func:`matches_from_kornia`.
+
+    Returns:
+        :class:`IndexMatches` ``(idxs[keep], batch_indexes[keep], keep)``, rows in input order.
+
+    Raises:
+        InvalidInputError: wrong shapes, dtypes or devices.
+    """
+    _check_index_tensor("idxs", idxs, "(K, 2) or (K, 3)")
+    if idxs.ndim != 2 or idxs.shape[1] not in (2, 3):
+        raise InvalidInputError(f"idxs must have shape (K, 2) or (K, 3), got {describe(idxs)}")
+    if not isinstance(inliers, torch.Tensor) or inliers.ndim != 2:
+        raise InvalidInputError(f"inliers must be a (B, N) bool tensor (FilterResult.inliers), got {describe(inliers)}")
+    batch = inliers.shape[0]
+    rows = idxs.long()
+    if rows.shape[1] == 3:
+        b, rows = rows[:, 0], rows[:, 1:]
+    elif batch_indexes is None:
+        b = torch.zeros(rows.shape[0], dtype=torch.long, device=rows.device)
+    else:
+        _check_index_tensor("batch_indexes", batch_indexes, f"(K,) = ({rows.shape[0]},)")
+        if tuple(batch_indexes.shape) != (rows.shape[0],):
+            raise InvalidInputError(f"batch_indexes must have shape (K,) = ({rows.shape[0]},) like idxs, got {describe(batch_indexes)}")
+        b = batch_indexes.long()
+    _check_range("the pair index of idxs", b, 0, max(batch, 1), "pair indices of inliers")
+    # the same row order as matches_from_kornia: by pair, then index into kpts0, then into kpts1
+    m1 = int(rows[:, 1].max()) + 1 if rows.shape[0] else 1
+    perm, slot, n = _pad_rows(b, rows[:, 0] * m1 + rows[:, 1], batch)
+    inliers = _check_inliers(inliers, batch, n)
+    check_same_device(idxs=idxs, inliers=inliers)
+    keep = torch.zeros(rows.shape[0], dtype=torch.bool, device=idxs.device)
+    keep[perm] = inliers[b[perm], slot]
+    return IndexMatches(idxs[keep], None if batch_indexes is None else batch_indexes[keep], keep)
 
 
 def extract_and_match(

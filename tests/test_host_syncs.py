@@ -1,0 +1,122 @@
+"""Device-to-host synchronisations during a forward pass do not grow with the batch or the match count.
+
+On a GPU every ``.item()``, ``bool(tensor)``, ``nonzero`` or boolean-mask indexing is a stall; on
+the CPU this counter (a :class:`torch.overrides.TorchFunctionMode`) is how we see them. The count
+for B = 1 and B = 64 pairs, and for N = 1k and N = 20k matches, must be the same.
+"""
+
+from collections import Counter
+
+import pytest
+import torch
+from torch.overrides import TorchFunctionMode
+
+import depthguided_torch as dg
+
+#: calls whose result the host must wait for (output sizes that depend on values, or values on the host)
+SYNCING = {"item", "tolist", "numpy", "nonzero", "argwhere", "unique", "unique_consecutive", "masked_select",
+           "__bool__", "__int__", "__float__", "__index__", "bincount", "repeat_interleave"}
+
+
+class HostSyncCounter(TorchFunctionMode):
+    """Counts the calls that synchronise the device with the host, by name."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", str(func))
+        if name in SYNCING:
+            self.calls[name] += 1
+        elif name == "__getitem__" and _has_mask_index(args[1] if len(args) > 1 else None):
+            self.calls["__getitem__[mask]"] += 1
+        elif name in ("cpu", "to") and _moves_to_host(name, args, kwargs):
+            self.calls[name] += 1
+        elif name == "where" and len(args) + len(kwargs) == 1:
+            self.calls["where(cond)"] += 1
+        return func(*args, **kwargs)
+
+    @property
+    def total(self) -> int:
+        return sum(self.calls.values())
+
+
+def _has_mask_index(index) -> bool:
+    items = index if isinstance(index, tuple) else (index,)
+    return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in items)
+
+
+def _moves_to_host(name, args, kwargs) -> bool:
+    if name == "cpu":
+        return True
+    target = kwargs.get("device", args[1] if len(args) > 1 else None)
+    return isinstance(target, (str, torch.device)) and torch.device(target).type == "cpu"
+
+
+def test_the_counter_sees_syncs():
+    t = torch.arange(6.0)
+    with HostSyncCounter() as c:
+        t.sum().item()
+        bool(t[0] > 0)
+        t[t > 2]
+        t.nonzero()
+        t.cpu()
+        t.to("cpu")
+        t[torch.tensor([0, 1])]  # integer indexing does not sync
+        t + 1
+    assert c.calls == Counter({"item": 1, "__bool__": 1, "__getitem__[mask]": 1, "nonzero": 1, "cpu": 1, "to": 1})
+
+
+def _stereo_pairs(batch: int, n: int, seed: int = 0, outliers: float = 0.3):
+    """Random rigid scenes seen by two cameras: ``(B, N, 2)`` matches, per-point depths, 30 % outliers."""
+    g = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    X = torch.rand(batch, n, 3, generator=g) * torch.tensor([8.0, 6.0, 6.0]) - torch.tensor([4.0, 3.0, -6.0])
+    angle = 0.05
+    R = torch.tensor([[1, 0, 0], [0, torch.cos(torch.tensor(angle)), -torch.sin(torch.tensor(angle))],
+                      [0, torch.sin(torch.tensor(angle)), torch.cos(torch.tensor(angle))]])
+    t = torch.tensor([0.6, 0.05, 0.1])
+    x0 = X @ K.T
+    X1 = X @ R.T + t
+    x1 = X1 @ K.T
+    k0, k1 = x0[..., :2] / x0[..., 2:], x1[..., :2] / x1[..., 2:]
+    wrong = torch.rand(batch, n, generator=g) < outliers
+    k1 = torch.where(wrong[..., None], torch.rand(batch, n, 2, generator=g) * torch.tensor([640.0, 480.0]), k1)
+    k0 = k0 + 0.3 * torch.randn(k0.shape, generator=g)
+    k1 = k1 + 0.3 * torch.randn(k1.shape, generator=g)
+    return k0, k1, X[..., 2], X1[..., 2], wrong
+
+
+def _count(fn) -> Counter:
+    with HostSyncCounter() as c:
+        fn()
+    return c.calls
+
+
+@pytest.mark.slow
+def test_epipolar_local_syncs_do_not_grow_with_batch_or_matches():
+    counts = {}
+    for batch, n in ((1, 1000), (64, 1000), (1, 20000)):
+        k0, k1, d0, d1, _ = _stereo_pairs(batch, n)
+        flt = dg.DepthGuidedFilter(strategy="epipolar_local", method="magsac++", seed=0)
+        counts[(batch, n)] = _count(lambda: flt(k0, k1, point_depth0=d0, point_depth1=d1))
+    base = counts[(1, 1000)]
+    assert sum(base.values()) > 0  # the counter sees the filter's (bounded) syncs
+    for key, calls in counts.items():
+        assert calls == base, f"host syncs for B, N = {key}: {dict(calls)}; for B = 1, N = 1000: {dict(base)}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", dg.METHODS)
+def test_fit_homographies_syncs_do_not_grow_with_batch_or_rows(method):
+    from homography_cases import make_problems
+
+    counts = {}
+    for problems, rows in ((1, 1000), (64, 1000), (1, 20000)):
+        src, dst, _, _ = make_problems(problems, rows, seed=0)
+        counts[(problems, rows)] = _count(lambda: dg.fit_homographies(src.float(), dst.float(), method=method, seed=0))
+    base = counts[(1, 1000)]
+    for key, calls in counts.items():
+        assert calls == base, f"{method}: host syncs for P, K = {key}: {dict(calls)}; for P = 1, K = 1000: {dict(base)}"

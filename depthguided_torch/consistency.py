@@ -30,6 +30,7 @@ class LocalResiduals(NamedTuple):
             (how far the local model extrapolates).
         neighbours: ``(B, N, k)`` long, the neighbours' indices (pass them back as
             ``neighbours=`` to fit another local model on the same neighbourhoods).
+        err_sq: ``err`` squared, summed axis by axis (smooth at 0, for gradients).
     """
 
     err: torch.Tensor
@@ -37,28 +38,246 @@ class LocalResiduals(NamedTuple):
     enough: torch.Tensor
     radius: torch.Tensor
     neighbours: torch.Tensor
+    err_sq: Optional[torch.Tensor] = None
 
 
-def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 1024) -> torch.Tensor:
-    """``k`` nearest valid neighbours (excluding the point itself) of every point.
+_BIG = 2**62  # an index that is never a point (empty candidate slot)
+
+
+def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared Euclidean distance over the last dim, summed dimension by dimension in a fixed
+    order (exactly reproducible, unlike ``torch.cdist``'s matrix-product form)."""
+    d = a - b
+    out = d[..., 0] * d[..., 0]
+    for j in range(1, d.shape[-1]):
+        out = out + d[..., j] * d[..., j]
+    return out
+
+
+def _select_k(d2: torch.Tensor, cand: torch.Tensor, k: int):
+    """The ``k`` smallest ``(d2, cand)`` pairs of every row, lexicographically (ties of ``d2`` go to
+    the lower index ``cand``); empty slots have ``cand = _BIG`` and ``d2 = inf``.
+
+    Args:
+        d2: ``(Q, M)`` float; cand: ``(Q, M)`` long, distinct per row (M >= k).
+
+    Returns:
+        ``(idx, d2)``, each ``(Q, k)``, in ascending order.
+    """
+    vals, pos = torch.topk(d2, k, dim=1, largest=False, sorted=True)
+    vk = vals[:, -1:]
+    n_less = (d2 < vk).sum(1, keepdim=True)  # all of them are among the top k
+    # the slots from n_less on go to the entries equal to the k-th value, lowest index first
+    eq = torch.topk(torch.where(d2 == vk, cand, torch.full_like(cand, _BIG)), k, dim=1, largest=False, sorted=True).values
+    slot = torch.arange(k, device=d2.device)[None]
+    take_eq = slot >= n_less
+    idx = torch.where(take_eq, eq.gather(1, (slot - n_less).clamp_min(0)), cand.gather(1, pos))
+    val = torch.where(take_eq, vk.expand_as(vals), vals)
+    # order ties inside the top k by index too: sort by index, then stably by distance
+    by_idx = torch.argsort(idx, dim=1)
+    idx, val = idx.gather(1, by_idx), val.gather(1, by_idx)
+    by_val = torch.argsort(val, dim=1, stable=True)
+    return idx.gather(1, by_val), val.gather(1, by_val)
+
+
+def _knn_brute(points, valid, k, qb, qi, budget):
+    """Exact kNN of the queries ``(qb, qi)`` (flat) by chunked brute force over all rows of their
+    problem (see :func:`knn_indices`); ``(Q, k)``."""
+    B, N, _ = points.shape
+    out = torch.zeros(qb.shape[0], k, dtype=torch.long, device=points.device)
+    inf = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
+    cols = torch.arange(N, device=points.device)
+    step = max(1, budget // max(N, 1))
+    for start in range(0, qb.shape[0], step):  # memory O(step * N)
+        b, i = qb[start : start + step], qi[start : start + step]
+        d2 = _sq_dist(points[b, i][:, None, :], points[b])
+        d2 = torch.where(valid[b] & (i[:, None] != cols[None]), d2, inf)
+        out[start : start + b.shape[0]] = _select_k(d2, cols[None].expand(b.shape[0], -1), k)[0]
+    return out
+
+
+def _plan_groups(total_cpu: torch.Tensor, budget: int):
+    """Queries sorted by candidate count, in groups of similar width: ``(order slice, width,
+    candidates)`` on the host (``total_cpu`` is already there)."""
+    order = torch.argsort(total_cpu, stable=True)
+    sizes = total_cpu[order]
+    width = torch.pow(2.0, torch.ceil(torch.log2(sizes.double().clamp_min(16)))).long()  # power-of-2 classes
+    cls, per = torch.unique_consecutive(width, return_counts=True)
+    groups, start = [], 0
+    for w, c in zip(cls.tolist(), per.tolist()):
+        step = max(1, budget // w)
+        for a in range(start, start + c, step):
+            e = min(a + step, start + c)
+            groups.append((order[a:e], int(sizes[e - 1]), int(sizes[a:e].sum())))
+        start += c
+    return groups
+
+
+def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=4, quantile=0.5):
+    """Exact kNN with a uniform grid per problem, batched over problems.
+
+    Every problem gets a cell size near the distance of its points' ``k``-th neighbour (the
+    ``quantile`` of ``samples`` brute-force queries); a dense table over the problem's bounding
+    box (or a sorted list of its occupied cells where that table would be large) holds the
+    valid points of every cell, and the candidates of a query are those of the ``3^D`` cells
+    around its own. The result is exact where the ``k``-th candidate is closer than the border of
+    those cells; the other queries are repeated with twice the cell size, and after ``rounds``
+    by brute force over their problem. Problems with at most ``k`` valid points are solved by
+    brute force on their valid points and first rows. A constant number of host syncs per
+    round, whatever ``B`` and ``N``; memory ``O(N k)``.
+    """
+    B, N, D = points.shape
+    device, dtype = points.device, points.dtype
+    inf = torch.tensor(float("inf"), dtype=dtype, device=device)
+    out = torch.zeros(B, N, k, dtype=torch.long, device=device)
+    n_valid = valid.sum(1)
+    big_pairs = n_valid > k
+    x64 = points.to(torch.float64)
+
+    # --- problems with at most k valid points: their valid points, then the first rows
+    small = (~big_pairs)[:, None] & queries
+    order_v = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # valid first, by index
+    qb, qi = torch.nonzero(small, as_tuple=True)
+    if qb.numel():
+        C = min(N, 2 * k + 2)
+        cc = torch.sort(order_v[:, :C], dim=1).values[qb]  # index order, so that index ties match
+        d2 = _sq_dist(points[qb, qi][:, None, :], points[qb[:, None], cc])
+        d2 = torch.where(valid[qb[:, None], cc] & (cc != qi[:, None]), d2, inf)
+        out[qb, qi] = _select_k(d2, cc, k)[0]
+
+    # --- the grid, for the other problems
+    qmask = big_pairs[:, None] & queries
+    todo_b, todo_i = torch.nonzero(qmask, as_tuple=True)
+    if todo_b.numel() == 0:
+        return out
+    pts_mask = big_pairs[:, None] & valid
+    # cell size: a quantile of the k-th neighbour distance of `samples` valid points per problem
+    S = samples
+    rank = ((torch.arange(S, device=device, dtype=torch.float64) + 0.5)[None] * n_valid[:, None].double() / S).long()
+    sidx = order_v.gather(1, rank.clamp(max=N - 1))  # (B, S) valid rows
+    d2s = _sq_dist(x64.gather(1, sidx[..., None].expand(-1, -1, D))[:, :, None, :], x64[:, None, :, :])  # (B, S, N)
+    d2s = torch.where(valid[:, None, :] & (sidx[..., None] != torch.arange(N, device=device)), d2s, torch.full_like(d2s, float("inf")))
+    kth = torch.topk(d2s, min(k, N), dim=-1, largest=False).values[..., -1].sqrt()
+    kth = torch.where(torch.isfinite(kth), kth, torch.zeros_like(kth))
+    cell = torch.quantile(kth, quantile, dim=1)
+    use = (pts_mask | qmask)[..., None]
+    lo = torch.where(use, x64, torch.full_like(x64, float("inf"))).amin(1)  # (B, D)
+    hi = torch.where(use, x64, torch.full_like(x64, -float("inf"))).amax(1)
+    lo = torch.where(big_pairs[:, None], lo, torch.zeros_like(lo))
+    hi = torch.where(big_pairs[:, None], hi, torch.zeros_like(hi))
+    extent = (hi - lo).amax(1)
+    cell = torch.maximum(cell, extent / 2048.0).clamp_min(1e-300)  # at most 2048 cells per axis
+    margin = 1e-9 * (lo.abs().amax(1) + hi.abs().amax(1) + extent + 1.0)
+    offsets = torch.cartesian_prod(*[torch.arange(-1, 2, device=device)] * D).reshape(-1, D)  # (3^D, D)
+    O = offsets.shape[0]
+
+    pb, pi = torch.nonzero(pts_mask, as_tuple=True)  # grid points (flat, by (pair, row))
+    for rnd in range(rounds + 1):
+        if todo_b.numel() == 0:
+            break
+        if rnd == rounds:  # brute force over the rest
+            out[todo_b, todo_i] = _knn_brute(points, valid, k, todo_b, todo_i, budget)
+            break
+        s = cell * (2.0**rnd)
+        # cells per axis, with a border of one cell either side (and one for rounding)
+        G = (torch.floor((hi - lo) / s[:, None]).long() + 4) * big_pairs[:, None]  # (B, D)
+        ncell = G.prod(1)
+        base = torch.cumsum(ncell, 0) - ncell
+        strides = torch.flip(torch.cumprod(torch.flip(torch.cat([G[:, 1:], torch.ones_like(G[:, :1])], 1), [1]), 1), [1])
+        stats = torch.stack([ncell.sum(), torch.tensor(pb.numel(), device=device)]).cpu()  # host sync (one per round)
+        dense = int(stats[0]) <= 8 * int(stats[1]) + 4096
+
+        def cells(b, i):
+            return (torch.floor((x64[b, i] - lo[b]) / s[b][:, None]).long() + 1).clamp(min=torch.zeros_like(G[b]), max=G[b] - 1)
+
+        def key(b, c):
+            return base[b] + (c * strides[b]).sum(-1)
+
+        pkey = key(pb, cells(pb, pi))
+        pkey_sorted, perm = torch.sort(pkey, stable=True)
+        sorted_row = pi[perm]
+        sorted_pts = points[pb[perm], sorted_row]
+        qc = cells(todo_b, todo_i)  # (Q, D)
+        nkey = key(todo_b[:, None], qc[:, None, :] + offsets[None])  # (Q, 3^D); in range thanks to the border
+        if dense:
+            counts = torch.zeros(int(stats[0]), dtype=torch.long, device=device).index_add_(0, pkey, torch.ones_like(pkey))
+            starts = torch.cumsum(counts, 0) - counts
+            cnt, st = counts[nkey], starts[nkey]
+        else:
+            ukeys, counts = torch.unique_consecutive(pkey_sorted, return_counts=True)
+            starts = torch.cumsum(counts, 0) - counts
+            at = torch.searchsorted(ukeys, nkey).clamp(max=ukeys.numel() - 1)
+            hit = ukeys[at] == nkey
+            cnt = torch.where(hit, counts[at], torch.zeros_like(at))
+            st = torch.where(hit, starts[at], torch.zeros_like(at))
+        total = cnt.sum(1)
+        # distance from the query to the border of its 3^D block, in every axis
+        xq = x64[todo_b, todo_i]
+        lo_q, s_q = lo[todo_b], s[todo_b][:, None]
+        low = lo_q + (qc - 2).double() * s_q  # cell c covers [lo + (c - 1) s, lo + c s)
+        high = lo_q + (qc + 1).double() * s_q
+        cover = torch.minimum(xq - low, high - xq).amin(1) - margin[todo_b]
+        ok_all = torch.zeros(todo_b.shape[0], dtype=torch.bool, device=device)
+        for sel, width, T in _plan_groups(total.cpu(), budget):
+            sel = sel.to(device)
+            Qg, M = sel.shape[0], max(width, k)
+            cg = cnt[sel].reshape(-1)
+            seg = torch.repeat_interleave(torch.arange(Qg * O, device=device), cg, output_size=T)
+            t = torch.arange(T, device=device)
+            spos = st[sel].reshape(-1)[seg] + t - (torch.cumsum(cg, 0) - cg)[seg]
+            q_local = seg // O
+            tot = total[sel]
+            slot = t - (torch.cumsum(tot, 0) - tot)[q_local]
+            qb_, qi_ = todo_b[sel], todo_i[sel]
+            row = sorted_row[spos]
+            d2 = _sq_dist(points[qb_, qi_][q_local], sorted_pts[spos])
+            d2 = torch.where(row != qi_[q_local], d2, inf)
+            d2_pad = torch.full((Qg, M), float("inf"), dtype=dtype, device=device).index_put_((q_local, slot), d2)
+            cand = torch.full((Qg, M), _BIG, dtype=torch.long, device=device).index_put_((q_local, slot), row)
+            idx, val = _select_k(d2_pad, cand, k)
+            r = cover[sel]
+            ok = (val[:, -1].to(torch.float64) < (r * r)) & (r > 0)
+            out[qb_, qi_] = torch.where(ok[:, None], idx, out[qb_, qi_])
+            ok_all[sel] = ok
+        todo_b, todo_i = todo_b[~ok_all], todo_i[~ok_all]
+    return out
+
+
+def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 1024, *,
+                queries: Optional[torch.Tensor] = None, method: str = "grid", budget: int = 2**22) -> torch.Tensor:
+    """``k`` nearest valid neighbours (excluding the point itself) of every point, exactly.
+
+    The result is the first ``k`` of a stable sort of the squared distances (summed axis by
+    axis, :func:`_sq_dist`) where invalid rows and the point itself count as infinitely far:
+    ascending distance, ties to the lower index; a point with fewer than ``k`` valid neighbours
+    gets them first, then the lowest-index invalid rows (or itself).
 
     Args:
         points: ``(B, N, D)``; valid: ``(B, N)``.
+        chunk: unused (kept for compatibility).
+        queries: ``(B, N)`` bool, the rows to answer (default all); other rows get index 0.
+        method: ``"grid"`` (a uniform grid per problem, memory ``O(N k)``) or ``"brute"``
+            (chunked brute force, ``O(N^2)`` work).
+        budget: elements of the largest temporary ``(queries, candidates)`` tensor.
 
     Returns:
-        ``(B, N, k)`` long (rows with fewer than ``k`` valid neighbours repeat the farthest one).
+        ``(B, N, min(k, max(N - 1, 1)))`` long (``(B, 0, k)`` for ``N = 0``).
     """
     B, N, _ = points.shape
-    out = []
-    big = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
-    for start in range(0, N, chunk):
-        q = points[:, start : start + chunk]
-        d2 = torch.cdist(q, points).pow(2)
-        d2 = torch.where(valid[:, None, :], d2, big)
-        rows = torch.arange(start, start + q.shape[1], device=points.device)
-        d2[:, torch.arange(q.shape[1], device=points.device), rows] = big  # not itself
-        out.append(torch.topk(d2, min(k, max(N - 1, 1)), dim=-1, largest=False).indices)
-    return torch.cat(out, 1) if out else torch.zeros(B, 0, k, dtype=torch.long, device=points.device)
+    if N == 0:
+        return torch.zeros(B, 0, k, dtype=torch.long, device=points.device)
+    k = min(k, max(N - 1, 1))
+    queries = torch.ones(B, N, dtype=torch.bool, device=points.device) if queries is None else queries
+    if N == 1:
+        return torch.zeros(B, 1, 1, dtype=torch.long, device=points.device)
+    if method == "brute":
+        out = torch.zeros(B, N, k, dtype=torch.long, device=points.device)
+        qb, qi = torch.nonzero(queries, as_tuple=True)
+        out[qb, qi] = _knn_brute(points, valid, k, qb, qi, budget)
+        return out
+    if method != "grid":
+        raise ValueError(f"method must be 'grid' or 'brute', got {method!r}")
+    return _knn_grid(points, valid, k, queries, budget)
 
 
 def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Tensor, k: int = 20) -> torch.Tensor:
@@ -67,19 +286,23 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     ``kNN_0(i)`` are the ``k`` matches nearest to match ``i`` in image 0, ``kNN_1(i)`` those
     nearest in image 1. A true match keeps its true neighbours close in both images; a false
     match's two neighbourhoods share about ``k^2 / N`` matches by chance. Matches with a few
-    shared neighbours are good seeds for a robust fit when the inlier ratio is low.
+    shared neighbours are good seeds for a robust fit when the inlier ratio is low. Only the
+    real rows are computed (padding costs nothing).
 
     Returns:
         ``(B, N)`` long (0 on padding).
     """
     B, N, _ = kpts0.shape
+    shared = torch.zeros(B, N, dtype=torch.long, device=kpts0.device)
     if N < 2:
-        return torch.zeros(B, N, dtype=torch.long, device=kpts0.device)
-    n0 = knn_indices(kpts0.double(), mask, k)
-    n1 = knn_indices(kpts1.double(), mask, k)
-    valid0 = mask.gather(1, n0.reshape(B, -1)).reshape(n0.shape)
-    shared = ((n0[..., :, None] == n1[..., None, :]) & valid0[..., :, None]).sum((-1, -2))
-    return torch.where(mask, shared, torch.zeros_like(shared))
+        return shared
+    n0 = knn_indices(kpts0.double(), mask, k, queries=mask)
+    n1 = knn_indices(kpts1.double(), mask, k, queries=mask)
+    qb, qi = torch.nonzero(mask, as_tuple=True)
+    a, b = n0[qb, qi], n1[qb, qi]  # (Q, k)
+    valid0 = mask[qb[:, None], a]
+    shared[qb, qi] = ((a[:, :, None] == b[:, None, :]) & valid0[:, :, None]).sum((-1, -2))
+    return shared
 
 
 def _affine_fit(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor, ridge: float = 1.0) -> torch.Tensor:
@@ -105,6 +328,7 @@ def local_affine_residuals(
     k: int = 16,
     regress_on: Optional[torch.Tensor] = None,
     neighbours: Optional[torch.Tensor] = None,
+    queries: Optional[torch.Tensor] = None,
 ) -> LocalResiduals:
     """Transfer error of every match to the local motion of its neighbours.
 
@@ -112,36 +336,50 @@ def local_affine_residuals(
     affine map from ``regress_on`` (default ``kpts0``; pass ``(x, y, d)`` for the plane plus
     parallax form: in a rigid scene the displacement is affine in position plus a term in
     depth) to ``kpts1`` by least squares, refitted on the better half of the neighbours.
-    ``neighbours`` (from an earlier call's result) skips the neighbour search.
+    ``neighbours`` (from an earlier call's result) skips the neighbour search. ``queries``
+    ``(B, N)`` bool: the matches to judge (default all); the others get ``err = inf``,
+    ``spread = radius = 0``, ``enough = False`` and neighbour index 0, at no cost.
 
     Returns:
         :class:`LocalResiduals`.
     """
     B, N, _ = kpts0.shape
+    device = kpts0.device
+    queries = torch.ones(B, N, dtype=torch.bool, device=device) if queries is None else queries
     x1 = kpts1.double()
     reg = (kpts0 if regress_on is None else regress_on).double()
     feats = features.double()
-    nn = knn_indices(feats, candidates, k) if neighbours is None else neighbours  # (B, N, k)
+    nn = knn_indices(feats, candidates, k, queries=queries) if neighbours is None else neighbours  # (B, N, k)
     kk = nn.shape[-1]
+    qb, qi = torch.nonzero(queries, as_tuple=True)  # the rows to judge, flat
+    nq = nn[qb, qi]  # (Q, k)
 
     def gather(t):
-        return t.gather(1, nn.reshape(B, -1)[..., None].expand(-1, -1, t.shape[-1])).reshape(B, N, kk, t.shape[-1])
+        return t[qb[:, None], nq]  # (Q, k, C)
 
     # regressors relative to the query match: its prediction is the fitted intercept
-    n0, n1 = gather(reg) - reg[:, :, None, :], gather(x1)
-    radius = (gather(feats) - feats[:, :, None, :]).norm(dim=-1).median(-1).values
-    nvalid = candidates.gather(1, nn.reshape(B, -1)).reshape(B, N, kk).double()
+    r_q, f_q, x1_q = reg[qb, qi], feats[qb, qi], x1[qb, qi]
+    n0, n1 = gather(reg) - r_q[:, None, :], gather(x1)
+    radius = (gather(feats) - f_q[:, None, :]).norm(dim=-1).median(-1).values if kk else f_q.new_zeros(len(qb))
+    nvalid = candidates[qb[:, None], nq].double()
     w = nvalid
     for _ in range(2):  # fit, then refit on the better half of the neighbours
         T = _affine_fit(n0, n1, w)
         res = (torch.cat([n0, torch.ones_like(n0[..., :1])], -1) @ T - n1).norm(dim=-1)
         res_valid = torch.where(w > 0, res, torch.full_like(res, float("inf")))
-        med = res_valid.median(-1, keepdim=True).values
+        med = res_valid.median(-1, keepdim=True).values if kk else res_valid[..., :1]
         w = nvalid * (res <= 2.0 * med + 1e-9).double()
-    pred = T[..., -1, :]
-    err = (pred - x1).norm(dim=-1)
-    spread = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0)
-    return LocalResiduals(err, spread, w.sum(-1) >= 4, radius, nn)
+    diff = T[..., -1, :] - x1_q
+    err_q = diff.norm(dim=-1)
+    spread_q = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0) if kk \
+        else err_q.new_zeros(len(qb))
+
+    def scatter(v, fill):
+        full = torch.full((B, N), fill, dtype=v.dtype, device=device)
+        return full.index_put((qb, qi), v)
+
+    return LocalResiduals(scatter(err_q, float("inf")), scatter(spread_q, 0.0), scatter(w.sum(-1) >= 4, False),
+                          scatter(radius, 0.0), nn, scatter(diff.square().sum(-1), float("inf")))
 
 
 def local_affine_consistency(

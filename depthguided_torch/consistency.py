@@ -97,8 +97,13 @@ def _knn_brute(points, valid, k, qb, qi, budget):
 
 
 def _plan_groups(total_cpu: torch.Tensor, budget: int):
-    """Queries sorted by candidate count, in groups of similar width: ``(order slice, width,
-    candidates)`` on the host (``total_cpu`` is already there)."""
+    """Queries in groups of similar candidate counts: ``(indices, width, candidates)`` on the host
+    (``total_cpu`` is already there). One group where padding all to the widest costs at most
+    twice the candidates; else sorted by count, in power-of-2 width classes."""
+    Q = total_cpu.numel()
+    T, top = int(total_cpu.sum()), int(total_cpu.max())
+    if Q * top <= 2 * T + 4096 and Q * top <= budget:
+        return [(torch.arange(Q), top, T)]
     order = torch.argsort(total_cpu, stable=True)
     sizes = total_cpu[order]
     width = torch.pow(2.0, torch.ceil(torch.log2(sizes.double().clamp_min(16)))).long()  # power-of-2 classes
@@ -113,7 +118,20 @@ def _plan_groups(total_cpu: torch.Tensor, budget: int):
     return groups
 
 
-def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=4, quantile=0.5):
+_OFFSETS = {}
+
+
+def _block_offsets(D: int, device) -> torch.Tensor:
+    """``(3^D, D)`` long, the cell offsets of a 3^D block."""
+    key = (D, str(device))
+    if key not in _OFFSETS:
+        import itertools
+
+        _OFFSETS[key] = torch.tensor(list(itertools.product((-1, 0, 1), repeat=D)), dtype=torch.long, device=device)
+    return _OFFSETS[key]
+
+
+def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=0.75):
     """Exact kNN with a uniform grid per problem, batched over problems.
 
     Every problem gets a cell size near the distance of its points' ``k``-th neighbour (the
@@ -168,7 +186,7 @@ def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=4, quantile=
     extent = (hi - lo).amax(1)
     cell = torch.maximum(cell, extent / 2048.0).clamp_min(1e-300)  # at most 2048 cells per axis
     margin = 1e-9 * (lo.abs().amax(1) + hi.abs().amax(1) + extent + 1.0)
-    offsets = torch.cartesian_prod(*[torch.arange(-1, 2, device=device)] * D).reshape(-1, D)  # (3^D, D)
+    offsets = _block_offsets(D, device)  # (3^D, D)
     O = offsets.shape[0]
 
     pb, pi = torch.nonzero(pts_mask, as_tuple=True)  # grid points (flat, by (pair, row))
@@ -296,8 +314,8 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     shared = torch.zeros(B, N, dtype=torch.long, device=kpts0.device)
     if N < 2:
         return shared
-    n0 = knn_indices(kpts0.double(), mask, k, queries=mask)
-    n1 = knn_indices(kpts1.double(), mask, k, queries=mask)
+    both = knn_indices(torch.cat([kpts0, kpts1], 0).double(), mask.repeat(2, 1), k, queries=mask.repeat(2, 1))  # one call
+    n0, n1 = both[:B], both[B:]
     qb, qi = torch.nonzero(mask, as_tuple=True)
     a, b = n0[qb, qi], n1[qb, qi]  # (Q, k)
     valid0 = mask[qb[:, None], a]

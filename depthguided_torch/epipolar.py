@@ -78,12 +78,56 @@ def fit_fundamentals(
     """Robust fundamental matrices of ``P`` problems ``(P, K, 2)`` at once (see module doc).
 
     ``threshold`` is on the Sampson distance in pixels. Problems with fewer than 8 real rows
-    fail (``success=False``, zero ``F``, no inliers).
+    fail (``success=False``, zero ``F``, no inliers). Problems of very different sizes are fitted
+    in blocks of similar size on their compacted real rows (a ragged batch is not padded to its
+    largest problem); a problem's result does not depend on the rest of the batch.
     """
     if not isinstance(src, torch.Tensor) or src.ndim != 3 or src.shape[-1] != 2 or src.shape != getattr(dst, "shape", None):
         raise InvalidInputError(f"src and dst must be tensors of the same shape (P, K, 2), got {describe(src)} and {describe(dst)}")
     check_positive("threshold", threshold)
     seed = _resolve_seed(seed)
+    P, K, _ = src.shape
+    device = src.device
+    dtype = torch.float64 if src.dtype == torch.float64 else torch.float32
+    mask = torch.ones(P, K, dtype=torch.bool, device=device) if mask is None else mask
+    kw = dict(threshold=threshold, confidence=confidence, max_iters=max_iters, seed=seed, chunk=chunk)
+    n_cpu = mask.sum(-1).cpu()  # one host sync: the block plan
+    blocks = _plan_blocks(n_cpu)
+    if len(blocks) == 1 and len(blocks[0][0]) == P and blocks[0][1] == K:
+        return _fit_block(src, dst, mask, **kw)
+    F = torch.zeros(P, 3, 3, dtype=dtype, device=device)
+    inl = torch.zeros(P, K, dtype=torch.bool, device=device)
+    success = torch.zeros(P, dtype=torch.bool, device=device)
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)  # real rows first, in order
+    for ids, width in blocks:
+        ids = ids.to(device)
+        rows = order[ids, :width]
+        at = (ids[:, None].expand_as(rows), rows)
+        part = _fit_block(src[at], dst[at], mask[at], **kw)
+        F = F.index_put((ids,), part.F.to(dtype))
+        inl[at] = part.inliers
+        success[ids] = part.success
+    return FundamentalFit(F, inl, inl.sum(-1), success)
+
+
+def _plan_blocks(n_cpu: torch.Tensor):
+    """Problems with at least 8 rows in blocks of similar size: ``(ids, width)`` (host tensors)."""
+    ids = torch.nonzero(n_cpu >= 8)[:, 0]
+    if ids.numel() == 0:
+        return []
+    order = ids[torch.argsort(n_cpu[ids], stable=True)]
+    sizes = n_cpu[order]
+    # a new block where the size more than doubles (vectorised: size classes by log2)
+    cls = torch.floor(torch.log2(sizes.double() / float(sizes[0]))).long()
+    _, per = torch.unique_consecutive(cls, return_counts=True)
+    blocks, start = [], 0
+    for c in per.tolist():
+        blocks.append((order[start : start + c], int(sizes[start + c - 1])))
+        start += c
+    return blocks
+
+
+def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk) -> FundamentalFit:
     P, K, _ = src.shape
     device = src.device
     dtype = torch.float64 if src.dtype == torch.float64 else torch.float32

@@ -67,6 +67,7 @@ default_conf = {
     "extrapolation_ratio": 0.5,  # where depth is blunt, a rejected match also deviates by more than this share of its neighbourhood radius
     "consensus_k": 20,  # neighbours per image whose overlap makes a match a seed of the global fits
     "seed_shared": 2,  # shared neighbours that make a seed
+    "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
 
 
@@ -78,8 +79,14 @@ class FilterResult:
         inliers: bool, the kept matches.
         labels0, labels1: long, cluster id of every match in image 0's / image 1's clustering
             (the extra "unassigned" cluster has id ``num_clusters - 1`` when present), -1 on padding.
-        weights: soft inlier scores in ``[0, 1]`` (product of the two images' cluster-model
-            weights), differentiable w.r.t. the keypoints.
+        weights: soft inlier scores in ``[0, 1]``, differentiable w.r.t. the keypoints. ``"paper"``:
+            the product of the two images' cluster-model weights. ``"epipolar_local"``: the
+            product of a gate score and a local score, each ``1 / (1 + r^8)`` of a ratio ``r`` of
+            error to tolerance (0.5 at the tolerance): the gate's ``r`` is the smaller of the
+            Sampson distance over ``f_threshold`` and the global homography's transfer error over
+            ``threshold``, the local ``r`` the smaller over the two views of the error to the
+            neighbours' prediction over its limit; 0 on padding and where no local check ran (matches outside the epipolar gate).
+            ``weights > 0.5`` agrees with ``inliers`` except within a few per cent of a tolerance.
         inliers0, inliers1: bool, inlier of its cluster's model in image 0's / image 1's clustering.
         depth_used: whether depth guided the clustering.
         homographies: ``(P, 3, 3)`` per-cluster homographies (image 0 -> image 1).
@@ -88,6 +95,13 @@ class FilterResult:
         num_clusters: ``(B, 2)`` long, clusters per image including the unassigned one.
         timings: seconds spent in ``clustering`` (depth sampling, DBSCAN, packing) and ``fit``
             (the batched robust fit and scattering back).
+
+    With ``strategy="epipolar_local"`` and ``return_clusters=False`` (the default) the recipe's
+    clustering does not run: ``labels0``/``labels1`` are -1 everywhere, ``homographies`` is
+    ``(0, 3, 3)``, ``cluster_ids`` ``(0, 3)``, ``cluster_success`` ``(0,)``, ``num_clusters``
+    zeros ``(B, 2)``, ``inliers0``/``inliers1`` equal ``inliers`` and ``timings["clustering"]`` is
+    0. With ``return_clusters=True`` those fields (and ``inliers0``/``inliers1``) are the
+    ``"paper"`` strategy's for the same input; ``inliers`` and ``weights`` are the same either way.
     """
 
     inliers: torch.Tensor
@@ -133,6 +147,8 @@ def _check_conf(conf: dict) -> dict:
     pr = conf["planar_ratio"]
     if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1):
         raise InvalidInputError(f"planar_ratio must be None or a number in (0, 1], got {pr!r}")
+    if not isinstance(conf["return_clusters"], bool):
+        raise InvalidInputError(f"return_clusters must be a bool, got {describe(conf['return_clusters'])}")
     if not isinstance(conf["local"], bool):
         raise InvalidInputError(f"local must be a bool, got {describe(conf['local'])}")
     c = conf["confidence"]
@@ -356,15 +372,17 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        ``planar_ratio`` defaults to 0.95 without depth and is off (1.0) with depth: there the
        depth-guided check verifies the off-plane candidates itself.
 
-    The recipe's clustering still runs and fills ``labels0``/``labels1``, ``homographies`` and
-    ``cluster_ids`` of the result; the kept matches are decided by steps 1-4.
+    The recipe's clustering runs only with ``return_clusters=True`` (it fills ``labels0``/``labels1``,
+    ``homographies``, ``cluster_ids``, ...); the kept matches are decided by steps 1-4 either way.
+    ``weights`` are soft scores of steps 2 and 3 (see :class:`FilterResult`).
     """
     from .consistency import local_affine_residuals, neighbour_consensus
     from .epipolar import fit_fundamentals, sampson_distance_sq
     from .geometry import transfer_error_sq
 
-    paper_conf = {**conf, "strategy": "paper"}
-    paper = _run(paper_conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1)
+    paper = None
+    if conf["return_clusters"]:
+        paper = _run({**conf, "strategy": "paper"}, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1)
     t_cluster = time.perf_counter()
     B = kpts0.shape[0]
     thr = conf["threshold"]
@@ -387,10 +405,11 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
-    glob_weights = torch.where(seeded_h, glob2.weights[B:], glob2.weights[:B])
     epi2 = fit_fundamentals(k0x2, k1x2, fit_masks, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
-    f_inl2 = (sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double()) <= f_thr * f_thr) & real2 & epi2.success[:, None]
-    f_inl = torch.where(_best_of_two(f_inl2, B)[:, None], f_inl2[B:], f_inl2[:B])
+    f_err2 = sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double())
+    f_inl2 = (f_err2 <= f_thr * f_thr) & real2 & epi2.success[:, None]
+    seeded_f = _best_of_two(f_inl2, B)[:, None]
+    f_inl = torch.where(seeded_f, f_inl2[B:], f_inl2[:B])
 
     # 2. the epipolar gate; near-planar pairs keep the homography's inliers
     candidates = (f_inl | h_inl) & mask
@@ -408,27 +427,64 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     else:
         views = ((kpts0, kpts1, kpts0, None), (kpts1, kpts0, kpts1, None))
     k = conf["neighbors"]
-    local = [local_affine_residuals(src, dst, candidates, feats, k=k, regress_on=reg) for src, dst, feats, reg in views]
+    # only the candidates are judged (their neighbours are candidates too)
+    # both views in one call (2B problems)
+    cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
+    cand2 = candidates.repeat(2, 1)
+    halves = lambda r: [type(r)(*(f[:B] for f in r)), type(r)(*(f[B:] for f in r))]
+    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2)
+    local = halves(local2)
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
     # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
     # is blunt, a match is rejected only when it also misses by extrapolation_ratio of its
     # neighbourhood radius: isolated true matches survive, decisive outliers do not.
     slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
     if with_depth:
-        plain = [local_affine_residuals(src, dst, candidates, feats, neighbours=r.neighbours)  # same neighbourhoods
-                 for (src, dst, feats, _), r in zip(views, local)]
+        plain = halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), neighbours=local2.neighbours, queries=cand2))  # same neighbourhoods
         gain = torch.stack([_median_over(p.err, candidates) / _median_over(r.err, candidates).clamp_min(1e-9)
                             for p, r in zip(plain, local)]).mean(0)
         blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
         slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]
     consistent = torch.zeros_like(mask)
+    local_r2 = torch.full(mask.shape, float("inf"), dtype=torch.float64, device=mask.device)
     for r in local:
         limit = torch.maximum(torch.clamp(3.0 * r.spread, min=tol), slack * r.radius)
         consistent = consistent | (r.enough & (r.err < limit))
+        ratio2 = r.err_sq / limit.square().clamp_min(1e-300)
+        local_r2 = torch.minimum(local_r2, torch.where(r.enough, ratio2, torch.full_like(ratio2, float("inf"))))
     keep = consistent & candidates & mask
-    timings = {"clustering": paper.timings.get("clustering", 0.0), "fit": paper.timings.get("fit", 0.0) + time.perf_counter() - t_cluster}
-    weights = torch.where(keep, glob_weights, torch.zeros_like(glob_weights))
-    return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings)
+
+    # soft scores: the gate (Sampson distance / f_threshold, or the homography's transfer error /
+    # threshold) times the local check (error to the neighbours' prediction / its limit)
+    f_r2 = torch.where(seeded_f, f_err2[B:], f_err2[:B]) / (f_thr * f_thr)
+    f_ok = torch.where(seeded_f, epi2.success[B:, None], epi2.success[:B, None])
+    h_err2_picked = torch.where(seeded_h, h_err2[B:], h_err2[:B])
+    h_r2 = h_err2_picked / (thr * thr)
+    h_ok = torch.where(seeded_h, glob2.success[B:, None], glob2.success[:B, None])
+    inf = torch.full_like(h_r2, float("inf"))
+    h_r2 = torch.where(h_ok, h_r2, inf)
+    f_r2 = torch.where(f_ok & ~planar[:, None], f_r2, inf)
+    gate_r2 = torch.minimum(f_r2, h_r2)
+    scored = mask & torch.isfinite(gate_r2) & torch.isfinite(local_r2)
+    safe = lambda t: torch.where(scored, t, torch.zeros_like(t))  # no inf in the graph
+    soft = lambda r2: 1.0 / (1.0 + r2.square().square())  # 1 / (1 + r^8): 0.5 at the tolerance
+    weights = torch.where(scored, soft(safe(gate_r2)) * soft(safe(local_r2)), torch.zeros_like(gate_r2)).to(glob2.weights.dtype)
+
+    if mask.device.type == "cuda":
+        torch.cuda.synchronize(mask.device)
+    fit_s = time.perf_counter() - t_cluster
+    if paper is not None:
+        timings = {"clustering": paper.timings.get("clustering", 0.0), "fit": paper.timings.get("fit", 0.0) + fit_s}
+        return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings)
+    N = mask.shape[1]
+    hdtype = kpts0.dtype if kpts0.dtype == torch.float64 else torch.float32
+    no_labels = torch.full((B, N), -1, dtype=torch.long, device=mask.device)
+    return FilterResult(
+        inliers=keep, labels0=no_labels, labels1=no_labels.clone(), weights=weights, inliers0=keep.clone(), inliers1=keep.clone(),
+        depth_used=with_depth, homographies=torch.zeros(0, 3, 3, dtype=hdtype, device=mask.device),
+        cluster_ids=torch.zeros(0, 3, dtype=torch.long, device=mask.device), cluster_success=torch.zeros(0, dtype=torch.bool, device=mask.device),
+        num_clusters=torch.zeros(B, 2, dtype=torch.long, device=mask.device), timings={"clustering": 0.0, "fit": fit_s},
+    )
 
 
 def _timings(device: torch.device, t_start: float, t_cluster: float) -> Dict[str, float]:

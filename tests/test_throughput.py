@@ -1,0 +1,225 @@
+"""Throughput work on "epipolar_local" (issue 13): the exact grid kNN, ragged batches,
+``return_clusters`` and the soft weights. No timing assertions here (see benchmarks/bench_strategies.py)."""
+
+import numpy as np
+import pytest
+import torch
+
+import depthguided_torch as dg
+from depthguided_torch.consistency import _sq_dist, knn_indices, local_affine_residuals, neighbour_consensus
+from depthguided_torch.epipolar import fit_fundamentals
+
+from scenes import two_plane_scene
+
+
+def reference_knn(points, valid, k):
+    """The definition: a stable sort of the squared distances, invalid rows and the point itself infinitely far."""
+    B, N, _ = points.shape
+    d2 = _sq_dist(points[:, :, None, :], points[:, None, :, :])
+    d2 = torch.where(valid[:, None, :] & ~torch.eye(N, dtype=torch.bool)[None], d2, torch.full_like(d2, float("inf")))
+    return torch.sort(d2, dim=-1, stable=True).indices[..., : min(k, max(N - 1, 1))]
+
+
+def stereo_pair(n, outliers=0.3, seed=0, noise=0.5):
+    """A random rigid scene (slanted background, box-shaped foreground objects) seen by two
+    cameras; outliers are matched to another scene point. Per-point depth of both views."""
+    rng = np.random.default_rng(seed)
+    W, H, f = 800, 600, 700.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    m = 3 * n + 100
+    u, v = rng.uniform(0, W, m), rng.uniform(0, H, m)
+    z = 30 + 10 * u / W - 6 * v / H
+    for _ in range(3):
+        cx, cy, zb = rng.uniform(0, W), rng.uniform(0, H), rng.uniform(6, 18)
+        z = np.where((abs(u - cx) < 90) & (abs(v - cy) < 70), np.minimum(z, zb), z)
+    X = np.linalg.inv(K) @ np.stack([u, v, np.ones(m)]) * z
+    a = np.deg2rad(rng.uniform(-3, 3))
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    X1 = R @ X + np.array([-1.5, 0.1, 0.2])[:, None]
+    p = K @ X1
+    u1, v1 = p[0] / p[2], p[1] / p[2]
+    idx = np.flatnonzero((u1 >= 0) & (u1 < W) & (v1 >= 0) & (v1 < H))
+    rng.shuffle(idx)
+    n_true = int(round(n * (1 - outliers)))
+    src, other = idx[:n], idx[n : 2 * n - n_true]
+    k0 = np.stack([u[src], v[src]], 1) + rng.normal(0, noise, (n, 2))
+    k1 = np.stack([u1[src], v1[src]], 1) + rng.normal(0, noise, (n, 2))
+    d0, d1 = z[src].copy(), X1[2, src].copy()
+    k1[n_true:] = np.stack([u1[other], v1[other]], 1)
+    d1[n_true:] = X1[2, other]
+    truth = np.arange(n) < n_true
+    t = lambda x: torch.tensor(x, dtype=torch.float32)
+    return dict(kpts0=t(k0), kpts1=t(k1), depth0=t(d0), depth1=t(d1), truth=truth)
+
+
+# ----------------------------------------------------------------------------- kNN
+@pytest.mark.parametrize("kind", ["uniform", "ties", "duplicates", "density", "far"])
+@pytest.mark.parametrize("D", [2, 3])
+def test_grid_knn_equals_brute_force(kind, D):
+    g = torch.Generator().manual_seed(hash((kind, D)) % 1000)
+    B, N = 3, 300
+    pts = torch.rand(B, N, D, generator=g, dtype=torch.float64) * 400
+    if kind == "ties":  # an integer lattice: many equal distances
+        pts = torch.randint(0, 8, (B, N, D), generator=g).double() * 5
+    elif kind == "duplicates":
+        pts[:, 100:200] = pts[:, :100]
+        pts[:, 200:230] = pts[:, 5:6]
+    elif kind == "density":  # a dense blob in a sparse field: cells fit neither, retries
+        pts[:, :150] = 200 + pts[:, :150] * 0.002
+    elif kind == "far":  # a few points far from everything else: brute-force fallback
+        pts[:, :3] += 1e5
+    valid = torch.rand(B, N, generator=g) < 0.8
+    valid[1] = torch.rand(N, generator=g) < 0.03  # a nearly empty problem (fewer valid than k)
+    valid[2, :] = True
+    for k in (1, 5, 12, 20):
+        ref = reference_knn(pts, valid, k)
+        assert torch.equal(knn_indices(pts, valid, k), ref), (kind, D, k)
+        assert torch.equal(knn_indices(pts, valid, k, method="brute"), ref)
+
+
+def test_grid_knn_edge_cases():
+    empty = knn_indices(torch.zeros(2, 0, 3, dtype=torch.float64), torch.zeros(2, 0, dtype=torch.bool), 4)
+    assert empty.shape == (2, 0, 4)
+    one = knn_indices(torch.zeros(1, 1, 2, dtype=torch.float64), torch.ones(1, 1, dtype=torch.bool), 4)
+    assert one.shape == (1, 1, 1)
+    pts = torch.rand(2, 50, 2, dtype=torch.float64) * 100
+    none_valid = torch.zeros(2, 50, dtype=torch.bool)
+    assert torch.equal(knn_indices(pts, none_valid, 6), reference_knn(pts, none_valid, 6))
+    # only some rows asked: they equal the full answer, the others are 0
+    valid = torch.rand(2, 50) < 0.7
+    queries = torch.rand(2, 50) < 0.5
+    part = knn_indices(pts, valid, 6, queries=queries)
+    full = reference_knn(pts, valid, 6)
+    assert torch.equal(part[queries], full[queries]) and not part[~queries].any()
+    # float32 points, compared in float32
+    p32 = pts.float()
+    assert torch.equal(knn_indices(p32, valid, 6), reference_knn(p32, valid, 6))
+
+
+def test_neighbour_consensus_ignores_padding():
+    s = stereo_pair(400, seed=3)
+    k0, k1 = s["kpts0"][None], s["kpts1"][None]
+    full = neighbour_consensus(k0, k1, torch.ones(1, 400, dtype=torch.bool))
+    pad0, pad1 = torch.zeros(2, 700, 2), torch.zeros(2, 700, 2)
+    pad0[1, :400], pad1[1, :400] = k0[0], k1[0]
+    mask = torch.zeros(2, 700, dtype=torch.bool)
+    mask[1, :400] = True
+    padded = neighbour_consensus(pad0, pad1, mask)
+    assert torch.equal(padded[1, :400], full[0]) and not padded[0].any() and not padded[1, 400:].any()
+
+
+def test_local_residuals_of_queried_rows_equal_the_full_computation():
+    s = stereo_pair(500, seed=4)
+    x0, x1 = s["kpts0"][None].double(), s["kpts1"][None].double()
+    feats = torch.cat([x0, s["depth0"][None, :, None].double()], -1)
+    cand = torch.from_numpy(s["truth"])[None] | (torch.rand(1, 500) < 0.2)
+    full = local_affine_residuals(x0, x1, cand, feats, k=12, regress_on=feats)
+    part = local_affine_residuals(x0, x1, cand, feats, k=12, regress_on=feats, queries=cand)
+    for a, b in zip(full[:4], part[:4]):
+        assert torch.equal(a[cand], b[cand])
+    assert torch.isinf(part.err[~cand]).all() and not part.enough[~cand].any()
+
+
+# ----------------------------------------------------------------------------- ragged batches
+def _pad(pairs):
+    N = max(len(p["kpts0"]) for p in pairs)
+    B = len(pairs)
+    out = {k: torch.zeros(B, N, 2) for k in ("kpts0", "kpts1")}
+    out.update({k: torch.zeros(B, N) for k in ("depth0", "depth1")})
+    mask = torch.zeros(B, N, dtype=torch.bool)
+    for b, p in enumerate(pairs):
+        n = len(p["kpts0"])
+        for key in out:
+            out[key][b, :n] = p[key]
+        mask[b, :n] = True
+    return out, mask
+
+
+@pytest.mark.parametrize("method", ["magsac++", "ransac"])
+def test_ragged_batch_equals_one_call_per_pair(method):
+    pairs = [stereo_pair(n, seed=i) for i, n in enumerate((120, 900, 40, 350, 7))]
+    padded, mask = _pad(pairs)
+    kw = dict(strategy="epipolar_local", method=method, seed=0)
+    both = dg.depth_guided_filter(padded["kpts0"], padded["kpts1"], mask=mask, point_depth0=padded["depth0"],
+                                  point_depth1=padded["depth1"], **kw)
+    for b, p in enumerate(pairs):
+        n = len(p["kpts0"])
+        one = dg.depth_guided_filter(p["kpts0"], p["kpts1"], point_depth0=p["depth0"], point_depth1=p["depth1"], **kw)
+        assert torch.equal(one.inliers, both.inliers[b, :n]), b
+        assert torch.allclose(one.weights, both.weights[b, :n], atol=1e-5), b
+        assert not both.inliers[b, n:].any() and not both.weights[b, n:].any()
+
+
+def test_fundamental_blocks_equal_one_problem_each():
+    pairs = [stereo_pair(n, seed=10 + i) for i, n in enumerate((60, 800, 300, 5))]
+    padded, mask = _pad(pairs)
+    fit = fit_fundamentals(padded["kpts0"], padded["kpts1"], mask, threshold=1.5, seed=0)
+    for b, p in enumerate(pairs):
+        n = len(p["kpts0"])
+        one = fit_fundamentals(p["kpts0"][None], p["kpts1"][None], threshold=1.5, seed=0)
+        assert torch.equal(one.success, fit.success[b : b + 1]) and torch.equal(one.inliers[0], fit.inliers[b, :n])
+        assert torch.allclose(one.F[0], fit.F[b], atol=1e-6)
+    assert not fit.success[3]
+
+
+# ----------------------------------------------------------------------------- return_clusters
+def test_return_clusters_off_gives_shaped_empty_cluster_fields():
+    s = two_plane_scene(seed=2)
+    kw = dict(depth0=s["depth0"], depth1=s["depth1"], seed=0, method="magsac++", strategy="epipolar_local")
+    off = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw)
+    on = dg.depth_guided_filter(s["kpts0"], s["kpts1"], return_clusters=True, **kw)
+    paper = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **{**kw, "strategy": "paper"})
+    assert torch.equal(off.inliers, on.inliers) and torch.equal(off.weights, on.weights)
+    N = len(s["kpts0"])
+    assert (off.labels0 == -1).all() and (off.labels1 == -1).all() and off.labels0.shape == (N,)
+    assert off.homographies.shape == (0, 3, 3) and off.cluster_ids.shape == (0, 3) and off.cluster_success.shape == (0,)
+    assert off.num_clusters.shape == (2,) and not off.num_clusters.any()
+    assert torch.equal(off.inliers0, off.inliers) and torch.equal(off.inliers1, off.inliers) and off.depth_used
+    assert off.timings["clustering"] == 0.0
+    for f in ("labels0", "labels1", "homographies", "cluster_ids", "cluster_success", "num_clusters", "inliers0", "inliers1"):
+        assert torch.equal(getattr(on, f), getattr(paper, f)), f
+    with pytest.raises(dg.InvalidInputError, match="return_clusters"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", return_clusters=1)
+
+
+def test_return_clusters_off_batched_and_empty():
+    r = dg.depth_guided_filter(torch.zeros(3, 0, 2), torch.zeros(3, 0, 2), strategy="epipolar_local", seed=0)
+    assert r.inliers.shape == (3, 0) and r.labels0.shape == (3, 0) and r.num_clusters.shape == (3, 2)
+    assert r.weights.shape == (3, 0)
+
+
+# ----------------------------------------------------------------------------- soft weights
+def test_weights_agree_with_inliers():
+    agree = total = 0
+    for seed in range(4):
+        s = stereo_pair(1000, seed=seed)
+        for method in ("magsac++", "ransac"):
+            r = dg.depth_guided_filter(s["kpts0"], s["kpts1"], point_depth0=s["depth0"], point_depth1=s["depth1"],
+                                       strategy="epipolar_local", method=method, seed=0)
+            assert ((r.weights >= 0) & (r.weights <= 1)).all()
+            agree += int(((r.weights > 0.5) == r.inliers).sum())
+            total += r.inliers.numel()
+    s = two_plane_scene(seed=1)
+    r = dg.depth_guided_filter(s["kpts0"], s["kpts1"], s["depth0"], s["depth1"], strategy="epipolar_local", method="magsac++", seed=0)
+    agree += int(((r.weights > 0.5) == r.inliers).sum())
+    total += r.inliers.numel()
+    assert agree >= 0.99 * total, agree / total
+
+
+@pytest.mark.parametrize("method", ["magsac++", "ransac"])
+def test_weights_gradcheck(method):
+    s = stereo_pair(150, seed=5, outliers=0.2)
+    k0, k1 = s["kpts0"].double(), s["kpts1"].double()
+    d0, d1 = s["depth0"].double(), s["depth1"].double()
+    which = torch.tensor([0, 1, 2])  # perturb three matches (both coordinates, both images)
+
+    def weights(delta0, delta1):
+        a = k0.index_add(0, which, delta0)
+        b = k1.index_add(0, which, delta1)
+        return dg.depth_guided_filter(a, b, point_depth0=d0, point_depth1=d1, strategy="epipolar_local", method=method, seed=0).weights
+
+    z = torch.zeros(3, 2, dtype=torch.float64, requires_grad=True)
+    z1 = torch.zeros(3, 2, dtype=torch.float64, requires_grad=True)
+    w = weights(z, z1)
+    assert w.requires_grad and (w[which] > 0).all()
+    assert torch.autograd.gradcheck(weights, (z, z1), eps=1e-6, atol=1e-5, rtol=1e-3)

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+# this checkout's package, not whichever copy is installed (sys.path[0] is benchmarks/)
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from homography_cases import make_problems  # noqa: E402
 
 import depthguided_torch as dg  # noqa: E402

@@ -34,15 +34,16 @@ from typing import List, Optional, Tuple, Union
 import torch
 
 from .geometry import (
+    _denormalize,
+    _hartley,
+    _similarity,
     apply_transform,
-    denormalize_homography,
     homography_from_4,
     normalization_transform,
+    project,
     row_sum,
     solve_minimal,
-    transfer_error_sq,
     transfer_error_terms,
-    weighted_dlt,
 )
 from .validation import InvalidInputError, check_choice, check_positive, check_same_device, describe
 
@@ -58,6 +59,9 @@ _REFINE_ITERS = 2
 _IRLS_ITERS = 5
 _FIRST_CHUNK = 128
 _MAX_CHUNK = 1024
+#: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
+#: least 4x as many rows)
+_PRETEST_ROWS = 32
 #: best minimal models per problem that are locally optimised; the best after refinement wins
 #: (1: only the best; more candidates did not help measurably on SUIRD's hardest pair)
 _LO_CANDIDATES = 1
@@ -172,6 +176,8 @@ def magsac_loss(err2: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
     ``2 ** 2.5 / sigma_max``. ``sigma_max`` broadcasts against ``err2``."""
     s2 = sigma_max * sigma_max
     x = (err2 / (2.0 * s2)).clamp_min(1e-12)
+    # outliers take the constant: clamping keeps exp/erfc off their slow paths (huge arguments)
+    x = torch.where(x < _K2_HALF, x, torch.full_like(x, _K2_HALF))
     inlier = s2 / 2.0 * _lower_gamma_2_5(x) + err2 / 4.0 * (_upper_gamma_1_5(x) - _UPPER_K)
     outlier = s2 / 2.0 * _LOWER_K + torch.zeros_like(err2)
     return torch.where(x < _K2_HALF, inlier, outlier)
@@ -180,6 +186,7 @@ def magsac_loss(err2: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
 def magsac_weight(err2: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
     """Sigma-consensus++ weight in ``[0, 1]`` of squared residuals (0 beyond ``k * sigma_max``)."""
     x = (err2 / (2.0 * sigma_max * sigma_max)).clamp_min(1e-12)
+    x = torch.where(x < _K2_HALF, x, torch.full_like(x, _K2_HALF))  # 0 beyond (and no slow paths)
     w = (_upper_gamma_1_5(x) - _UPPER_K) / _WEIGHT_MAX
     return torch.where(x < _K2_HALF, w.clamp(0.0, 1.0), torch.zeros_like(w))
 
@@ -296,6 +303,8 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
     all_real = bool(rows_all.all())  # one host sync per block: no padding to mask in the scores
     best_score = torch.full((Pb,), -float("inf"), dtype=src.dtype, device=device)
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
+    pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
+    best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
     L = _LO_CANDIDATES
     top_score = torch.full((Pb, L), -float("inf"), dtype=src.dtype, device=device)
     top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
@@ -318,12 +327,35 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
         d4 = d.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
         Hc, good = solve_minimal(s4, d4)
         Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=device))
+        thr = thr2[act].sqrt().clamp_max(torch.finfo(s.dtype).max)  # 0 * inf = nan
+        if pretest:
+            # pre-test on a fixed subset of rows: only hypotheses with at least half the subset
+            # inliers of the best so far (a running maximum in hypothesis order, so chunking does
+            # not matter) are scored on all rows; problems with few rows score every hypothesis
+            sub = (torch.arange(_PRETEST_ROWS, device=device) * na[:, None]) // _PRETEST_ROWS  # (Pa, m)
+            gs = sub[..., None].expand(-1, -1, 2)
+            pn, pd = transfer_error_terms(Hc, s.gather(1, gs), d.gather(1, gs), den_scale=thr)
+            pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), torch.full_like(good, -1, dtype=torch.int32))
+            run_pc = torch.cummax(torch.cat([best_pc[act][:, None], pc], dim=1), dim=1).values[:, 1:]
+            keep = good & ((2 * pc >= run_pc) | (na < 4 * _PRETEST_ROWS)[:, None])
+            best_pc[act] = run_pc[:, -1]
+            kept = keep.sum(1)
+            S = int(kept.max())  # one host sync per chunk
+        else:
+            keep, S = good, C
+        if S * 4 > C * 3:  # few rejected: score the whole chunk
+            at, Hs = None, Hc
+        else:
+            at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
+            Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
         # RANSAC compares num <= den directly: the threshold scales den inside the product
-        t = thr2[act].sqrt().clamp_max(torch.finfo(s.dtype).max) if method == "ransac" else None  # 0 * inf = nan
-        num, den = transfer_error_terms(Hc, s, d, den_scale=t)
+        num, den = transfer_error_terms(Hs, s, d, den_scale=thr if method == "ransac" else None)
         score, count = _score_chunk(method, num, den, None if all_real else rows[:, None, :], sigma[act], na, table)
-        score = torch.where(good, score, torch.full_like(score, -float("inf")))
-        count = torch.where(good, count, torch.zeros_like(count))
+        if at is not None:
+            score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=device).scatter(1, at, score)
+            count = torch.zeros((Pa, C), dtype=count.dtype, device=device).scatter(1, at, count)
+        score = torch.where(keep, score, torch.full_like(score, -float("inf")))
+        count = torch.where(keep, count, torch.zeros_like(count))
         # sequential semantics: running best (previous chunks included) after every hypothesis
         prev = best_score[act]
         run_vals, run_arg = torch.cummax(torch.cat([prev[:, None], score], dim=1), dim=1)
@@ -456,17 +488,19 @@ def fit_homographies(
             cand_rows[ids] = torch.where(idx >= 0, picked, torch.full_like(picked, -1))
             drawn[ids] = it
         # --- local optimisation of the best candidates; the best refined model wins
-        winner = _select_candidate(src, dst, mask, src_n, dst_n, Ts, Td, cand_rows, n, method, threshold, chunk_budget)
+        winner = _select_candidate(src, dst, mask, cand_rows, n, method, threshold, chunk_budget)
     best_rows = cand_rows.gather(1, winner[:, None, None].expand(-1, 1, 4))[:, 0]
-    found = best_rows[:, 0] >= 0
 
-    # --- the winning model, recomputed with gradients, refined and scored in float64 pixel units
-    # (a float32 H in pixel units loses about a pixel of transfer error 1e6 px from the origin)
+    # --- the winning model, recomputed with gradients, refined and scored in float64 (normalised
+    # once; errors in pixel units: a float32 H in pixel units loses about a pixel of transfer
+    # error 1e6 px from the origin)
     f64 = torch.float64
     eye = torch.eye(3, dtype=f64, device=device).expand(P, 3, 3)
-    H = _minimal_model(src_n.to(f64), dst_n.to(f64), Ts.to(f64), Td.to(f64), best_rows, found)
-    src, dst = src.to(f64), dst.to(f64)
-    H, thr2, _, err2 = _refine(method, src, dst, mask, H, found, threshold, n)
+    system = _System(src, dst, mask)
+    Hn, found = system.minimal(best_rows, best_rows[:, 0] >= 0)
+    Hn, thr2, _, err2 = _refine(method, system, Hn, found, threshold, n)
+    H = system.pixel(Hn)
+    found = found & torch.isfinite(H).all(dim=(-1, -2))
 
     inliers = ((err2 < thr2[:, None]) if method == "magsac++" else (err2 <= thr2[:, None])) & mask & found[:, None]
     if method == "magsac++":
@@ -525,63 +559,138 @@ def _failed(P: int, K: int, dtype: torch.dtype, device: torch.device) -> Homogra
     )
 
 
-def _minimal_model(src_n, dst_n, Ts, Td, rows4, found):
-    """Pixel-space homographies of 4-row samples ``rows4 (P, 4)`` (identity where not found)."""
-    P = src_n.shape[0]
-    eye = torch.eye(3, dtype=src_n.dtype, device=src_n.device).expand(P, 3, 3)
-    g = rows4.clamp_min(0)[..., None].expand(-1, -1, 2)
-    H_n = torch.where(found[:, None, None], homography_from_4(src_n.gather(1, g), dst_n.gather(1, g)), eye)
-    H = denormalize_homography(H_n, Ts, Td)
-    return torch.where(found[:, None, None] & torch.isfinite(H).all(dim=(-1, -2), keepdim=True), H, eye)
+class _System:
+    """The refinement's view of ``P`` problems in float64, Hartley-normalised once on the real
+    rows: weighted DLTs are one product with per-row normal-matrix terms computed here, and
+    residuals are evaluated in normalised coordinates (returned in pixel units). Differentiable
+    w.r.t. ``src`` and ``dst``."""
+
+    def __init__(self, src, dst, mask):
+        f64 = torch.float64
+        m = mask.to(f64)
+        self.mask = mask
+        self.s, cs, ss = _hartley(src.to(f64), m)
+        self.d, self.cd, self.sd = _hartley(dst.to(f64), m)
+        self.Ts = _similarity(cs, ss)
+        self.inv_sd = (1.0 / self.sd)[:, None]
+        x, y = self.s.unbind(-1)
+        u, v = self.d.unbind(-1)
+        xy = x * y
+        qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, torch.ones_like(x)], dim=1)  # (P, 9, K)
+        # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
+        G = torch.cat([qq, qq * u[:, None], qq * v[:, None], qq * (u * u + v * v)[:, None]], dim=1)  # (P, 36, K)
+        # coordinates whose squares overflow float64 give non-finite terms: eigh would raise
+        self.finite = torch.isfinite(G).all(dim=(-1, -2))
+        self.G = torch.where(self.finite[:, None, None], G, torch.zeros((), dtype=f64, device=G.device))
+
+    def dlt(self, w):
+        """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
+        P = w.shape[0]
+        S = (self.G @ w.to(self.G.dtype)[..., None])[..., 0]  # (P, 36)
+        S = torch.cat([S, torch.zeros_like(S[:, :1])], dim=1)
+        M = (S[:, _M_INDEX] * _m_sign(S)).reshape(P, 9, 9)
+        M = torch.where(self.finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
+        _, vecs = torch.linalg.eigh(M)
+        Hn = vecs[..., 0].reshape(P, 3, 3)
+        ok = ((w > 0).sum(-1) >= 4) & self.finite & torch.isfinite(Hn).all(dim=(-1, -2))
+        return Hn, ok
+
+    def err2(self, Hn):
+        """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
+        diff = (project(Hn, self.s) - self.d) * self.inv_sd[..., None]
+        return diff[..., 0].square() + diff[..., 1].square()
+
+    def minimal(self, rows4, found):
+        """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
+        P = rows4.shape[0]
+        g = rows4.clamp_min(0)[..., None].expand(-1, -1, 2)
+        Hn = homography_from_4(self.s.gather(1, g), self.d.gather(1, g))
+        ok = found & torch.isfinite(Hn).all(dim=(-1, -2))
+        eye = torch.eye(3, dtype=Hn.dtype, device=Hn.device).expand(P, 3, 3)
+        return torch.where(ok[:, None, None], Hn, eye), ok
+
+    def pixel(self, Hn):
+        """``Td^-1 @ Hn @ Ts`` in pixel units (``H[2, 2] = 1`` where possible)."""
+        return _denormalize(Hn, self.Ts, self.cd, self.sd)
 
 
-def _refine(method, src, dst, mask, H, found, threshold, n):
-    """Refine models; returns ``H``, the squared inlier threshold ``(P,)``, a quality (higher
-    is better: the inlier count (RANSAC), minus the median squared error (LMedS), minus the
-    MAGSAC++ loss) and the squared errors ``(P, K)`` of the refined ``H``."""
-    P = src.shape[0]
+def _m_index():
+    """Gather map and signs of the 9x9 DLT normal matrix from the 36 block sums (+ a zero):
+    ``M = [[S1, 0, -Su], [0, S1, -Sv], [-Su, -Sv, Suv]]``."""
+    index = torch.full((9, 9), 36, dtype=torch.long)
+    sign = torch.ones(9, 9, dtype=torch.float64)
+    blocks = {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1), (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}
+    for (bi, bj), (b, sg) in blocks.items():
+        for r in range(3):
+            for c in range(3):
+                index[3 * bi + r, 3 * bj + c] = 9 * b + 3 * r + c
+                sign[3 * bi + r, 3 * bj + c] = sg
+    return index.reshape(-1), sign.reshape(-1)
+
+
+_M_INDEX, _M_SIGN = _m_index()
+_M_SIGN_CACHE = {}
+
+
+def _m_sign(S):
+    key = (S.device, S.dtype)
+    if key not in _M_SIGN_CACHE:
+        _M_SIGN_CACHE[key] = _M_SIGN.to(device=S.device, dtype=S.dtype)
+    return _M_SIGN_CACHE[key]
+
+
+def _refine(method, system, Hn, found, threshold, n, need_quality=False):
+    """Refine normalised models; returns ``Hn``, the squared inlier threshold ``(P,)`` in pixels,
+    a quality if ``need_quality`` (higher is better: the inlier count (RANSAC), minus the median
+    squared error (LMedS), minus the MAGSAC++ loss; else None) and the squared errors ``(P, K)``
+    in pixels of the refined model."""
+    P = Hn.shape[0]
+    mask = system.mask
+    err2 = system.err2(Hn)
+    f64 = err2.dtype
     if method == "magsac++":
-        t2 = _const(threshold, P, src.dtype, src.device).square()
-        H, err2 = _refit_inliers(src, dst, mask, H, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
-        H, thr2, loss, err2 = _sigma_consensus(src, dst, mask, H, found, threshold, err2)
-        return H, thr2, -loss, err2
+        t2 = _const(threshold, P, f64, err2.device).square()
+        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
+        Hn, thr2, loss, err2 = _sigma_consensus(system, Hn, err2, found, threshold)
+        return Hn, thr2, (-loss if need_quality else None), err2
     if method == "lmeds":
-        thr2 = _lmeds_threshold_sq(H, src, dst, mask, n)
+        thr2 = _lmeds_threshold_sq(err2.detach(), mask, n)
     else:
-        thr2 = _const(threshold, P, src.dtype, src.device).square()
-    H, err2 = _refit_inliers(src, dst, mask, H, found, thr2, schedule=_LO_SCHEDULE)
+        thr2 = _const(threshold, P, f64, err2.device).square()
+    Hn, err2 = _refit_inliers(system, Hn, err2, found, thr2, schedule=_LO_SCHEDULE)
+    if not need_quality:
+        return Hn, thr2, None, err2
     e = err2.detach()
     if method == "lmeds":
         e = torch.sort(torch.where(mask, e, torch.full_like(e, float("inf"))), dim=-1).values
         quality = -e.gather(1, (n // 2).clamp_max(e.shape[1] - 1)[:, None])[:, 0]
     else:
-        quality = ((e <= thr2[:, None]) & mask).sum(-1).to(src.dtype)
-    return H, thr2, torch.where(found, quality, torch.full_like(quality, -float("inf"))), err2
+        quality = ((e <= thr2[:, None]) & mask).sum(-1).to(f64)
+    return Hn, thr2, torch.where(found, quality, torch.full_like(quality, -float("inf"))), err2
 
 
-def _select_candidate(src, dst, mask, src_n, dst_n, Ts, Td, cand_rows, n, method, threshold, chunk_budget):
+def _select_candidate(src, dst, mask, cand_rows, n, method, threshold, chunk_budget):
     """Index ``(P,)`` of the candidate whose refined model is best (first on ties)."""
     P, L, _ = cand_rows.shape
     K = src.shape[1]
     if L == 1:
         return torch.zeros(P, dtype=torch.long, device=src.device)
-    quality = torch.full((P, L), -float("inf"), dtype=src.dtype, device=src.device)
+    quality = torch.full((P, L), -float("inf"), dtype=torch.float64, device=src.device)
     step = max(1, chunk_budget // max(16 * K * L, 1))
     for start in range(0, P, step):
         sl = slice(start, min(P, start + step))
         p = sl.stop - sl.start
         rep = lambda t: t[sl].repeat_interleave(L, 0)
         rows4 = cand_rows[sl].reshape(p * L, 4)
-        found = rows4[:, 0] >= 0
-        H = _minimal_model(rep(src_n), rep(dst_n), rep(Ts), rep(Td), rows4, found)
-        _, _, q, _ = _refine(method, rep(src), rep(dst), rep(mask), H, found, threshold, rep(n))
+        system = _System(rep(src), rep(dst), rep(mask))
+        Hn, found = system.minimal(rows4, rows4[:, 0] >= 0)
+        _, _, q, _ = _refine(method, system, Hn, found, threshold, rep(n), need_quality=True)
         quality[sl] = q.reshape(p, L)
     return quality.argmax(1)
 
 
-def _lmeds_threshold_sq(H, src, dst, mask, n):
+def _lmeds_threshold_sq(err2, mask, n):
     """OpenCV's LMedS inlier rule: ``sigma = 2.5 * 1.4826 * (1 + 5 / (n - 4)) * sqrt(median)``."""
-    err2 = transfer_error_sq(H, src, dst).detach()
     e = torch.sort(torch.where(mask, err2, torch.full_like(err2, float("inf"))), dim=-1).values
     med = e.gather(1, (n // 2).clamp_max(e.shape[1] - 1)[:, None])[:, 0]
     factor = 2.5 * 1.4826 * (1.0 + 5.0 / (n - 4).clamp_min(1).to(err2.dtype))
@@ -589,41 +698,56 @@ def _lmeds_threshold_sq(H, src, dst, mask, n):
     return torch.where(torch.isfinite(sigma), sigma, torch.zeros_like(sigma)) ** 2
 
 
-def _refit_inliers(src, dst, mask, H, found, thr2, schedule=()):
+def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
     """Local optimisation: re-fit on the inliers at each multiple of the threshold in
-    ``schedule``, then ``_REFINE_ITERS`` times at the threshold itself, keeping a step only if
-    the number of inliers at the threshold does not drop. Returns ``H`` and its squared errors."""
-    err2 = transfer_error_sq(H, src, dst)
-    inl = (err2 <= thr2[:, None]) & mask
+    ``schedule``, then up to ``_REFINE_ITERS`` times at the threshold itself, keeping a step only
+    if the number of inliers at the threshold does not drop. Returns ``Hn`` and its squared errors.
+
+    A re-fit at the threshold on the set it was fitted on changes nothing, so those iterations
+    stop once no problem's inlier set changed (one host sync per iteration)."""
+    mask = system.mask
+    t2 = thr2[:, None]
+    inl = (err2 <= t2) & mask
+    cnt = inl.sum(-1)
     for factor in tuple(schedule) + (1.0,) * _REFINE_ITERS:
-        fit_on = inl if factor == 1.0 else (err2 <= (factor * factor) * thr2[:, None]) & mask
-        H2, ok = weighted_dlt(src, dst, fit_on.to(src.dtype))
-        err2_new = transfer_error_sq(H2, src, dst)
-        inl2 = (err2_new <= thr2[:, None]) & mask
-        better = ok & found & (inl2.sum(-1) >= inl.sum(-1))
-        H = torch.where(better[:, None, None], H2, H)
+        fit_on = inl if factor == 1.0 else (err2 <= (factor * factor) * t2) & mask
+        H2, ok = system.dlt(fit_on)
+        err2_new = system.err2(H2)
+        inl2 = (err2_new <= t2) & mask
+        cnt2 = inl2.sum(-1)
+        better = ok & found & (cnt2 >= cnt)
+        Hn = torch.where(better[:, None, None], H2, Hn)
         err2 = torch.where(better[:, None], err2_new, err2)
         inl = torch.where(better[:, None], inl2, inl)
-    return H, err2
+        cnt = torch.where(better, cnt2, cnt)
+        # the next re-fit at the threshold would be on the set just fitted (or just rejected)
+        # for every problem: it would change nothing
+        if factor == 1.0 and torch.equal(inl, fit_on):
+            break
+    return Hn, err2
 
 
-def _sigma_consensus(src, dst, mask, H, found, threshold, err2):
-    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
-    ``err2``: squared errors of ``H``; returns ``H``, ``sigma^2``, the loss and the errors."""
-    sigma = _const(threshold, src.shape[0], src.dtype, src.device)[:, None]
-    zero = torch.zeros((), dtype=src.dtype, device=src.device)
+def _sigma_consensus(system, Hn, err2, found, threshold):
+    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops
+    (stops once no problem's step was kept: the next one would be the same). ``err2``: squared
+    errors of ``Hn``; returns ``Hn``, ``sigma^2``, the loss and the errors."""
+    mask = system.mask
+    sigma = _const(threshold, err2.shape[0], err2.dtype, err2.device)[:, None]
+    zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
 
     def total_loss(e2):
         return row_sum(torch.where(mask, magsac_loss(e2, sigma), zero))
 
-    loss = total_loss(err2)
+    loss = total_loss(err2.detach())
     for _ in range(_IRLS_ITERS):
         w = magsac_weight(err2, sigma) * mask
-        H2, ok = weighted_dlt(src, dst, w)
-        err2_new = transfer_error_sq(H2, src, dst)
-        loss2 = total_loss(err2_new)
+        H2, ok = system.dlt(w)
+        err2_new = system.err2(H2)
+        loss2 = total_loss(err2_new.detach())
         better = ok & found & (loss2 < loss)
-        H = torch.where(better[:, None, None], H2, H)
+        if not bool(better.any()):  # the next step would be the same for every problem
+            break
+        Hn = torch.where(better[:, None, None], H2, Hn)
         err2 = torch.where(better[:, None], err2_new, err2)
         loss = torch.where(better, loss2, loss)
-    return H, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2
+    return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

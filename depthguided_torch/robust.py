@@ -56,7 +56,7 @@ METHODS = ("ransac", "lmeds", "magsac++")
 MAGSAC_SIGMA_QUANTILE = 3.64
 _SQRT_PI_2 = math.sqrt(math.pi) / 2.0
 _REFINE_ITERS = 2
-_IRLS_ITERS = 5
+_IRLS_ITERS = 3
 _FIRST_CHUNK = 128
 _MAX_CHUNK = 1024
 #: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
@@ -67,6 +67,9 @@ _PRETEST_ROWS = 32
 _LO_CANDIDATES = 1
 #: local optimisation: re-fit on the inliers at these multiples of the threshold, then at 1x
 _LO_SCHEDULE = (3.0, 1.5)
+#: MAGSAC++ (sigma-consensus++ follows): a shorter schedule; more steps did not change recall or
+#: precision in benchmarks/bench_engine.py
+_LO_SCHEDULE_MAGSAC = (3.0,)
 
 
 @dataclass
@@ -260,6 +263,27 @@ def _magsac_loss_table(device, dtype) -> torch.Tensor:
     return table.to(device=device, dtype=dtype)
 
 
+def _row_features(src, dst):
+    """``(P, 9, K)`` row features ``(x, y, 1, x'x, x'y, x', y'x, y'y, y')`` of
+    :func:`~depthguided_torch.geometry.transfer_error_terms`."""
+    p = torch.cat([src, torch.ones_like(src[..., :1])], dim=-1)  # (P, K, 3)
+    return torch.cat([p, p * dst[..., :1], p * dst[..., 1:]], dim=-1).transpose(1, 2).contiguous()
+
+
+def _error_terms(H, feats, den_scale=None):
+    """:func:`~depthguided_torch.geometry.transfer_error_terms` (no autograd) on precomputed
+    :func:`_row_features`: ``num, den (P, C, K)``."""
+    P, C = H.shape[:2]
+    K = feats.shape[-1]
+    h0, h1, h2 = H.unbind(-2)  # (P, C, 3)
+    z = torch.zeros_like(h0)
+    hw = h2 if den_scale is None else h2 * den_scale[:, None, None]
+    coef = torch.cat([h0, -h2, z, h1, z, -h2, hw, z, z], dim=-1)  # (P, C, 27)
+    e = (coef.reshape(P, C * 3, 9) @ feats).reshape(P, C, 3, K)
+    eu, ev, w = e.unbind(2)
+    return eu.square_().addcmul_(ev, ev), w.square_()
+
+
 def _score_chunk(method, num, den, rows, sigma, n, table):
     """Scores (higher is better) and inlier counts ``(Pa, C)`` of a chunk of hypotheses.
 
@@ -305,6 +329,10 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
     pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
     best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
+    feats = _row_features(src, dst)  # (Pb, 9, Kb), once per block
+    if pretest:
+        sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
+        feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
     L = _LO_CANDIDATES
     top_score = torch.full((Pb, L), -float("inf"), dtype=src.dtype, device=device)
     top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
@@ -332,9 +360,7 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
             # pre-test on a fixed subset of rows: only hypotheses with at least half the subset
             # inliers of the best so far (a running maximum in hypothesis order, so chunking does
             # not matter) are scored on all rows; problems with few rows score every hypothesis
-            sub = (torch.arange(_PRETEST_ROWS, device=device) * na[:, None]) // _PRETEST_ROWS  # (Pa, m)
-            gs = sub[..., None].expand(-1, -1, 2)
-            pn, pd = transfer_error_terms(Hc, s.gather(1, gs), d.gather(1, gs), den_scale=thr)
+            pn, pd = _error_terms(Hc, feats_sub if Pa == Pb else feats_sub[act], den_scale=thr)
             pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), torch.full_like(good, -1, dtype=torch.int32))
             run_pc = torch.cummax(torch.cat([best_pc[act][:, None], pc], dim=1), dim=1).values[:, 1:]
             keep = good & ((2 * pc >= run_pc) | (na < 4 * _PRETEST_ROWS)[:, None])
@@ -349,7 +375,7 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
             at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
             Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
         # RANSAC compares num <= den directly: the threshold scales den inside the product
-        num, den = transfer_error_terms(Hs, s, d, den_scale=thr if method == "ransac" else None)
+        num, den = _error_terms(Hs, feats if Pa == Pb else feats[act], den_scale=thr if method == "ransac" else None)
         score, count = _score_chunk(method, num, den, None if all_real else rows[:, None, :], sigma[act], na, table)
         if at is not None:
             score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=device).scatter(1, at, score)
@@ -477,7 +503,7 @@ def fit_homographies(
     cand_rows = torch.full((P, L, 4), -1, dtype=torch.long, device=device)
     drawn = torch.zeros(P, dtype=torch.long, device=device)
     with torch.no_grad():
-        for ids, width in _plan_blocks(n, chunk_budget):
+        for ids, width in groups:  # one group: all problems, all rows
             rows = order[ids, :width]
             bs = src_n.detach()[ids[:, None], rows]
             bd = dst_n.detach()[ids[:, None], rows]
@@ -576,12 +602,11 @@ class _System:
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
         xy = x * y
-        qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, torch.ones_like(x)], dim=1)  # (P, 9, K)
+        one = torch.ones_like(x)
+        qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
-        G = torch.cat([qq, qq * u[:, None], qq * v[:, None], qq * (u * u + v * v)[:, None]], dim=1)  # (P, 36, K)
-        # coordinates whose squares overflow float64 give non-finite terms: eigh would raise
-        self.finite = torch.isfinite(G).all(dim=(-1, -2))
-        self.G = torch.where(self.finite[:, None, None], G, torch.zeros((), dtype=f64, device=G.device))
+        mult = torch.stack([one, u, v, u * u + v * v], dim=1)  # (P, 4, K)
+        self.G = (qq[:, None] * mult[:, :, None]).reshape(x.shape[0], 36, x.shape[1])  # (P, 36, K)
 
     def dlt(self, w):
         """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
@@ -589,10 +614,12 @@ class _System:
         S = (self.G @ w.to(self.G.dtype)[..., None])[..., 0]  # (P, 36)
         S = torch.cat([S, torch.zeros_like(S[:, :1])], dim=1)
         M = (S[:, _M_INDEX] * _m_sign(S)).reshape(P, 9, 9)
-        M = torch.where(self.finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
+        # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
+        finite = torch.isfinite(M).all(dim=(-1, -2))
+        M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
         _, vecs = torch.linalg.eigh(M)
         Hn = vecs[..., 0].reshape(P, 3, 3)
-        ok = ((w > 0).sum(-1) >= 4) & self.finite & torch.isfinite(Hn).all(dim=(-1, -2))
+        ok = ((w > 0).sum(-1) >= 4) & finite & torch.isfinite(Hn).all(dim=(-1, -2))
         return Hn, ok
 
     def err2(self, Hn):
@@ -650,7 +677,7 @@ def _refine(method, system, Hn, found, threshold, n, need_quality=False):
     f64 = err2.dtype
     if method == "magsac++":
         t2 = _const(threshold, P, f64, err2.device).square()
-        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
+        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE_MAGSAC)  # local optimisation
         Hn, thr2, loss, err2 = _sigma_consensus(system, Hn, err2, found, threshold)
         return Hn, thr2, (-loss if need_quality else None), err2
     if method == "lmeds":

@@ -13,16 +13,20 @@ How it works
    counter-based hash of ``(seed, number of real rows, hypothesis index)``: no per-problem RNG
    state, so a problem's result does not depend on which other problems share the batch or how
    the work is chunked. Samples are 4 distinct real rows; degenerate ones (collinear triples,
-   orientation flips) are rejected. Each sample is solved in closed form, every hypothesis is
-   scored on every row in one tensor op, and the per-problem adaptive stopping rule for
+   orientation flips) are rejected. Each sample is solved in closed form and pre-tested on 32
+   fixed rows of its problem (problems of at least 128 rows); only hypotheses with at least half
+   the pre-test inliers of the best so far (a running maximum in hypothesis order) are scored on
+   every row, in one tensor op for the chunk. The per-problem adaptive stopping rule for
    ``confidence`` is evaluated hypothesis by hypothesis inside the chunk (a cumulative maximum),
    so the result equals that of a sequential RANSAC loop. Finished problems leave the block.
-4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT:
-   inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively reweighted least squares
-   for MAGSAC++. The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
+4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
+   in float64 coordinates normalised once on the real rows (each DLT is one product with per-row
+   normal-matrix terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
+   reweighted least squares for MAGSAC++, both stopping early once no problem would change.
+   The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
 
-The only host synchronisations are one per chunk (which problems are still active), none per
-hypothesis.
+The only host synchronisations are two per chunk (which problems are still active, how many
+hypotheses passed the pre-test) and one per refinement step, none per hypothesis.
 """
 
 from __future__ import annotations

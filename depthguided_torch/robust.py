@@ -71,9 +71,6 @@ _PRETEST_ROWS = 32
 _LO_CANDIDATES = 1
 #: local optimisation: re-fit on the inliers at these multiples of the threshold, then at 1x
 _LO_SCHEDULE = (3.0, 1.5)
-#: MAGSAC++ (sigma-consensus++ follows): a shorter schedule; more steps did not change recall or
-#: precision in benchmarks/bench_engine.py
-_LO_SCHEDULE_MAGSAC = (3.0,)
 
 
 @dataclass
@@ -681,7 +678,7 @@ def _refine(method, system, Hn, found, threshold, n, need_quality=False):
     f64 = err2.dtype
     if method == "magsac++":
         t2 = _const(threshold, P, f64, err2.device).square()
-        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE_MAGSAC)  # local optimisation
+        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
         Hn, thr2, loss, err2 = _sigma_consensus(system, Hn, err2, found, threshold)
         return Hn, thr2, (-loss if need_quality else None), err2
     if method == "lmeds":

@@ -221,3 +221,21 @@ def test_cuda_matches_quality(method):
     assert fit.H.device.type == "cuda" and fit.inliers.device.type == "cuda"
     recall, precision = recall_precision(fit.inliers.cpu(), truth)
     assert recall >= 0.97 and precision >= 0.99
+
+
+@pytest.mark.parametrize("method", ["ransac", "magsac++"])
+def test_pretest_keeps_quality_and_chunk_independence(method, monkeypatch):
+    """The search's pre-test (hypotheses scored on all rows only if they do well on a fixed
+    subset) finds models as good as scoring every hypothesis, whatever the chunking."""
+    from depthguided_torch import robust
+
+    src, dst, truth, _ = make_problems(6, 400, outliers=0.5, noise=1.0, seed=21)
+    a = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2)
+    b = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2, chunk_budget=400 * 5)
+    assert torch.equal(a.inliers, b.inliers) and torch.equal(a.num_iterations, b.num_iterations)
+    monkeypatch.setattr(robust, "_PRETEST_ROWS", 10**6)  # pre-test off: every hypothesis scored
+    full = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2)
+    ra, pa = recall_precision(a.inliers, truth)
+    rf, pf = recall_precision(full.inliers, truth)
+    assert ra >= rf - 0.01 and pa >= pf - 0.01, (ra, pa, rf, pf)
+    assert ra >= 0.97 and pa >= 0.99

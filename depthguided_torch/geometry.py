@@ -140,14 +140,26 @@ def transfer_error_terms(
 def _triple_areas(p4: torch.Tensor) -> torch.Tensor:
     """Signed doubled areas ``(..., 4)`` of the triples (0,1,2), (0,1,3), (0,2,3), (1,2,3) of
     4-point samples ``(..., 4, 2)`` (the determinants of their homogeneous coordinates)."""
-    p0, p1, p2, p3 = p4.unbind(-2)
-    d1, d2, d3 = p1 - p0, p2 - p0, p3 - p0
-    e2, e3 = p2 - p1, p3 - p1
+    # a_t = p_j - p_i and b_t = p_k - p_i of triple t = (i, j, k), b with x and y swapped:
+    # area_t = a_x b_y - a_y b_x, the same products as four separate cross products (fewer ops)
+    f = p4.flatten(-2)  # (..., 8): x0 y0 x1 y1 ...
+    ia, ib, io, iso = _area_index(f.device)
+    prod = (f.index_select(-1, ia) - f.index_select(-1, io)) * (f.index_select(-1, ib) - f.index_select(-1, iso))
+    prod = prod.unflatten(-1, (4, 2))
+    return prod[..., 0] - prod[..., 1]
 
-    def cross(a, b):
-        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
-    return torch.stack([cross(d1, d2), cross(d1, d3), cross(d2, d3), cross(e2, e3)], dim=-1)
+_AREA_INDEX = {}
+
+
+def _area_index(device):
+    if device not in _AREA_INDEX:
+        with torch.inference_mode(False):
+            j, k, i = (1, 1, 2, 2), (2, 3, 3, 3), (0, 0, 0, 1)
+            xy = lambda pts: torch.tensor([2 * q + c for q in pts for c in (0, 1)], device=device)
+            yx = lambda pts: torch.tensor([2 * q + c for q in pts for c in (1, 0)], device=device)
+            _AREA_INDEX[device] = (xy(j), yx(k), xy(i), yx(i))
+    return _AREA_INDEX[device]
 
 
 def _sample_scale_sq(p4: torch.Tensor) -> torch.Tensor:

@@ -100,9 +100,8 @@ _M32 = 0xFFFFFFFF
 
 def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
     """``(x * c) mod 2**32`` for ``x`` in ``[0, 2**32)`` without int64 overflow."""
-    lo = x & 0xFFFF
-    hi = x >> 16
-    return (lo * c + (((hi * c) & 0xFFFF) << 16)) & _M32
+    # split the constant: x * c_lo < 2**48 and only the low 16 bits of x * c_hi count
+    return (x * (c & 0xFFFF) + (((x * (c >> 16)) & 0xFFFF) << 16)) & _M32
 
 
 def _hash32(x: torch.Tensor) -> torch.Tensor:
@@ -129,20 +128,43 @@ def _sample_indices(seed: int, n: torch.Tensor, first: int, count: int, m: int =
     """
     device = n.device
     base = _hash32(_hash32(torch.full_like(n, seed & _M32) ^ salt) ^ (n & _M32))  # (Pa,)
-    g = torch.arange(first, first + count, device=device, dtype=torch.long)
-    stream = _hash32(base[:, None] ^ _hash32(g)[None, :])  # (Pa, C)
-    salts = ((torch.arange(1, m + 1, device=device) * 0x27D4EB2F) & _M32)
+    hg, salts, ks = _sampler_constants(first, count, m, device)
+    stream = _hash32(base[:, None] ^ hg[None, :])  # (Pa, C)
     draws = _hash32(stream[..., None] ^ salts)  # (Pa, C, m)
-    r = (draws * (n[:, None, None] - torch.arange(m, device=device))) >> 32  # pick k uniform in [0, n - k)
-    picks: List[torch.Tensor] = [r[..., 0]]
+    r = ((draws * (n[:, None, None] - ks)) >> 32).unbind(-1)  # pick k uniform in [0, n - k)
+    picks: List[torch.Tensor] = [r[0]]
+    taken = [r[0]]  # the picks so far, sorted (element-wise min/max insertion)
     for k in range(1, m):
         # skip the k rows taken already: the pick is the r_k-th of the n - k rows left
-        rk = r[..., k]
-        taken = torch.sort(torch.stack(picks, dim=-1), dim=-1).values
-        for j in range(k):
-            rk = rk + (rk >= taken[..., j]).long()
+        rk = r[k]
+        for t in taken:
+            rk = rk + (rk >= t)
         picks.append(rk)
+        if k + 1 < m:
+            ins, x = [], rk
+            for t in taken:
+                ins.append(torch.minimum(t, x))
+                x = torch.maximum(t, x)
+            taken = ins + [x]
     return torch.stack(picks, dim=-1)
+
+
+_SAMPLER_CONSTANTS = {}
+
+
+def _sampler_constants(first: int, count: int, m: int, device):
+    """Hashed hypothesis indices ``(count,)``, the salts ``(m,)`` and ``0 .. m - 1`` (cached)."""
+    key = (first, count, m, device)
+    got = _SAMPLER_CONSTANTS.get(key)
+    if got is None:
+        with torch.inference_mode(False):
+            g = torch.arange(first, first + count, device=device, dtype=torch.long)
+            ks = torch.arange(m, device=device)
+            got = (_hash32(g), (ks + 1) * 0x27D4EB2F & _M32, ks)
+        if len(_SAMPLER_CONSTANTS) > 256:
+            _SAMPLER_CONSTANTS.clear()
+        _SAMPLER_CONSTANTS[key] = got
+    return got
 
 
 def _resolve_seed(seed: Union[None, int, torch.Generator]) -> int:
@@ -182,7 +204,13 @@ def magsac_loss(err2: torch.Tensor, sigma_max: torch.Tensor) -> torch.Tensor:
     x = (err2 / (2.0 * s2)).clamp_min(1e-12)
     # outliers take the constant: clamping keeps exp/erfc off their slow paths (huge arguments)
     x = torch.where(x < _K2_HALF, x, torch.full_like(x, _K2_HALF))
-    inlier = s2 / 2.0 * _lower_gamma_2_5(x) + err2 / 4.0 * (_upper_gamma_1_5(x) - _UPPER_K)
+    # _lower_gamma_2_5(x) and _upper_gamma_1_5(x) written out: one sqrt and one exp for both
+    r = x.sqrt()
+    ex = torch.exp(-x)
+    re = r * ex
+    lower = 1.5 * (_SQRT_PI_2 * torch.erf(r) - re) - x * r * ex
+    upper = re + _SQRT_PI_2 * torch.erfc(r)
+    inlier = s2 / 2.0 * lower + err2 / 4.0 * (upper - _UPPER_K)
     outlier = s2 / 2.0 * _LOWER_K + torch.zeros_like(err2)
     return torch.where(x < _K2_HALF, inlier, outlier)
 
@@ -472,6 +500,18 @@ def fit_homographies(
     mask = _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_budget)
     max_iters = min(max_iters, 2**62)  # int64 counters; more hypotheses than this are never drawn
     seed = _resolve_seed(seed)
+    if not torch.is_inference_mode_enabled() and not (torch.is_grad_enabled() and (src.requires_grad or dst.requires_grad)):
+        # nothing to differentiate: inference mode (less per-op overhead; the same arithmetic),
+        # the results cloned into normal tensors
+        with torch.inference_mode():
+            fit = _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget)
+        return HomographyFit(*(t.clone() for t in (fit.H, fit.inliers, fit.weights, fit.num_inliers, fit.success,
+                                                   fit.num_iterations)))
+    return _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget)
+
+
+def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget) -> HomographyFit:
+    """:func:`fit_homographies` on validated arguments (``mask`` a tensor, ``seed`` an int)."""
     dtype = src.dtype if src.dtype == torch.float64 else torch.float32
     P, K, _ = src.shape
     device = src.device
@@ -563,7 +603,7 @@ def _fit_in_groups(src, dst, mask, groups, dtype, kw) -> HomographyFit:
     for ids, width in groups:
         rows = order[ids, :width]
         at = (ids[:, None].expand_as(rows), rows)
-        part = fit_homographies(src[at], dst[at], mask[at], **kw)
+        part = _fit(src[at], dst[at], mask[at], **kw)
         H = H.index_put((ids,), part.H)
         weights = weights.index_put(at, part.weights)
         inliers[at] = part.inliers
@@ -614,7 +654,7 @@ class _System:
         P = w.shape[0]
         S = (self.G @ w.to(self.G.dtype)[..., None])[..., 0]  # (P, 36)
         S = torch.cat([S, torch.zeros_like(S[:, :1])], dim=1)
-        M = (S[:, _M_INDEX] * _m_sign(S)).reshape(P, 9, 9)
+        M = (S.index_select(1, _m_index(S)) * _m_sign(S)).reshape(P, 9, 9)
         # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
         finite = torch.isfinite(M).all(dim=(-1, -2))
         M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
@@ -660,10 +700,22 @@ _M_INDEX, _M_SIGN = _m_index()
 _M_SIGN_CACHE = {}
 
 
+def _m_index(S):
+    key = S.device
+    if key not in _M_INDEX_CACHE:
+        with torch.inference_mode(False):
+            _M_INDEX_CACHE[key] = _M_INDEX.to(device=S.device)
+    return _M_INDEX_CACHE[key]
+
+
+_M_INDEX_CACHE = {}
+
+
 def _m_sign(S):
     key = (S.device, S.dtype)
     if key not in _M_SIGN_CACHE:
-        _M_SIGN_CACHE[key] = _M_SIGN.to(device=S.device, dtype=S.dtype)
+        with torch.inference_mode(False):  # a normal tensor: also used by differentiable fits
+            _M_SIGN_CACHE[key] = _M_SIGN.to(device=S.device, dtype=S.dtype)
     return _M_SIGN_CACHE[key]
 
 

@@ -293,23 +293,22 @@ def _magsac_loss_table(device, dtype) -> torch.Tensor:
 
 
 def _row_features(src, dst):
-    """``(P, 9, K)`` row features ``(x, y, 1, x'x, x'y, x', y'x, y'y, y')`` of
-    :func:`~depthguided_torch.geometry.transfer_error_terms`."""
+    """``(P, 9, K)`` row features ``(x'x, x'y, x', x, y, 1, y'x, y'y, y')`` of
+    :func:`~depthguided_torch.geometry.transfer_error_terms`, ordered so that the residuals
+    ``u - x' w``, ``v - y' w`` and ``w`` use the contiguous feature windows 0-5, 3-8 and 3-5."""
     p = torch.cat([src, torch.ones_like(src[..., :1])], dim=-1)  # (P, K, 3)
-    return torch.cat([p, p * dst[..., :1], p * dst[..., 1:]], dim=-1).transpose(1, 2).contiguous()
+    return torch.cat([p * dst[..., :1], p, p * dst[..., 1:]], dim=-1).transpose(1, 2).contiguous()
 
 
 def _error_terms(H, feats, den_scale=None):
     """:func:`~depthguided_torch.geometry.transfer_error_terms` (no autograd) on precomputed
-    :func:`_row_features`: ``num, den (P, C, K)``."""
-    P, C = H.shape[:2]
-    K = feats.shape[-1]
+    :func:`_row_features`: ``num, den (P, C, K)``. Three products on the features each residual
+    uses (15 multiply-adds per hypothesis and row instead of 27 with zeros)."""
     h0, h1, h2 = H.unbind(-2)  # (P, C, 3)
-    z = torch.zeros_like(h0)
     hw = h2 if den_scale is None else h2 * den_scale[:, None, None]
-    coef = torch.cat([h0, -h2, z, h1, z, -h2, hw, z, z], dim=-1)  # (P, C, 27)
-    e = (coef.reshape(P, C * 3, 9) @ feats).reshape(P, C, 3, K)
-    eu, ev, w = e.unbind(2)
+    eu = torch.cat([-h2, h0], dim=-1) @ feats[:, 0:6]  # (P, C, K)
+    ev = torch.cat([h1, -h2], dim=-1) @ feats[:, 3:9]
+    w = hw @ feats[:, 3:6]
     return eu.square_().addcmul_(ev, ev), w.square_()
 
 

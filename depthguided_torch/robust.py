@@ -627,7 +627,7 @@ def _failed(P: int, K: int, dtype: torch.dtype, device: torch.device) -> Homogra
 
 class _System:
     """The refinement's view of ``P`` problems in float64, Hartley-normalised once on the real
-    rows: weighted DLTs are one product with per-row normal-matrix terms computed here, and
+    rows: weighted DLTs are one product of per-row normal-matrix terms computed here, and
     residuals are evaluated in normalised coordinates (returned in pixel units). Differentiable
     w.r.t. ``src`` and ``dst``."""
 
@@ -643,15 +643,16 @@ class _System:
         u, v = self.d.unbind(-1)
         xy = x * y
         one = torch.ones_like(x)
-        qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
+        self.qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
-        mult = torch.stack([one, u, v, u * u + v * v], dim=1)  # (P, 4, K)
-        self.G = (qq[:, None] * mult[:, :, None]).reshape(x.shape[0], 36, x.shape[1])  # (P, 36, K)
+        self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
     def dlt(self, w):
         """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
         P = w.shape[0]
-        S = (self.G @ w.to(self.G.dtype)[..., None])[..., 0]  # (P, 36)
+        # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
+        # product with precomputed (P, 36, K) terms)
+        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).transpose(1, 2).reshape(P, 36)
         S = torch.cat([S, torch.zeros_like(S[:, :1])], dim=1)
         M = (S.index_select(1, _m_index(S)) * _m_sign(S)).reshape(P, 9, 9)
         # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise

@@ -198,7 +198,7 @@ def main(argv=None):
 
     if not args.no_motorcycle:
         try:
-            from depthguided_torch.datasets import motorcycle_pair
+            from depthguided_torch.evaluation.datasets import motorcycle_pair
 
             p = motorcycle_pair()
             pair = dict(kpts0=np.asarray(p.kpts0, np.float32), kpts1=np.asarray(p.kpts1, np.float32),

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 import depthguided_torch as dg
-from depthguided_torch.consistency import _sq_dist, knn_indices, local_affine_residuals, neighbour_consensus
-from depthguided_torch.epipolar import fit_fundamentals
+from depthguided_torch.core.consistency import _sq_dist, knn_indices, local_affine_residuals, neighbour_consensus
+from depthguided_torch.core.epipolar import fit_fundamentals
 
 from scenes import two_plane_scene
 

@@ -20,10 +20,14 @@ How it works
    ``confidence`` is evaluated hypothesis by hypothesis inside the chunk (a cumulative maximum),
    so the result equals that of a sequential RANSAC loop. Finished problems leave the block.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
-   in float64 coordinates normalised once on the real rows (each DLT is one product with per-row
-   normal-matrix terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
+   in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
+   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
    reweighted least squares for MAGSAC++, both stopping early once no problem would change.
    The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
+
+Fits whose inputs need no gradient run in ``torch.inference_mode`` (less per-op overhead, the
+same arithmetic) and return normal tensors. The search's error terms of a chunk are three batched
+products on the row-feature windows each residual uses.
 
 The only host synchronisations are two per chunk (which problems are still active, how many
 hypotheses passed the pre-test) and one per refinement step, none per hypothesis.

@@ -14,9 +14,10 @@ How it works
    state, so a problem's result does not depend on which other problems share the batch or how
    the work is chunked. Samples are 4 distinct real rows; degenerate ones (collinear triples,
    orientation flips) are rejected. Each sample is solved in closed form and pre-tested on 32
-   fixed rows of its problem (problems of at least 128 rows); only hypotheses with at least half
-   the pre-test inliers of the best so far (a running maximum in hypothesis order) are scored on
-   every row, in one tensor op for the chunk. The per-problem adaptive stopping rule for
+   fixed rows of its problem (problems of at least 128 rows); once the best so far (a running
+   maximum in hypothesis order) has at least half of those rows as inliers, only hypotheses with
+   at least half its pre-test inliers are scored on every row, in one tensor op for the chunk
+   (below that, a 32-row count is too noisy to reject on: every hypothesis is scored). The per-problem adaptive stopping rule for
    ``confidence`` is evaluated hypothesis by hypothesis inside the chunk (a cumulative maximum),
    so the result equals that of a sequential RANSAC loop. Finished problems leave the block.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
@@ -395,7 +396,9 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
             pn, pd = _error_terms(Hc, feats_sub if Pa == Pb else feats_sub[act], den_scale=thr)
             pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), torch.full_like(good, -1, dtype=torch.int32))
             run_pc = torch.cummax(torch.cat([best_pc[act][:, None], pc], dim=1), dim=1).values[:, 1:]
-            keep = good & ((2 * pc >= run_pc) | (na < 4 * _PRETEST_ROWS)[:, None])
+            # the subset decides only once the best so far has a clear majority of it: with few
+            # inliers (SUIRD's hardest pairs: 11 %) a subset count is too noisy to reject on
+            keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | (na < 4 * _PRETEST_ROWS)[:, None])
             best_pc[act] = run_pc[:, -1]
             kept = keep.sum(1)
             S = int(kept.max())  # one host sync per chunk

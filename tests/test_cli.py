@@ -48,6 +48,18 @@ def test_filter_text_global_and_no_depth_warning(files, capsys):
     assert "global" in captured.out and "no depth given" in captured.err
 
 
+def test_filter_epipolar_local_summary(files, capsys):
+    d, s = files
+    out = d / "el.npz"
+    assert main(["filter", str(d / "m.npz"), "--out", str(out), "--depth0", str(d / "d0.npy"), "--depth1", str(d / "d1.npy"),
+                 "--strategy", "epipolar_local", "--method", "magsac++"]) == 0
+    line = capsys.readouterr().out
+    assert "(magsac++, epipolar_local, depth-guided) ->" in line and "clusters" not in line
+    with np.load(out) as z:
+        truth = s["truth"].numpy()
+        assert (z["inliers"] & truth).sum() / truth.sum() > 0.9 and (z["labels0"] == -1).all()
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

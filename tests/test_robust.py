@@ -226,7 +226,7 @@ def test_cuda_matches_quality(method):
 def test_pretest_keeps_quality_and_chunk_independence(method, monkeypatch):
     """The search's pre-test (hypotheses scored on all rows only if they do well on a fixed
     subset) finds models as good as scoring every hypothesis, whatever the chunking."""
-    from depthguided_torch import robust
+    from depthguided_torch.core import robust
 
     src, dst, truth, _ = make_problems(6, 400, outliers=0.5, noise=1.0, seed=21)
     a = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2)

@@ -94,12 +94,13 @@ def run(args) -> int:
         raise CLIError(f"cannot write --out {args.out!r}: {exc.strerror or exc}") from exc
     summary = {"matches": int(len(inl)), "kept": int(inl.sum()), "clusters0": int(out.num_clusters[0]),
                "clusters1": int(out.num_clusters[1]), "depth_used": bool(out.depth_used), "method": args.method,
-               "local": bool(args.local), "out": args.out}
+               "local": bool(args.local), "strategy": args.strategy, "out": args.out}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"kept {summary['kept']} of {summary['matches']} matches ({args.method}, "
-              f"{'depth-guided' if out.depth_used else ('2D-local' if args.local else 'global')}, "
-              f"{summary['clusters0']}/{summary['clusters1']} clusters) -> {args.out}")
+        # epipolar_local runs no clustering (FilterResult.num_clusters is 0 there)
+        clusters = "" if args.strategy != "paper" else f", {summary['clusters0']}/{summary['clusters1']} clusters"
+        print(f"kept {summary['kept']} of {summary['matches']} matches ({args.method}, {args.strategy}, "
+              f"{'depth-guided' if out.depth_used else ('2D-local' if args.local else 'global')}{clusters}) -> {args.out}")
     return 0
 

@@ -223,3 +223,10 @@ def test_weights_gradcheck(method):
     w = weights(z, z1)
     assert w.requires_grad and (w[which] > 0).all()
     assert torch.autograd.gradcheck(weights, (z, z1), eps=1e-6, atol=1e-5, rtol=1e-3)
+
+
+def test_knn_unknown_method_is_a_typed_error():
+    from depthguided_torch import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="method"):
+        knn_indices(torch.zeros(1, 5, 2), torch.ones(1, 5, dtype=torch.bool), 2, method="kdtree")

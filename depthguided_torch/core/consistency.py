@@ -16,6 +16,8 @@ from typing import NamedTuple, Optional
 
 import torch
 
+from .check import check_choice
+
 __all__ = ["knn_indices", "neighbour_consensus", "LocalResiduals", "local_affine_residuals", "local_affine_consistency"]
 
 
@@ -261,7 +263,7 @@ def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=
     return out
 
 
-def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 1024, *,
+def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, *,
                 queries: Optional[torch.Tensor] = None, method: str = "grid", budget: int = 2**22) -> torch.Tensor:
     """``k`` nearest valid neighbours (excluding the point itself) of every point, exactly.
 
@@ -272,7 +274,6 @@ def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 
 
     Args:
         points: ``(B, N, D)``; valid: ``(B, N)``.
-        chunk: unused (kept for compatibility).
         queries: ``(B, N)`` bool, the rows to answer (default all); other rows get index 0.
         method: ``"grid"`` (a uniform grid per problem, memory ``O(N k)``) or ``"brute"``
             (chunked brute force, ``O(N^2)`` work).
@@ -281,6 +282,7 @@ def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 
     Returns:
         ``(B, N, min(k, max(N - 1, 1)))`` long (``(B, 0, k)`` for ``N = 0``).
     """
+    check_choice("method", method, ("grid", "brute"))
     B, N, _ = points.shape
     if N == 0:
         return torch.zeros(B, 0, k, dtype=torch.long, device=points.device)
@@ -293,8 +295,6 @@ def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, chunk: int = 
         qb, qi = torch.nonzero(queries, as_tuple=True)
         out[qb, qi] = _knn_brute(points, valid, k, qb, qi, budget)
         return out
-    if method != "grid":
-        raise ValueError(f"method must be 'grid' or 'brute', got {method!r}")
     return _knn_grid(points, valid, k, queries, budget)
 
 

@@ -1,6 +1,8 @@
 """Throughput work on "epipolar_local" (issue 13): the exact grid kNN, ragged batches,
 ``return_clusters`` and the soft weights. No timing assertions here (see benchmarks/bench_strategies.py)."""
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -75,25 +77,29 @@ def test_grid_knn_equals_brute_force(kind, D):
         ref = reference_knn(pts, valid, k)
         assert torch.equal(knn_indices(pts, valid, k), ref), (kind, D, k)
         assert torch.equal(knn_indices(pts, valid, k, method="brute"), ref)
+        assert torch.equal(knn_indices(pts, valid, k, method="grid"), ref)
+        assert torch.equal(knn_indices(pts, valid, k, method="tree"), ref)
 
 
-def test_grid_knn_edge_cases():
-    empty = knn_indices(torch.zeros(2, 0, 3, dtype=torch.float64), torch.zeros(2, 0, dtype=torch.bool), 4)
+@pytest.mark.parametrize("method", ["tree", "grid", "brute"])
+def test_knn_edge_cases(method):
+    knn = functools.partial(knn_indices, method=method)
+    empty = knn(torch.zeros(2, 0, 3, dtype=torch.float64), torch.zeros(2, 0, dtype=torch.bool), 4)
     assert empty.shape == (2, 0, 4)
-    one = knn_indices(torch.zeros(1, 1, 2, dtype=torch.float64), torch.ones(1, 1, dtype=torch.bool), 4)
+    one = knn(torch.zeros(1, 1, 2, dtype=torch.float64), torch.ones(1, 1, dtype=torch.bool), 4)
     assert one.shape == (1, 1, 1)
     pts = torch.rand(2, 50, 2, dtype=torch.float64) * 100
     none_valid = torch.zeros(2, 50, dtype=torch.bool)
-    assert torch.equal(knn_indices(pts, none_valid, 6), reference_knn(pts, none_valid, 6))
+    assert torch.equal(knn(pts, none_valid, 6), reference_knn(pts, none_valid, 6))
     # only some rows asked: they equal the full answer, the others are 0
     valid = torch.rand(2, 50) < 0.7
     queries = torch.rand(2, 50) < 0.5
-    part = knn_indices(pts, valid, 6, queries=queries)
+    part = knn(pts, valid, 6, queries=queries)
     full = reference_knn(pts, valid, 6)
     assert torch.equal(part[queries], full[queries]) and not part[~queries].any()
     # float32 points, compared in float32
     p32 = pts.float()
-    assert torch.equal(knn_indices(p32, valid, 6), reference_knn(p32, valid, 6))
+    assert torch.equal(knn(p32, valid, 6), reference_knn(p32, valid, 6))
 
 
 def test_neighbour_consensus_ignores_padding():
@@ -229,4 +235,4 @@ def test_knn_unknown_method_is_a_typed_error():
     from depthguided_torch import InvalidInputError
 
     with pytest.raises(InvalidInputError, match="method"):
-        knn_indices(torch.zeros(1, 5, 2), torch.ones(1, 5, dtype=torch.bool), 2, method="kdtree")
+        knn_indices(torch.zeros(1, 5, 2), torch.ones(1, 5, dtype=torch.bool), 2, method="octree")

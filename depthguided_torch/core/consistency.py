@@ -16,7 +16,7 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from .check import check_choice
+from .check import InvalidInputError, check_choice
 
 __all__ = ["knn_indices", "neighbour_consensus", "LocalResiduals", "local_affine_residuals", "local_affine_consistency"]
 
@@ -54,6 +54,15 @@ def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     for j in range(1, d.shape[-1]):
         out = out + d[..., j] * d[..., j]
     return out
+
+
+def _take(t: torch.Tensor, b: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+    """``t[b, i]`` for ``t`` of shape ``(B, N, ...)`` and broadcastable long index tensors ``b``,
+    ``i``: the same values as advanced indexing through one flat ``index_select`` (2-3x faster
+    on the CPU)."""
+    B, N = t.shape[:2]
+    lin = (b * N + i) if b.dim() == i.dim() else (b.reshape(b.shape + (1,) * (i.dim() - b.dim())) * N + i)
+    return t.reshape((B * N,) + t.shape[2:]).index_select(0, lin.reshape(-1)).view(lin.shape + t.shape[2:])
 
 
 def _select_k(d2: torch.Tensor, cand: torch.Tensor, k: int):
@@ -143,6 +152,85 @@ def _block_offsets(D: int, device) -> torch.Tensor:
     return _OFFSETS[key]
 
 
+def _knn_few(points, valid, k, queries):
+    """The answer for problems with at most ``k`` valid points (their valid points, then the
+    first rows, see :func:`knn_indices`), and zeros elsewhere: ``(out, big, order_v)`` with
+    ``big`` ``(B,)`` the problems left to solve and ``order_v`` every problem's rows, valid
+    first, by index."""
+    B, N, _ = points.shape
+    out = torch.zeros(B, N, k, dtype=torch.long, device=points.device)
+    big = valid.sum(1) > k
+    order_v = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)
+    qb, qi = torch.nonzero((~big)[:, None] & queries, as_tuple=True)
+    if qb.numel():
+        C = min(N, 2 * k + 2)
+        cc = torch.sort(order_v[:, :C], dim=1).values[qb]  # index order, so that index ties match
+        d2 = _sq_dist(points[qb, qi][:, None, :], points[qb[:, None], cc])
+        d2 = torch.where(valid[qb[:, None], cc] & (cc != qi[:, None]), d2, torch.full_like(d2, float("inf")))
+        out[qb, qi] = _select_k(d2, cc, k)[0]
+    return out, big, order_v
+
+
+#: extra neighbours asked of the k-d tree beyond ``k + 1`` (the query itself may be one): room
+#: for ties and rounding at the ``k``-th distance before a query needs the exact fallback
+_TREE_SLACK = 4
+
+
+def _knn_tree(points, valid, k, queries, budget):
+    """Exact kNN with one k-d tree (``scipy.spatial.cKDTree``) over the valid points of all
+    problems, on the CPU.
+
+    The problems share one tree: problem ``b`` is shifted along the first axis by ``b`` times
+    three diameters of all points, so a point of another problem is always farther than every
+    point of the query's own. The tree proposes the ``k + 1 + _TREE_SLACK`` nearest points;
+    their distances are recomputed exactly (:func:`_sq_dist`, in the input's dtype) and the
+    first ``k`` taken in (distance, index) order. That is the exact answer wherever the farthest
+    proposal lies beyond the ``k``-th distance (so no point left out can tie or beat it); the
+    few other queries (many equal distances: lattices, duplicates) get the grid search.
+    Problems with at most ``k`` valid points are solved as in the grid search.
+    ``O(N log N)`` work, ``O(N k)`` memory, a fixed number of host reads.
+    """
+    from scipy.spatial import cKDTree
+
+    B, N, D = points.shape
+    out, big, _ = _knn_few(points, valid, k, queries)
+    pb, pi = torch.nonzero(big[:, None] & valid, as_tuple=True)  # the tree's points
+    qb, qi = torch.nonzero(big[:, None] & queries, as_tuple=True)
+    if qb.numel() == 0:
+        return out
+    x = points.detach().to(torch.float64)
+    tree_x, query_x = x[pb, pi], x[qb, qi]
+    span = torch.cat([tree_x, query_x]).aminmax(dim=0)
+    shift = 3.0 * float((span.max - span.min).norm()) + 1.0
+    tree_x[:, 0] += pb.double() * shift
+    query_x[:, 0] += qb.double() * shift
+    P = pb.numel()
+    want = min(k + 1 + _TREE_SLACK, P)
+    tree = cKDTree(tree_x.numpy(), leafsize=16, balanced_tree=False, compact_nodes=False)
+    dist, ind = tree.query(query_x.numpy(), k=want, workers=max(1, torch.get_num_threads()))
+    dist = torch.from_numpy(dist.reshape(-1, want))
+    ind = torch.from_numpy(ind.reshape(-1, want).astype("int64"))
+    found = ind < P  # cKDTree marks missing neighbours with index P
+    ind = ind.clamp(max=P - 1)
+    row = pi[ind]
+    own = found & (pb[ind] == qb[:, None]) & (row != qi[:, None])
+    d2 = _sq_dist(_take(points, qb, qi)[:, None, :].detach(), _take(points, qb, row).detach())
+    d2 = torch.where(own, d2, torch.full_like(d2, float("inf")))
+    cand = torch.where(own, row, torch.full_like(row, _BIG))
+    idx, val = _select_k(d2, cand, k)
+    # exact unless a point beyond the proposals could tie with or beat the k-th distance
+    farthest = torch.where(found, dist, torch.full_like(dist, float("inf"))).amax(1)
+    kth = val[:, -1].to(torch.float64).sqrt()
+    exact = (want == P) | (farthest > kth * (1.0 + 1e-9) + 1e-13 * (B + 1) * shift)  # rounding of the shift
+    out[qb, qi] = idx
+    redo = torch.nonzero(~exact).flatten()
+    if redo.numel():  # the grid search, exact at any number of ties
+        again = torch.zeros_like(queries).index_put_((qb[redo], qi[redo]), torch.ones_like(redo, dtype=torch.bool))
+        grid = _knn_grid(points, valid, k, again, budget)
+        out[qb[redo], qi[redo]] = grid[qb[redo], qi[redo]]
+    return out
+
+
 def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=0.75):
     """Exact kNN with a uniform grid per problem, batched over problems.
 
@@ -158,22 +246,9 @@ def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=
     """
     B, N, D = points.shape
     device, dtype = points.device, points.dtype
-    inf = torch.tensor(float("inf"), dtype=dtype, device=device)
-    out = torch.zeros(B, N, k, dtype=torch.long, device=device)
+    out, big_pairs, order_v = _knn_few(points, valid, k, queries)
     n_valid = valid.sum(1)
-    big_pairs = n_valid > k
     x64 = points.to(torch.float64)
-
-    # --- problems with at most k valid points: their valid points, then the first rows
-    small = (~big_pairs)[:, None] & queries
-    order_v = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)  # valid first, by index
-    qb, qi = torch.nonzero(small, as_tuple=True)
-    if qb.numel():
-        C = min(N, 2 * k + 2)
-        cc = torch.sort(order_v[:, :C], dim=1).values[qb]  # index order, so that index ties match
-        d2 = _sq_dist(points[qb, qi][:, None, :], points[qb[:, None], cc])
-        d2 = torch.where(valid[qb[:, None], cc] & (cc != qi[:, None]), d2, inf)
-        out[qb, qi] = _select_k(d2, cc, k)[0]
 
     # --- the grid, for the other problems
     qmask = big_pairs[:, None] & queries
@@ -291,7 +366,7 @@ def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=
 
 
 def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, *,
-                queries: Optional[torch.Tensor] = None, method: str = "grid", budget: int = 2**22) -> torch.Tensor:
+                queries: Optional[torch.Tensor] = None, method: str = "auto", budget: int = 2**22) -> torch.Tensor:
     """``k`` nearest valid neighbours (excluding the point itself) of every point, exactly.
 
     The result is the first ``k`` of a stable sort of the squared distances (summed axis by
@@ -302,14 +377,20 @@ def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, *,
     Args:
         points: ``(B, N, D)``; valid: ``(B, N)``.
         queries: ``(B, N)`` bool, the rows to answer (default all); other rows get index 0.
-        method: ``"grid"`` (a uniform grid per problem, memory ``O(N k)``) or ``"brute"``
-            (chunked brute force, ``O(N^2)`` work).
+        method: ``"auto"`` (``"tree"`` on the CPU, ``"grid"`` elsewhere), ``"tree"`` (one k-d
+            tree for all problems, CPU tensors only: the fastest there, 5-20x the grid),
+            ``"grid"`` (a uniform grid per problem, memory ``O(N k)``, any device) or
+            ``"brute"`` (chunked brute force, ``O(N^2)`` work). All give the same answer.
         budget: elements of the largest temporary ``(queries, candidates)`` tensor.
 
     Returns:
         ``(B, N, min(k, max(N - 1, 1)))`` long (``(B, 0, k)`` for ``N = 0``).
     """
-    check_choice("method", method, ("grid", "brute"))
+    check_choice("method", method, ("auto", "tree", "grid", "brute"))
+    if method == "auto":
+        method = "tree" if points.device.type == "cpu" else "grid"
+    if method == "tree" and points.device.type != "cpu":
+        raise InvalidInputError(f"method: 'tree' needs CPU tensors, got points on {points.device}")
     B, N, _ = points.shape
     if N == 0:
         return torch.zeros(B, 0, k, dtype=torch.long, device=points.device)
@@ -322,6 +403,8 @@ def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, *,
         qb, qi = torch.nonzero(queries, as_tuple=True)
         out[qb, qi] = _knn_brute(points, valid, k, qb, qi, budget)
         return out
+    if method == "tree":
+        return _knn_tree(points, valid, k, queries, budget)
     return _knn_grid(points, valid, k, queries, budget)
 
 
@@ -344,8 +427,8 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     both = knn_indices(torch.cat([kpts0, kpts1], 0).double(), mask.repeat(2, 1), k, queries=mask.repeat(2, 1))  # one call
     n0, n1 = both[:B], both[B:]
     qb, qi = torch.nonzero(mask, as_tuple=True)
-    a, b = n0[qb, qi], n1[qb, qi]  # (Q, k)
-    valid0 = mask[qb[:, None], a]
+    a, b = _take(n0, qb, qi), _take(n1, qb, qi)  # (Q, k)
+    valid0 = _take(mask, qb, a)
     shared[qb, qi] = torch.count_nonzero((a[:, :, None] == b[:, None, :]) & valid0[:, :, None], dim=(-1, -2))
     return shared
 
@@ -402,19 +485,19 @@ def local_affine_residuals(
     nn = knn_indices(feats, candidates, k, queries=queries) if neighbours is None else neighbours  # (B, N, k)
     kk = nn.shape[-1]
     qb, qi = torch.nonzero(queries, as_tuple=True)  # the rows to judge, flat
-    nq = nn[qb, qi]  # (Q, k)
+    nq = _take(nn, qb, qi)  # (Q, k)
 
     def fit_rows(qb, qi, nq):
         """err, spread, enough, radius and err_sq of the queries ``(qb, qi)`` with neighbours ``nq``."""
 
         def gather(t):
-            return t[qb[:, None], nq]  # (Q, k, C)
+            return _take(t, qb, nq)  # (Q, k, C)
 
         # regressors relative to the query match: its prediction is the fitted intercept
-        r_q, f_q, x1_q = reg[qb, qi], feats[qb, qi], x1[qb, qi]
+        r_q, f_q, x1_q = _take(reg, qb, qi), _take(feats, qb, qi), _take(x1, qb, qi)
         n0, n1 = gather(reg) - r_q[:, None, :], gather(x1)
         radius = (gather(feats) - f_q[:, None, :]).norm(dim=-1).median(-1).values if kk else f_q.new_zeros(len(qb))
-        nvalid = candidates[qb[:, None], nq].double()
+        nvalid = _take(candidates, qb, nq).double()
         w = nvalid
         for _ in range(2):  # fit, then refit on the better half of the neighbours
             T = _affine_fit(n0, n1, w)

@@ -236,3 +236,47 @@ def test_knn_unknown_method_is_a_typed_error():
 
     with pytest.raises(InvalidInputError, match="method"):
         knn_indices(torch.zeros(1, 5, 2), torch.ones(1, 5, dtype=torch.bool), 2, method="octree")
+
+
+def test_preemptive_fundamental_scoring_keeps_the_inliers(monkeypatch):
+    """Preemptive scoring (each chunk scored on 256 rows first, its best 4 on all rows) finds
+    the same inliers as scoring every hypothesis on all rows, on pairs with 30 % outliers."""
+    from depthguided_torch.core import epipolar
+
+    for n, seed in ((1500, 1), (4000, 2)):
+        p = stereo_pair(n, seed=seed)
+        k0, k1 = p["kpts0"][None], p["kpts1"][None]
+        pre = fit_fundamentals(k0, k1, threshold=1.5, seed=0)
+        monkeypatch.setattr(epipolar, "_PRESCORE_ROWS", 10**9)  # every hypothesis on all rows
+        full = fit_fundamentals(k0, k1, threshold=1.5, seed=0)
+        monkeypatch.undo()
+        assert pre.success.all() and full.success.all()
+        agree = (pre.inliers == full.inliers).double().mean()
+        assert agree > 0.995, (n, float(agree))
+        truth = torch.as_tensor(p["truth"])[None].bool()
+        assert (pre.inliers & truth).sum() >= 0.98 * truth.sum(), n
+
+
+def test_preemptive_scoring_drops_all_but_the_best_of_a_chunk():
+    """Where preemptive scoring runs, a chunk's hypotheses outside its top 4 on the 256 rows
+    count -1 and the others their inliers on all rows."""
+    from depthguided_torch.core import epipolar
+    from depthguided_torch.core.geometry import apply_transform, normalization_transform
+
+    p = stereo_pair(1200, seed=4)
+    src, dst = p["kpts0"][None].double(), p["kpts1"][None].double()
+    mask = torch.ones(1, src.shape[1], dtype=torch.bool)
+    T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
+    s, d = apply_transform(T0, src), apply_transform(T1, dst)
+    to_pixels = lambda Fn, a: T1[a].transpose(-1, -2)[:, None] @ Fn @ T0[a][:, None]
+    n = mask.sum(-1)
+    rows = torch.ones_like(mask)
+    thr2 = torch.full((1,), 1.5**2, dtype=torch.float64)
+    act = torch.zeros(1, dtype=torch.long)
+    Fc, count = epipolar._score_hypotheses(act, 0, n, 0, 64, s, d, src, dst, rows, thr2, to_pixels, torch.float64)
+    assert count.shape == (1, 64) and int((count >= 0).sum()) == epipolar._PRESCORE_KEEP
+    Fp = to_pixels(Fc, act)
+    Fp = Fp / Fp.flatten(-2).norm(dim=-1)[..., None, None]
+    all_rows = epipolar._inlier_counts(Fp, src, dst, rows, thr2)
+    kept = count >= 0
+    assert torch.equal(count[kept], all_rows[kept])

@@ -221,7 +221,9 @@ def _knn_tree(points, valid, k, queries, budget):
     # exact unless a point beyond the proposals could tie with or beat the k-th distance
     farthest = torch.where(found, dist, torch.full_like(dist, float("inf"))).amax(1)
     kth = val[:, -1].to(torch.float64).sqrt()
-    exact = (want == P) | (farthest > kth * (1.0 + 1e-9) + 1e-13 * (B + 1) * shift)  # rounding of the shift
+    # (margins: the rounding of the exact distances in their dtype, and of the tree's shift)
+    rel = 16.0 * torch.finfo(points.dtype).eps
+    exact = (want == P) | (farthest > kth * (1.0 + rel) + 1e-13 * (B + 1) * shift)
     out[qb, qi] = idx
     redo = torch.nonzero(~exact).flatten()
     if redo.numel():  # the grid search, exact at any number of ties

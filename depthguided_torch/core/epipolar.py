@@ -130,21 +130,52 @@ def _plan_blocks(n_cpu: torch.Tensor):
 #: (problem, hypothesis, row) scores per slice of a chunk at most on the CPU (see :func:`_fit_block`)
 _SCORE_ELEMENTS = 2**18
 
+#: preemptive scoring: where problems have more than twice ``_PRESCORE_ROWS`` rows, every
+#: hypothesis of a chunk is first scored on ``_PRESCORE_ROWS`` rows spread evenly over the
+#: problem's real rows, and only the ``_PRESCORE_KEEP`` best of the chunk on all rows (the
+#: others count -1): scoring costs ``C m + t K`` instead of ``C K`` per problem (3x less at
+#: 1000 rows, 13x at 20000). A hypothesis that wins on all rows but misses the chunk's top 4
+#: on 256 is rare, and the inlier refit that follows absorbs it.
+_PRESCORE_ROWS = 256
+_PRESCORE_KEEP = 4
+
+
+def _inlier_counts(Fp, src, dst, rows, thr2):
+    """Inlier counts ``(A, C)`` of pixel-space ``Fp (A, C, 3, 3)`` on ``src``/``dst (A, K, 2)``."""
+    err = sampson_distance_sq(Fp, src, dst)
+    return torch.count_nonzero((err <= thr2[:, None, None]) & rows[:, None], dim=-1)
+
 
 def _score_hypotheses(act, seed, n, done, C, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
     """Hypotheses ``done .. done + C - 1`` of the problems ``act``: normalised ``F (A, C, 3, 3)``
-    and their inlier counts ``(A, C)`` (-1 for a non-finite model)."""
+    and their inlier counts ``(A, C)`` (-1 for a non-finite model, and for the hypotheses that
+    preemptive scoring drops)."""
+    A, K = len(act), src_c.shape[1]
     idx = _sample_indices(seed, n[act], done, C, m=8, salt=0x68E31DA4)
 
     def g(pts):
-        return pts[act].gather(1, idx.reshape(len(act), -1, 1).expand(-1, -1, 2)).reshape(len(act), C, 8, 2)
+        return pts[act].gather(1, idx.reshape(A, -1, 1).expand(-1, -1, 2)).reshape(A, C, 8, 2)
 
     Fc = _eight_point(g(sc), g(dc)).to(dtype)
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
-    err = sampson_distance_sq(Fp, src_c[act], dst_c[act])
-    count = torch.count_nonzero((err <= thr2[act, None, None]) & rows[act, None], dim=-1)
-    return Fc, torch.where(torch.isfinite(Fc).all(-1).all(-1), count, torch.full_like(count, -1))
+    finite = torch.isfinite(Fc).all(-1).all(-1)
+    src_a, dst_a, rows_a, thr2_a = src_c[act], dst_c[act], rows[act], thr2[act]
+    if K <= 2 * _PRESCORE_ROWS or C <= _PRESCORE_KEEP:
+        count = _inlier_counts(Fp, src_a, dst_a, rows_a, thr2_a)
+        return Fc, torch.where(finite, count, torch.full_like(count, -1))
+    m = _PRESCORE_ROWS
+    j = torch.arange(m, device=act.device, dtype=torch.float64)
+    sub = ((j[None] + 0.5) * n[act, None].double() / m).long().clamp(max=K - 1)  # (A, m) real rows, spread evenly
+    take = lambda t: t.gather(1, sub[..., None].expand(-1, -1, t.shape[-1]))
+    pre = _inlier_counts(Fp, take(src_a), take(dst_a), rows_a.gather(1, sub), thr2_a)
+    pre = torch.where(finite, pre, torch.full_like(pre, -1))
+    top = torch.sort(pre, dim=1, descending=True, stable=True).indices[:, :_PRESCORE_KEEP]  # (A, t), ties: first
+    Ft = Fp.gather(1, top[..., None, None].expand(-1, -1, 3, 3))
+    count_t = _inlier_counts(Ft, src_a, dst_a, rows_a, thr2_a)
+    count_t = torch.where(finite.gather(1, top), count_t, torch.full_like(count_t, -1))
+    count = torch.full((A, C), -1, dtype=count_t.dtype, device=act.device).scatter(1, top, count_t)
+    return Fc, count
 
 
 def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk) -> FundamentalFit:

@@ -431,7 +431,8 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     qb, qi = torch.nonzero(mask, as_tuple=True)
     a, b = _take(n0, qb, qi), _take(n1, qb, qi)  # (Q, k)
     valid0 = _take(mask, qb, a)
-    shared[qb, qi] = torch.count_nonzero((a[:, :, None] == b[:, None, :]) & valid0[:, :, None], dim=(-1, -2))
+    # a row's neighbours are distinct, so membership of a's valid entries in b counts the shared ones
+    shared[qb, qi] = ((a[:, :, None] == b[:, None, :]).any(-1) & valid0).sum(-1)
     return shared
 
 

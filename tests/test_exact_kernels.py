@@ -66,11 +66,27 @@ def _scene(B=3, N=600, seed=0):
 def test_sliced_local_fits_equal_one_pass(monkeypatch):
     k0, k1, d, mask = _scene()
     feats = torch.cat([k0, 5 * d], -1)
-    whole = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=torch.cat([k0, d], -1), queries=mask)
+    whole = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=torch.cat([k0, d], -1), queries=mask, compare_plain=True)
     monkeypatch.setattr(consistency, "_LOCAL_ELEMENTS", 12 * 37)  # many slices, the last one partial
-    sliced = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=torch.cat([k0, d], -1), queries=mask)
+    sliced = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=torch.cat([k0, d], -1), queries=mask, compare_plain=True)
     for a, b in zip(whole, sliced):
         assert torch.equal(a, b)
+
+
+def test_compare_plain_equals_a_plain_fit_on_the_same_neighbours():
+    """``compare_plain=True`` gives exactly the ``err`` of a separate plain affine fit on the
+    same neighbourhoods, and leaves the depth model's fields as without it."""
+    k0, k1, d, mask = _scene(seed=1)
+    feats = torch.cat([k0, 5 * d], -1)
+    xyd = torch.cat([k0, d], -1)
+    both = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=xyd, queries=mask, compare_plain=True)
+    alone = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=xyd, queries=mask)
+    plain = local_affine_residuals(k0, k1, mask, feats, neighbours=both.neighbours, queries=mask)
+    assert alone.plain_err is None
+    assert torch.equal(both.plain_err, plain.err)
+    assert not torch.equal(both.plain_err[mask], both.err[mask])  # the depth term changes the fit
+    for name in ("err", "spread", "enough", "radius", "neighbours", "err_sq"):
+        assert torch.equal(getattr(both, name), getattr(alone, name)), name
 
 
 def test_sliced_fundamental_scoring_equals_one_pass(monkeypatch):

@@ -33,6 +33,8 @@ class LocalResiduals(NamedTuple):
         neighbours: ``(B, N, k)`` long, the neighbours' indices (pass them back as
             ``neighbours=`` to fit another local model on the same neighbourhoods).
         err_sq: ``err`` squared, summed axis by axis (smooth at 0, for gradients).
+        plain_err: with ``compare_plain=True``, ``err`` of a plain affine map in ``kpts0`` fitted
+            on the same neighbours the same way (what the ``regress_on`` terms gain); else None.
     """
 
     err: torch.Tensor
@@ -41,6 +43,7 @@ class LocalResiduals(NamedTuple):
     radius: torch.Tensor
     neighbours: torch.Tensor
     err_sq: Optional[torch.Tensor] = None
+    plain_err: Optional[torch.Tensor] = None
 
 
 _BIG = 2**62  # an index that is never a point (empty candidate slot)
@@ -455,6 +458,23 @@ def _affine_fit(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor, ridge: floa
 _LOCAL_ELEMENTS = 2**15
 
 
+def _local_fit(n0: torch.Tensor, n1: torch.Tensor, nvalid: torch.Tensor, x1_q: torch.Tensor):
+    """The local model of queries with regressors ``n0 (Q, k, D)`` (relative to the query) and
+    targets ``n1 (Q, k, 2)`` of their neighbours (``nvalid`` the real ones): least squares, then
+    refitted on the better half of the neighbours. Returns ``(diff, res, w)``: the prediction
+    minus ``x1_q``, the neighbours' residuals and weights of the refit."""
+    kk = n0.shape[1]
+    A = torch.cat([n0, torch.ones_like(n0[..., :1])], -1)
+    w = nvalid
+    for _ in range(2):  # fit, then refit on the better half of the neighbours
+        T = _affine_fit(n0, n1, w)
+        res = (A @ T - n1).norm(dim=-1)
+        res_valid = torch.where(w > 0, res, torch.full_like(res, float("inf")))
+        med = res_valid.median(-1, keepdim=True).values if kk else res_valid[..., :1]
+        w = nvalid * (res <= 2.0 * med + 1e-9).double()
+    return T[..., -1, :] - x1_q, res, w
+
+
 def local_affine_residuals(
     kpts0: torch.Tensor,
     kpts1: torch.Tensor,
@@ -465,6 +485,7 @@ def local_affine_residuals(
     regress_on: Optional[torch.Tensor] = None,
     neighbours: Optional[torch.Tensor] = None,
     queries: Optional[torch.Tensor] = None,
+    compare_plain: bool = False,
 ) -> LocalResiduals:
     """Transfer error of every match to the local motion of its neighbours.
 
@@ -475,6 +496,8 @@ def local_affine_residuals(
     ``neighbours`` (from an earlier call's result) skips the neighbour search. ``queries``
     ``(B, N)`` bool: the matches to judge (default all); the others get ``err = inf``,
     ``spread = radius = 0``, ``enough = False`` and neighbour index 0, at no cost.
+    ``compare_plain=True`` also fits the plain affine map in ``kpts0`` on the same
+    neighbourhoods (``plain_err``), sharing the neighbour search and gathers.
 
     Returns:
         :class:`LocalResiduals`.
@@ -483,7 +506,8 @@ def local_affine_residuals(
     device = kpts0.device
     queries = torch.ones(B, N, dtype=torch.bool, device=device) if queries is None else queries
     x1 = kpts1.double()
-    reg = (kpts0 if regress_on is None else regress_on).double()
+    x0 = kpts0.double()
+    reg = x0 if regress_on is None else regress_on.double()
     feats = features.double()
     nn = knn_indices(feats, candidates, k, queries=queries) if neighbours is None else neighbours  # (B, N, k)
     kk = nn.shape[-1]
@@ -491,41 +515,39 @@ def local_affine_residuals(
     nq = _take(nn, qb, qi)  # (Q, k)
 
     def fit_rows(qb, qi, nq):
-        """err, spread, enough, radius and err_sq of the queries ``(qb, qi)`` with neighbours ``nq``."""
+        """err, spread, enough, radius, err_sq (and the plain model's err) of the queries
+        ``(qb, qi)`` with neighbours ``nq``."""
 
         def gather(t):
             return _take(t, qb, nq)  # (Q, k, C)
 
         # regressors relative to the query match: its prediction is the fitted intercept
-        r_q, f_q, x1_q = _take(reg, qb, qi), _take(feats, qb, qi), _take(x1, qb, qi)
-        n0, n1 = gather(reg) - r_q[:, None, :], gather(x1)
+        f_q, x1_q = _take(feats, qb, qi), _take(x1, qb, qi)
+        n1 = gather(x1)
         radius = (gather(feats) - f_q[:, None, :]).norm(dim=-1).median(-1).values if kk else f_q.new_zeros(len(qb))
         nvalid = _take(candidates, qb, nq).double()
-        w = nvalid
-        for _ in range(2):  # fit, then refit on the better half of the neighbours
-            T = _affine_fit(n0, n1, w)
-            res = (torch.cat([n0, torch.ones_like(n0[..., :1])], -1) @ T - n1).norm(dim=-1)
-            res_valid = torch.where(w > 0, res, torch.full_like(res, float("inf")))
-            med = res_valid.median(-1, keepdim=True).values if kk else res_valid[..., :1]
-            w = nvalid * (res <= 2.0 * med + 1e-9).double()
-        diff = T[..., -1, :] - x1_q
+        diff, res, w = _local_fit(gather(reg) - _take(reg, qb, qi)[:, None, :], n1, nvalid, x1_q)
         err_q = diff.norm(dim=-1)
         spread_q = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0) if kk \
             else err_q.new_zeros(len(qb))
-        return err_q, spread_q, w.sum(-1) >= 4, radius, diff.square().sum(-1)
+        out = [err_q, spread_q, w.sum(-1) >= 4, radius, diff.square().sum(-1)]
+        if compare_plain:
+            out.append(_local_fit(gather(x0) - _take(x0, qb, qi)[:, None, :], n1, nvalid, x1_q)[0].norm(dim=-1))
+        return out
 
     # on the CPU, the queries in slices of about _LOCAL_ELEMENTS (query, neighbour) rows:
     # cache-sized temporaries; every query's numbers are its own either way
     step = max(1, _LOCAL_ELEMENTS // max(kk, 1)) if device.type == "cpu" else max(len(qb), 1)
     parts = [fit_rows(qb[a : a + step], qi[a : a + step], nq[a : a + step]) for a in range(0, max(len(qb), 1), step)]
-    err_q, spread_q, enough_q, radius, err_sq_q = parts[0] if len(parts) == 1 else [torch.cat(list(c)) for c in zip(*parts)]
+    cols = parts[0] if len(parts) == 1 else [torch.cat(list(c)) for c in zip(*parts)]
 
     def scatter(v, fill):
         full = torch.full((B, N), fill, dtype=v.dtype, device=device)
         return full.index_put((qb, qi), v)
 
-    return LocalResiduals(scatter(err_q, float("inf")), scatter(spread_q, 0.0), scatter(enough_q, False),
-                          scatter(radius, 0.0), nn, scatter(err_sq_q, float("inf")))
+    inf = float("inf")
+    return LocalResiduals(scatter(cols[0], inf), scatter(cols[1], 0.0), scatter(cols[2], False), scatter(cols[3], 0.0), nn,
+                          scatter(cols[4], inf), scatter(cols[5], inf) if compare_plain else None)
 
 
 def local_affine_consistency(

@@ -481,8 +481,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # both views in one call (2B problems)
     cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
     cand2 = candidates.repeat(2, 1)
-    halves = lambda r: [type(r)(*(f[:B] for f in r)), type(r)(*(f[B:] for f in r))]
-    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2)
+    halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
+    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2, compare_plain=with_depth)
     local = halves(local2)
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
     # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
@@ -490,9 +490,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # neighbourhood radius: isolated true matches survive, decisive outliers do not.
     slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
     if with_depth:
-        plain = halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), neighbours=local2.neighbours, queries=cand2))  # same neighbourhoods
-        gain = torch.stack([_median_over(p.err, candidates) / _median_over(r.err, candidates).clamp_min(1e-9)
-                            for p, r in zip(plain, local)]).mean(0)
+        gain = torch.stack([_median_over(r.plain_err, candidates) / _median_over(r.err, candidates).clamp_min(1e-9)
+                            for r in local]).mean(0)  # plain affine maps on the same neighbourhoods
         blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
         slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]
     consistent = torch.zeros_like(mask)

@@ -158,3 +158,115 @@ def test_depth_folder_matches_names_and_stretches_maps(tmp_path):
     assert np.isnan(d[2])  # outside the image
     same = depth_at_keypoints(torch.ones(80, 100), kpts[:2], (100, 80))
     np.testing.assert_allclose(same, [1, 1])
+
+
+def _refit_instead(monkeypatch):
+    """Make verify_pairs ignore the filter's global models and fit F and H robustly on the kept
+    matches, as it did before it reused them."""
+    import dataclasses
+
+    from depthguided_torch.sfm import verify as verify_mod
+
+    real = verify_mod._global_models
+    monkeypatch.setattr(verify_mod, "_global_models",
+                        lambda out, *a: real(dataclasses.replace(out, fundamental=None, homography=None), *a))
+
+
+def test_the_filters_models_agree_with_a_refit_on_the_kept_matches(monkeypatch):
+    """epipolar_local's F and H, reported instead of a second robust fit: the same
+    configurations, and inlier counts within a few matches of a refit's."""
+    pairs = []
+    for seed, kw in ((0, {}), (1, {"planar": True}), (6, {"noise": 1.0}), (9, {"outliers": 0.6})):
+        p, _, _, (d0, d1) = _pair(seed, **kw)
+        pairs.append(PairInput(p.kpts0, p.kpts1, p.matches, K0=K, K1=K, name=f"K{seed}"))
+        pairs.append(PairInput(p.kpts0, p.kpts1, p.matches, name=f"2D{seed}"))
+        pairs.append(PairInput(p.kpts0, p.kpts1, p.matches, depth0=d0, depth1=d1, name=f"depth{seed}"))
+    reused = verify_pairs(pairs, device="cpu")
+    _refit_instead(monkeypatch)
+    refit = verify_pairs(pairs, device="cpu")
+    for a, b in zip(reused, refit):
+        assert a.config == b.config, (a.name, a.stats, b.stats)
+        np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)  # the filter's kept matches either way
+        n = a.stats["n_kept"]
+        assert abs(a.stats["n_F"] - b.stats["n_F"]) <= max(2, 0.01 * n), (a.name, a.stats, b.stats)
+        assert abs(a.stats["n_H"] - b.stats["n_H"]) <= max(3, 0.05 * n), (a.name, a.stats, b.stats)
+        if a.E is not None:
+            assert abs(a.stats["n_E"] - b.stats["n_E"]) <= max(2, 0.01 * n), (a.name, a.stats, b.stats)
+            assert min(np.linalg.norm(a.E - b.E), np.linalg.norm(a.E + b.E)) < 0.02
+        assert a.stats["n_F"] >= 0.97 * n or a.config == "PLANAR_OR_PANORAMIC", (a.name, a.stats)
+
+
+def test_the_paper_recipe_still_fits_f_and_h_on_the_kept_matches():
+    general, *_ = _pair(0)
+    planar, *_ = _pair(1, planar=True)
+    g, p = verify_pairs([general, planar], strategy="paper", device="cpu")
+    assert g.config == "UNCALIBRATED" and g.F is not None and g.stats["n_F"] >= 0.95 * g.stats["n_kept"]
+    assert p.config == "PLANAR_OR_PANORAMIC"
+
+
+def test_epipolar_local_exposes_its_global_models():
+    from depthguided_torch import depth_guided_filter
+    from depthguided_torch.core.epipolar import sampson_distance_sq
+    from depthguided_torch.core.geometry import transfer_error_sq
+
+    a, true, _, _ = _pair(0)
+    b, *_ = _pair(1, planar=True)
+    k0 = torch.tensor(np.stack([a.kpts0[a.matches[:, 0]], b.kpts0[b.matches[:, 0]]]), dtype=torch.float32)
+    k1 = torch.tensor(np.stack([a.kpts1[a.matches[:, 1]], b.kpts1[b.matches[:, 1]]]), dtype=torch.float32)
+    mask = torch.ones(3, 400, dtype=torch.bool)
+    mask[2, 5:] = False  # a pair of 5 matches: no F (NaN), a homography
+    k0, k1 = torch.cat([k0, k0[:1]]), torch.cat([k1, k1[:1]])
+    out = depth_guided_filter(k0, k1, mask=mask, strategy="epipolar_local", method="magsac++", seed=0)
+    F, H = out.fundamental, out.homography
+    assert F.shape == H.shape == (3, 3, 3) and not F.requires_grad
+    assert torch.isfinite(F[:2]).all() and torch.isnan(F[2]).all() and torch.isfinite(H[2]).all()
+    # every kept match is a candidate of the gate: near F's epipolar lines (the gate is at most
+    # 1.5 threshold) or a homography inlier
+    near_f = sampson_distance_sq(F[:2].double(), k0[:2].double(), k1[:2].double()) <= 4.5 ** 2
+    near_h = transfer_error_sq(H[:2].double(), k0[:2].double(), k1[:2].double()) <= 9.0
+    assert bool((out.inliers[:2] <= (near_f | near_h)).all())
+    assert (out.inliers[0] & torch.from_numpy(true)).sum() / out.inliers[0].sum() > 0.97
+    single = depth_guided_filter(k0[0], k1[0], strategy="epipolar_local", method="magsac++", seed=0)
+    assert single.fundamental.shape == (3, 3) and torch.allclose(single.fundamental, F[0])
+    paper = depth_guided_filter(k0[0], k1[0], strategy="paper", seed=0)
+    assert paper.fundamental is None and paper.homography is None
+    clusters = depth_guided_filter(k0, k1, mask=mask, strategy="epipolar_local", method="magsac++", seed=0, return_clusters=True)
+    assert torch.equal(clusters.fundamental.nan_to_num(), F.nan_to_num()) and torch.equal(clusters.homography, H)
+
+
+def test_verification_options_are_defined_once_and_checked_first(tmp_path):
+    """verify_colmap_database, verify_hloc and verify_hloc_on_ray take the options of VerifyOptions,
+    list them in their signatures, and name an unknown or bad option before reading anything."""
+    import dataclasses
+    import inspect
+
+    import depthguided_torch as dg
+    from depthguided_torch.distributed.ray_verify import verify_hloc_on_ray
+    from depthguided_torch.sfm.options import VerifyOptions
+
+    fields = {f.name: f.default for f in dataclasses.fields(VerifyOptions)}
+    nowhere = tmp_path / "nowhere"
+    calls = {"verify_colmap_database": lambda **kw: dg.verify_colmap_database(nowhere, **kw),
+             "verify_hloc": lambda **kw: dg.verify_hloc(nowhere, nowhere, nowhere, tmp_path / "out.h5", **kw),
+             "verify_hloc_on_ray": lambda **kw: verify_hloc_on_ray(nowhere, nowhere, nowhere, tmp_path / "out.h5", **kw)}
+    for name, fn in (("verify_colmap_database", dg.verify_colmap_database), ("verify_hloc", dg.verify_hloc),
+                     ("verify_hloc_on_ray", verify_hloc_on_ray)):
+        params = inspect.signature(fn).parameters
+        for key, default in fields.items():
+            assert params[key].kind is inspect.Parameter.KEYWORD_ONLY
+            assert params[key].default == (False if (name, key) == ("verify_hloc_on_ray", "progress") else default)
+        with pytest.raises(SfmInputError, match=f"{name}: unknown option 'colour'"):
+            calls[name](colour=1)
+        with pytest.raises(SfmInputError, match=r"unknown options \['colour'\]"):
+            calls[name](filter_conf={"colour": 1})
+        with pytest.raises(SfmInputError, match="filter_conf must not hold 'threshold'"):
+            calls[name](filter_conf={"threshold": 2.0})
+        with pytest.raises(ValueError, match="batch_size"):
+            calls[name](batch_size=0)
+        with pytest.raises(SfmInputError, match="strategy"):
+            calls[name](strategy="best")
+        with pytest.raises(SfmInputError, match="one depth source"):
+            calls[name](depth_dir=tmp_path, point_depth=lambda *a: None)
+    opts = VerifyOptions.parse({"threshold": 2.0}, "test")
+    assert opts.verify_kwargs() == {"strategy": "epipolar_local", "method": "magsac++", "threshold": 2.0,
+                                    "min_num_inliers": 15, "seed": 0, "filter_conf": None}

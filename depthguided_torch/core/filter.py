@@ -98,6 +98,13 @@ class FilterResult:
         num_clusters: ``(B, 2)`` long, clusters per image including the unassigned one.
         timings: seconds spent in ``clustering`` (depth sampling, DBSCAN, packing) and ``fit``
             (the batched robust fit and scattering back).
+        fundamental: ``"epipolar_local"`` only (None with ``"paper"``): ``(B, 3, 3)`` (``(3, 3)``
+            unbatched) each pair's global fundamental matrix of its step 1 (``x1^T F x0 = 0`` in the
+            keypoints' pixel coordinates; the seeded or the all-matches fit, whichever won), NaN
+            where the fit failed (fewer than 8 matches). Not differentiable. The SfM verification
+            (:mod:`depthguided_torch.sfm.verify`) reports it instead of fitting F again.
+        homography: likewise each pair's global homography of step 1 (``x1 ~ H x0``), NaN where
+            the fit failed.
 
     With ``strategy="epipolar_local"`` and ``return_clusters=False`` (the default) the recipe's
     clustering does not run: ``labels0``/``labels1`` are -1 everywhere, ``homographies`` is
@@ -119,6 +126,8 @@ class FilterResult:
     cluster_success: torch.Tensor
     num_clusters: torch.Tensor
     timings: Dict[str, float] = field(default_factory=dict)
+    fundamental: Optional[torch.Tensor] = None
+    homography: Optional[torch.Tensor] = None
 
 
 def _check_conf(conf: dict) -> dict:
@@ -528,12 +537,18 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     soft = lambda r2: 1.0 / (1.0 + r2.square().square())  # 1 / (1 + r^8): 0.5 at the tolerance
     weights = torch.where(scored, soft(safe(gate_r2)) * soft(safe(local_r2)), torch.zeros_like(gate_r2)).to(glob2.weights.dtype)
 
+    # the global models, for callers that report them (NaN where a fit failed)
+    nan = lambda t: torch.full_like(t, float("nan"))
+    pick = lambda two, seeded: torch.where(seeded[:, :, None], two[B:], two[:B])
+    models = {"fundamental": torch.where(pick(epi2.success[:, None, None], seeded_f), pick(epi2.F, seeded_f), nan(epi2.F[:B])).detach(),
+              "homography": torch.where(pick(glob2.success[:, None, None], seeded_h), pick(glob2.H, seeded_h), nan(glob2.H[:B])).detach()}
+
     if mask.device.type == "cuda":
         torch.cuda.synchronize(mask.device)
     fit_s = time.perf_counter() - t_cluster
     if paper is not None:
         timings = {"clustering": paper.timings.get("clustering", 0.0), "fit": paper.timings.get("fit", 0.0) + fit_s}
-        return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings)
+        return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings, **models)
     N = mask.shape[1]
     hdtype = kpts0.dtype if kpts0.dtype == torch.float64 else torch.float32
     no_labels = torch.full((B, N), -1, dtype=torch.long, device=mask.device)
@@ -541,7 +556,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
         inliers=keep, labels0=no_labels, labels1=no_labels.clone(), weights=weights, inliers0=keep.clone(), inliers1=keep.clone(),
         depth_used=with_depth, homographies=torch.zeros(0, 3, 3, dtype=hdtype, device=mask.device),
         cluster_ids=torch.zeros(0, 3, dtype=torch.long, device=mask.device), cluster_success=torch.zeros(0, dtype=torch.bool, device=mask.device),
-        num_clusters=torch.zeros(B, 2, dtype=torch.long, device=mask.device), timings={"clustering": 0.0, "fit": fit_s},
+        num_clusters=torch.zeros(B, 2, dtype=torch.long, device=mask.device), timings={"clustering": 0.0, "fit": fit_s}, **models,
     )
 
 
@@ -565,6 +580,7 @@ def _unbatch(r: FilterResult) -> FilterResult:
     return FilterResult(
         r.inliers[0], r.labels0[0], r.labels1[0], r.weights[0], r.inliers0[0], r.inliers1[0], r.depth_used,
         r.homographies, r.cluster_ids, r.cluster_success, r.num_clusters[0], r.timings,
+        None if r.fundamental is None else r.fundamental[0], None if r.homography is None else r.homography[0],
     )
 
 

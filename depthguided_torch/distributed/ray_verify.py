@@ -2,11 +2,12 @@
 
 The output is the local run's (:func:`depthguided_torch.sfm.drivers.verify_hloc`), group for group:
 
-1. **Plan, on the driver, as the local run.** The same checks before any work (files, pairs,
-   every pair's group found as hloc's ``find_pair`` finds it, keypoints, match indices, depth
-   maps), the same resume rule (pairs already in an existing ``out`` are kept unless
-   ``overwrite``), the same batches (the local driver's: windows of 8 batches sorted by match
-   count), so each pair is verified next to the same pairs.
+1. **Plan, on the driver, as the local run.** The local run's own planning function
+   (:func:`~depthguided_torch.sfm.drivers.plan_hloc`): the same checks before any work (files,
+   pairs, every pair's group found as hloc's ``find_pair`` finds it, keypoints, match indices,
+   depth maps), the same resume rule (pairs already in an existing ``out`` are kept unless
+   ``overwrite``), the same batches (windows of 8 batches sorted by match count), so each pair
+   is verified next to the same pairs.
 2. **Verify, on the workers.** A dataset of those batches (one row per batch, its pairs as JSON)
    goes through ``map_batches`` with a callable class (:class:`_VerifyWorker`) on a fixed actor
    pool (``ray.data.ActorPoolStrategy(size=workers)``, ``num_gpus`` per actor). Each actor opens
@@ -36,7 +37,7 @@ import time
 
 import numpy as np
 
-from ..core.check import InvalidInputError
+from ..sfm.options import VerifyOptions
 from .ray_runtime import (
     RayWorkerError,
     check_address,
@@ -60,7 +61,7 @@ def _unpack(data: bytes, dtype: str) -> np.ndarray | None:
 
 
 class _Verified:
-    """What :func:`~depthguided_torch.sfm.drivers._count` reads of a pair's verification."""
+    """What :meth:`~depthguided_torch.sfm.drivers.VerifySummary.add` reads of a pair's verification."""
 
     def __init__(self, config: str, num_matches: int, num_inliers: int):
         self.config, self.num_matches, self.num_inliers = config, num_matches, num_inliers
@@ -73,7 +74,7 @@ class _VerifyWorker:
         import torch
 
         from ..sfm import hloc_io
-        from ..sfm.drivers import _ImageCache, depth_source
+        from ..sfm.drivers import ImageCache, depth_source
         from ..sfm.verify import resolve_device
 
         if needs_cuda and not torch.cuda.is_available():
@@ -87,7 +88,7 @@ class _VerifyWorker:
         source = depth_source(depth["depth_dir"], depth["depth_model"], depth["image_dir"], self.device, depth["depth_family"],
                               depth["point_depth"])
         ffile = self.ffile
-        self.cache = _ImageCache(lambda name: (hloc_io.read_keypoints(ffile, name), hloc_io.read_image_size(ffile, name)), source)
+        self.cache = ImageCache(lambda name: (hloc_io.read_keypoints(ffile, name), hloc_io.read_image_size(ffile, name)), source)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         from ..sfm import hloc_io
@@ -127,30 +128,18 @@ def verify_hloc_on_ray(
     pairs,
     out,
     *,
-    depth_dir=None,
-    depth_model=None,
-    image_dir=None,
-    strategy: str = "epipolar_local",
-    method: str = "magsac++",
-    threshold: float = 3.0,
-    device=None,
-    batch_size: int = 16,
-    min_num_inliers: int = 15,
-    overwrite: bool = False,
-    progress: bool = False,
-    seed: int | None = 0,
-    depth_family: str = "auto",
-    point_depth=None,
-    filter_conf: dict | None = None,
     workers: int = 1,
     gpus_per_worker: float | None = None,
     cpus_per_worker: float = 1.0,
     address: str | None = None,
     num_cpus: int | None = None,
+    **options,
 ):
     """:func:`~depthguided_torch.sfm.drivers.verify_hloc` on Ray Data (see the module docstring).
 
-    The arguments up to ``filter_conf`` are :func:`~depthguided_torch.sfm.drivers.verify_hloc`'s
+    ``features``, ``matches``, ``pairs``, ``out`` and the ``**options``
+    (:class:`~depthguided_torch.sfm.options.VerifyOptions`) are
+    :func:`~depthguided_torch.sfm.drivers.verify_hloc`'s, but ``progress`` defaults to False
     (``point_depth`` must pickle: it runs in the workers),
     and the result is its :class:`~depthguided_torch.sfm.drivers.VerifySummary`. The files must
     be on a filesystem every worker sees (the workers read the inputs, the driver writes ``out``).
@@ -162,111 +151,58 @@ def verify_hloc_on_ray(
             sees a GPU.
         cpus_per_worker, address, num_cpus: as :func:`~depthguided_torch.distributed.ray_pairs.match_pairs_on_ray`.
     """
-    from ..sfm import hloc_io
-    from ..sfm.drivers import (
-        VerifySummary,
-        _batches,
-        _count,
-        _groups_with_matches,
-        _progress,
-        depth_source,
-    )
-    from ..sfm.errors import MissingKeypointsError, SfmInputError, UnknownImageError
-    from ..sfm.pairs import read_image_pairs
+    import dataclasses
 
+    from ..sfm import hloc_io
+    from ..sfm.drivers import VerifySummary, plan_hloc, progress_bar
+    from ..sfm.errors import SfmInputError
+
+    opts = VerifyOptions.parse(options, "verify_hloc_on_ray", progress=False)
     t0 = time.perf_counter()
     if address is not None:  # an unreachable cluster is reported before the inputs are read
         check_address(address)
     features, matches, out = (os.path.abspath(os.fspath(p)) for p in (features, matches, out))
-    for path, what in ((features, "features file"), (matches, "matches file")):
-        if not os.path.isfile(path):
-            raise SfmInputError(f"{what} {path!r} does not exist")
-    if out == matches:
-        raise SfmInputError(f"out {out!r} is the matches file itself; write the filtered matches to another file")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise InvalidInputError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-    pair_list = read_image_pairs(pairs)
-    if depth_dir is not None:
-        depth_dir = os.path.abspath(os.fspath(depth_dir))
-    if image_dir is not None:
-        image_dir = os.path.abspath(os.fspath(image_dir))
-    if isinstance(depth_model, (str, os.PathLike)):
-        depth_model = os.path.abspath(os.fspath(depth_model))
-        if not os.path.isfile(depth_model):
-            raise SfmInputError(f"depth model {depth_model!r} does not exist")
-        if image_dir is None or not os.path.isdir(image_dir):
-            raise SfmInputError(f"a depth model needs image_dir, the folder of the images; got {image_dir!r}")
-    # the depth folder is checked here (missing maps are errors before any work); a model is built in the workers
-    given = [n for n, v in (("depth_dir", depth_dir), ("depth_model", depth_model), ("point_depth", point_depth)) if v is not None]
-    if len(given) > 1:
-        raise SfmInputError(f"give one depth source, not {' and '.join(given)}")
-    folder = depth_source(depth_dir, None, None, "cpu") if depth_dir is not None else None
-    summary = VerifySummary(pairs=len(pair_list), out=out)
+    # the workers see absolute paths; a model file is checked here, the model is built in the workers
+    absolute = {k: os.path.abspath(os.fspath(v)) for k in ("depth_dir", "image_dir") if (v := getattr(opts, k)) is not None}
+    if isinstance(opts.depth_model, (str, os.PathLike)):
+        absolute["depth_model"] = os.path.abspath(os.fspath(opts.depth_model))
+    opts = dataclasses.replace(opts, **absolute)
+    if isinstance(opts.depth_model, str):
+        if not os.path.isfile(opts.depth_model):
+            raise SfmInputError(f"depth model {opts.depth_model!r} does not exist")
+        if opts.image_dir is None or not os.path.isdir(opts.image_dir):
+            raise SfmInputError(f"a depth model needs image_dir, the folder of the images; got {opts.image_dir!r}")
 
     # 1. the local driver's plan: checks, resume, batches
-    ffile = hloc_io.open_h5(features, "features file")
-    mfile = hloc_io.open_h5(matches, "matches file")
-    try:
-        previous = set()
-        if os.path.exists(out) and not overwrite:
-            with hloc_io.open_h5(out, "out file") as old:
-                previous = set(_groups_with_matches(old))
-        plan = []
-        for n0, n1 in pair_list:
-            for n in (n0, n1):
-                if n not in ffile:
-                    raise UnknownImageError(f"pairs file {os.fspath(pairs)!r}: image {n!r} is not in the features file {features!r}")
-                if "keypoints" not in ffile[n]:
-                    raise MissingKeypointsError(f"features file {features!r}: image {n!r} has no keypoints")
-            key, rev = hloc_io.find_pair(mfile, n0, n1)
-            first, second = (n1, n0) if rev else (n0, n1)
-            plan.append((key, first, second))
-        if folder is not None:
-            for n in sorted({n for _, a, b in plan for n in (a, b)}):
-                folder.path(n)
-        todo = [p for p in plan if p[0] not in previous]
-        keep = sorted({p[0] for p in plan if p[0] in previous})
-        summary.skipped = len(plan) - len(todo)
-        sizes: dict[str, int] = {}
-        counts = []
-        for key, first, second in todo:
-            for n in (first, second):
-                if n not in sizes:
-                    sizes[n] = len(hloc_io.read_keypoints(ffile, n))
-            hm = hloc_io.read_group(mfile, key, first, second)
-            hloc_io.check_matches(hm, sizes[first], sizes[second], f"matches file {matches!r}")
-            counts.append(int((hm.matches0 > -1).sum()))
-    finally:
-        ffile.close()
-        mfile.close()
-    batches = _batches(todo, counts, batch_size) if todo else []
+    plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size, depth_dir=opts.depth_dir)
+    summary = VerifySummary(pairs=plan.pairs, skipped=plan.skipped, out=out)
+    batches = plan.batches
 
     with ray_runtime(address, num_cpus=num_cpus) as ray:
-        if gpus_per_worker is None:
+        gpus = gpus_per_worker
+        if gpus is None:
             cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
-            gpus_per_worker = 1.0 if cluster_gpus >= workers and str(device) != "cpu" else 0.0
-        check_resources(ray, workers, cpus_per_worker, gpus_per_worker)
-        options = {"strategy": strategy, "method": method, "threshold": threshold, "device": device,
-                   "min_num_inliers": min_num_inliers, "seed": seed, "filter_conf": filter_conf}
-        depth = {"depth_dir": depth_dir, "depth_model": depth_model, "image_dir": image_dir, "depth_family": depth_family,
-                 "point_depth": point_depth}
-        bar = _progress(len(todo), progress, "verifying on Ray")
+            gpus = 1.0 if cluster_gpus >= workers and str(opts.device) != "cpu" else 0.0
+        check_resources(ray, workers, cpus_per_worker, gpus)
+        worker_options = {**opts.verify_kwargs(), "device": opts.device}
+        depth = {k: getattr(opts, k) for k in ("depth_dir", "depth_model", "image_dir", "depth_family", "point_depth")}
+        bar = progress_bar(len(plan.todo), opts.progress, "verifying on Ray")
         ctx = ray.data.DataContext.get_current()
         preserve = ctx.execution_options.preserve_order
         try:
-            with hloc_io.MatchesWriter(out, keep_from=out if keep else None, keep=keep) as writer:
+            with hloc_io.MatchesWriter(out, keep_from=out if plan.keep else None, keep=plan.keep) as writer:
                 if batches:
                     records = [{"batch": i, "pairs": json.dumps([list(p) for p in b])} for i, b in enumerate(batches)]
                     blocks = max(1, min(len(records), max(4 * workers, math.ceil(len(records) / 64))))
                     ctx.execution_options.preserve_order = True  # results reach the one writer in the local order
                     ds = ray.data.from_items(records, override_num_blocks=blocks).map_batches(
                         _VerifyWorker,
-                        fn_constructor_kwargs={"features": features, "matches": matches, "depth": depth, "options": options,
-                                               "needs_cuda": gpus_per_worker > 0},
+                        fn_constructor_kwargs={"features": features, "matches": matches, "depth": depth, "options": worker_options,
+                                               "needs_cuda": gpus > 0},
                         batch_size=1,  # one planned batch (up to ``batch_size`` pairs) per call
                         compute=ray.data.ActorPoolStrategy(size=workers),
                         num_cpus=cpus_per_worker,
-                        **({"num_gpus": gpus_per_worker} if gpus_per_worker > 0 else {}),
+                        **({"num_gpus": gpus} if gpus > 0 else {}),
                     )
                     try:
                         for res in ds.iter_batches(batch_size=None):
@@ -274,8 +210,7 @@ def verify_hloc_on_ray(
                             for i in order:
                                 writer.add(str(res["group"][i]), _unpack(res["m0"][i], str(res["m0_dtype"][i])),
                                            _unpack(res["s0"][i], str(res["s0_dtype"][i])))
-                                _count(summary, [_Verified(str(res["config"][i]), int(res["num_matches"][i]),
-                                                           int(res["num_inliers"][i]))])
+                                summary.add([_Verified(str(res["config"][i]), int(res["num_matches"][i]), int(res["num_inliers"][i]))])
                             if bar is not None:
                                 bar.update(len(order))
                     except Exception as exc:  # noqa: BLE001 - Ray wraps a worker's error: report its cause in one line
@@ -287,3 +222,6 @@ def verify_hloc_on_ray(
                 bar.close()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+verify_hloc_on_ray.__signature__ = VerifyOptions.signature_of(verify_hloc_on_ray, progress=False)

@@ -10,8 +10,11 @@ The modules, one job each:
   convention, transactions).
 - :mod:`.hloc_io`: hloc's ``features.h5`` / ``matches.h5`` layout (h5py).
 - :mod:`.image_depth`: depth per image: a folder of depth maps matched by image name, or a model.
+- :mod:`.options`: the keyword options of the verification drivers (and of their Ray form),
+  defined and checked once (:class:`~.options.VerifyOptions`).
 - :mod:`.drivers`: :func:`verify_colmap_database` and :func:`verify_hloc` (read, verify in
-  batches, write, resume, summary).
+  batches, write, resume, summary); :func:`plan_hloc`, the checks, resume and batches of a run in
+  hloc mode, shared with the Ray form.
 - :mod:`.reconstruct`: ``depthguided sfm``: images -> features -> matches -> verification ->
   database -> ``pycolmap.incremental_mapping``.
 

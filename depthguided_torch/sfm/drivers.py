@@ -23,10 +23,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import MissingMatchesError, SfmInputError, UnknownImageError
+from .errors import MissingKeypointsError, MissingMatchesError, SfmInputError, UnknownImageError
+from .options import VerifyOptions, check_depth_choice
 from .verify import CONFIGS, PairInput, resolve_device, verify_pairs
 
-__all__ = ["VerifySummary", "depth_source", "verify_colmap_database", "verify_hloc"]
+__all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "progress_bar",
+           "verify_colmap_database", "verify_hloc"]
 
 
 @dataclass
@@ -57,6 +59,16 @@ class VerifySummary:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    def add(self, results) -> None:
+        """Count verified pairs (anything with ``config``, ``num_matches``, ``num_inliers``, e.g.
+        :class:`~.verify.PairVerification`)."""
+        for r in results:
+            self.verified += 1
+            self.degenerate += r.config == "DEGENERATE"
+            self.configs[r.config] = self.configs.get(r.config, 0) + 1
+            self.matches += r.num_matches
+            self.inliers += r.num_inliers
+
     def line(self) -> str:
         """The closing line of ``depthguided match --pairs`` (:class:`~depthguided_torch.batch.BatchSummary`)."""
         from ..batch import BatchSummary
@@ -75,12 +87,8 @@ def depth_source(depth_dir=None, depth_model=None, image_dir=None, device=None, 
     height) or None) -> (N,)`` depth (NaN invalid), e.g. from LiDAR or a known model."""
     from .image_depth import DepthFolder, DepthModelRunner
 
-    given = [n for n, v in (("depth_dir", depth_dir), ("depth_model", depth_model), ("point_depth", point_depth)) if v is not None]
-    if len(given) > 1:
-        raise SfmInputError(f"give one depth source, not {' and '.join(given)}")
+    check_depth_choice(depth_dir, depth_model, point_depth)
     if point_depth is not None:
-        if not callable(point_depth):
-            raise SfmInputError(f"point_depth must be a callable (name, keypoints, image_wh) -> depth, got {type(point_depth).__name__}")
         return point_depth
     if depth_dir is not None:
         return DepthFolder(depth_dir)
@@ -89,7 +97,8 @@ def depth_source(depth_dir=None, depth_model=None, image_dir=None, device=None, 
     return None
 
 
-def _progress(total: int, enabled: bool, desc: str):
+def progress_bar(total: int, enabled: bool, desc: str):
+    """A tqdm bar over ``total`` pairs, or None (disabled, or tqdm is not installed)."""
     if not enabled:
         return None
     try:
@@ -99,7 +108,7 @@ def _progress(total: int, enabled: bool, desc: str):
     return tqdm(total=total, unit="pair", desc=desc)
 
 
-class _ImageCache:
+class ImageCache:
     """Keypoints (and depth at them) of the most recently used images, computed once each."""
 
     def __init__(self, load: Callable[[str], tuple[np.ndarray, tuple[int, int] | None]], depth, size: int = 512):
@@ -132,55 +141,109 @@ def _batches(items: list, counts: list[int], batch_size: int) -> list[list]:
     return out
 
 
-def _count(summary: VerifySummary, results) -> None:
-    for r in results:
-        summary.verified += 1
-        summary.degenerate += r.config == "DEGENERATE"
-        summary.configs[r.config] = summary.configs.get(r.config, 0) + 1
-        summary.matches += r.num_matches
-        summary.inliers += r.num_inliers
+@dataclass
+class HlocPlan:
+    """What a run in hloc mode does, decided before any work (:func:`plan_hloc`).
+
+    Attributes:
+        pairs: the pairs of the pairs file.
+        todo: ``(group, first, second)`` of the pairs to verify (the group in the matches file, its
+            two images in the group's order), in the pairs file's order.
+        keep: groups of an existing ``out`` kept as they are (resume), sorted.
+        skipped: pairs of the pairs file left as they were.
+        batches: ``todo`` in batches (:func:`_batches`: sorted by match count within windows of 8 batches).
+    """
+
+    pairs: int
+    todo: list[tuple[str, str, str]]
+    keep: list[str]
+    skipped: int
+    batches: list[list[tuple[str, str, str]]]
 
 
-def verify_colmap_database(
-    database,
-    *,
-    pairs=None,
-    depth_dir=None,
-    depth_model=None,
-    image_dir=None,
-    strategy: str = "epipolar_local",
-    method: str = "magsac++",
-    threshold: float = 3.0,
-    device=None,
-    batch_size: int = 16,
-    min_num_inliers: int = 15,
-    overwrite: bool = False,
-    progress: bool = True,
-    seed: int | None = 0,
-    depth_family: str = "auto",
-    point_depth=None,
-    filter_conf: dict | None = None,
-) -> VerifySummary:
+def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = 16, depth_dir=None) -> HlocPlan:
+    """Plan a run in hloc mode (:func:`verify_hloc` and its Ray form), checking everything first.
+
+    Checks: the input files exist, ``out`` is not ``matches``, every image of a pair is in
+    ``features`` with keypoints, every pair is in ``matches`` (found as hloc's ``find_pair``), its
+    match indices fit the keypoints, and ``depth_dir`` (a folder of depth maps, or None) has a
+    map of every image. Pairs already in an existing ``out`` are kept unless ``overwrite``.
+    Reads keypoint counts and matches only (no depth is computed).
+
+    Raises:
+        SfmInputError, UnknownImageError, MissingKeypointsError, MissingMatchesError,
+        MissingDepthError, MatchIndexOverflowError, BadMatchesError.
+    """
+    from . import hloc_io
+    from .image_depth import DepthFolder
+    from .pairs import read_image_pairs
+
+    for path, what in ((features, "features file"), (matches, "matches file")):
+        if not os.path.isfile(os.fspath(path)):
+            raise SfmInputError(f"{what} {os.fspath(path)!r} does not exist")
+    out = os.fspath(out)
+    if os.path.abspath(out) == os.path.abspath(os.fspath(matches)):
+        raise SfmInputError(f"out {out!r} is the matches file itself; write the filtered matches to another file")
+    pair_list = read_image_pairs(pairs)
+    folder = DepthFolder(depth_dir) if depth_dir is not None else None
+    ffile = hloc_io.open_h5(features, "features file")
+    mfile = hloc_io.open_h5(matches, "matches file")
+    try:
+        previous = set()
+        if os.path.exists(out) and not overwrite:
+            with hloc_io.open_h5(out, "out file") as old:
+                previous = set(_groups_with_matches(old))
+        plan = []
+        for n0, n1 in pair_list:
+            for n in (n0, n1):
+                if n not in ffile:
+                    raise UnknownImageError(f"pairs file {os.fspath(pairs)!r}: image {n!r} is not in the features file {os.fspath(features)!r}")
+                if "keypoints" not in ffile[n]:
+                    raise MissingKeypointsError(f"features file {os.fspath(features)!r}: image {n!r} has no keypoints")
+            key, rev = hloc_io.find_pair(mfile, n0, n1)
+            plan.append((key, n1, n0) if rev else (key, n0, n1))
+        if folder is not None:
+            for n in sorted({n for _, a, b in plan for n in (a, b)}):
+                folder.path(n)
+        todo = [p for p in plan if p[0] not in previous]
+        keep = sorted({p[0] for p in plan if p[0] in previous})
+        sizes: dict[str, int] = {}
+        counts = []
+        for key, first, second in todo:
+            for n in (first, second):
+                if n not in sizes:
+                    sizes[n] = len(hloc_io.read_keypoints(ffile, n))
+            hm = hloc_io.read_group(mfile, key, first, second)
+            hloc_io.check_matches(hm, sizes[first], sizes[second], f"matches file {os.fspath(matches)!r}")
+            counts.append(int((hm.matches0 > -1).sum()))
+    finally:
+        ffile.close()
+        mfile.close()
+    return HlocPlan(len(pair_list), todo, keep, len(plan) - len(todo), _batches(todo, counts, batch_size))
+
+
+def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
     """Verify the matches of a COLMAP database with the filter and write its two-view geometries.
 
     Args:
         database: path of an existing COLMAP database (keypoints and matches imported, e.g. by hloc).
         pairs: optional pairs file of image names (``NAME0 NAME1`` per line); default: every matched pair.
-        depth_dir: folder of depth maps matched by image name (see :mod:`.image_depth`).
-        depth_model: an ONNX monocular depth model (or a depth module) run over ``image_dir``.
-        image_dir: the images, for ``depth_model``.
-        point_depth: or a callable ``(name, keypoints (N, 2), (width, height)) -> (N,)`` depth per keypoint.
-        strategy, method, threshold, seed, filter_conf: the filter's options.
-        device: where the filter runs (None: CUDA when available).
-        batch_size: pairs per batch.
-        min_num_inliers: fewer kept matches make a pair ``DEGENERATE`` (written with no inliers).
-        overwrite: re-verify pairs that already have a two-view geometry (default: skip them).
-        progress: show a progress bar (tqdm).
+        **options: the options of :class:`~.options.VerifyOptions`, checked before anything is read:
+            ``depth_dir`` (folder of depth maps matched by image name, see :mod:`.image_depth`),
+            ``depth_model`` (an ONNX monocular depth model, or a depth module, run over
+            ``image_dir``), ``image_dir``, ``point_depth`` (or a callable ``(name, keypoints (N, 2),
+            (width, height)) -> (N,)`` depth per keypoint), ``depth_family``; the filter's
+            ``strategy`` (``"epipolar_local"``), ``method`` (``"magsac++"``), ``threshold`` (3 px),
+            ``seed`` (0), ``filter_conf``; ``device`` (None: CUDA when available); ``batch_size``
+            (16 pairs); ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``,
+            written with no inliers); ``overwrite`` (re-verify pairs that already have a two-view
+            geometry; default: skip them); ``progress`` (a tqdm bar). Unknown options are errors.
 
     Returns:
         :class:`VerifySummary`.
 
     Raises:
+        SfmInputError: an unknown or bad option.
         DatabaseNotFoundError, NotAColmapDatabaseError: no database at ``database``.
         UnknownImageError, MissingMatchesError: a pair of ``pairs`` is not in the database.
         MissingKeypointsError, MissingDepthError: an image of a pair has no keypoints / depth map.
@@ -189,9 +252,10 @@ def verify_colmap_database(
     from . import colmap_db
     from .pairs import read_image_pairs
 
+    opts = VerifyOptions.parse(options, "verify_colmap_database")
     t0 = time.perf_counter()
-    dev = resolve_device(device)
-    depth = depth_source(depth_dir, depth_model, image_dir, dev, depth_family, point_depth)
+    dev = resolve_device(opts.device)
+    depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
     db = colmap_db.open_database(database)
     summary = VerifySummary(out=os.fspath(database))
     try:
@@ -215,14 +279,12 @@ def verify_colmap_database(
             keys = sorted(matched)
         summary.pairs = len(keys)
         done = colmap_db.verified_pairs(database)
-        todo = [k for k in keys if overwrite or k not in done]
+        todo = [k for k in keys if opts.overwrite or k not in done]
         summary.skipped = len(keys) - len(todo)
         # everything a pair needs is checked before the first write
         needed = sorted({i for k in todo for i in k})
         for i in needed:
             if not db.exists_keypoints(i) or db.num_keypoints_for_image(i) == 0:
-                from .errors import MissingKeypointsError
-
                 raise MissingKeypointsError(f"image {by_id[i].name!r} (id {i}) has no keypoints in the database "
                                             f"{os.fspath(database)!r}, but has matches to verify")
         if hasattr(depth, "path"):
@@ -235,22 +297,21 @@ def verify_colmap_database(
             cam = cameras[im.camera_id]
             return colmap_db.read_keypoints(db, im), (int(cam.width), int(cam.height))
 
-        cache = _ImageCache(load, depth)
-        bar = _progress(len(todo), progress, "verifying")
+        cache = ImageCache(load, depth)
+        bar = progress_bar(len(todo), opts.progress, "verifying")
         try:
-            for batch in _batches(todo, [matched[k] for k in todo], batch_size):
+            for batch in _batches(todo, [matched[k] for k in todo], opts.batch_size):
                 inputs = []
                 for a, b in batch:
                     ia, ib = by_id[a], by_id[b]
                     (k0, d0), (k1, d1) = cache(ia.name), cache(ib.name)
                     m = np.asarray(db.read_matches(a, b), dtype=np.int64).reshape(-1, 2)
                     inputs.append(PairInput(k0, k1, m, d0, d1, K[ia.camera_id], K[ib.camera_id], name=f"{ia.name} {ib.name}"))
-                results = verify_pairs(inputs, strategy=strategy, method=method, threshold=threshold, device=dev,
-                                       min_num_inliers=min_num_inliers, seed=seed, filter_conf=filter_conf)
+                results = verify_pairs(inputs, device=dev, **opts.verify_kwargs())
                 records = [colmap_db.GeometryRecord(a, b, r.config, r.inlier_matches, r.F, r.E, r.H)
                            for (a, b), r in zip(batch, results)]
-                colmap_db.write_geometries(db, records, overwrite=overwrite)
-                _count(summary, results)
+                colmap_db.write_geometries(db, records, overwrite=opts.overwrite)
+                summary.add(results)
                 if bar is not None:
                     bar.update(len(batch))
         finally:
@@ -262,28 +323,7 @@ def verify_colmap_database(
     return summary
 
 
-def verify_hloc(
-    features,
-    matches,
-    pairs,
-    out,
-    *,
-    depth_dir=None,
-    depth_model=None,
-    image_dir=None,
-    strategy: str = "epipolar_local",
-    method: str = "magsac++",
-    threshold: float = 3.0,
-    device=None,
-    batch_size: int = 16,
-    min_num_inliers: int = 15,
-    overwrite: bool = False,
-    progress: bool = True,
-    seed: int | None = 0,
-    depth_family: str = "auto",
-    point_depth=None,
-    filter_conf: dict | None = None,
-) -> VerifySummary:
+def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
     """Verify hloc matches and write a filtered matches file in hloc's layout.
 
     Args:
@@ -292,82 +332,45 @@ def verify_hloc(
         pairs: hloc pairs file (``NAME0 NAME1`` per line); each pair is looked up as hloc's ``find_pair``.
         out: the filtered matches file: the same group names and dtypes, rejected matches -1 and
             score 0 (degenerate pairs keep no match). hloc imports it with ``skip_geometric_verification=True``.
-        the rest: as :func:`verify_colmap_database` (intrinsics are unknown here: no pair is ``CALIBRATED``).
+        **options: as :func:`verify_colmap_database` (:class:`~.options.VerifyOptions`; intrinsics
+            are unknown here: no pair is ``CALIBRATED``).
 
     Returns:
         :class:`VerifySummary`.
 
     Raises:
-        SfmInputError: a missing or unreadable file; ``out`` is ``matches``.
+        SfmInputError: an unknown or bad option; a missing or unreadable file; ``out`` is ``matches``.
         UnknownImageError, MissingKeypointsError: an image of a pair is not in ``features``.
         MissingMatchesError: a pair is not in ``matches``.
         MatchIndexOverflowError, BadMatchesError: matches that cannot index the keypoints (e.g. int16 with > 32767 keypoints).
         Nothing is written then.
     """
     from . import hloc_io
-    from .pairs import read_image_pairs
 
+    opts = VerifyOptions.parse(options, "verify_hloc")
     t0 = time.perf_counter()
-    dev = resolve_device(device)
+    dev = resolve_device(opts.device)
     out = os.fspath(out)
-    for path, what in ((features, "features file"), (matches, "matches file")):
-        if not os.path.isfile(os.fspath(path)):
-            raise SfmInputError(f"{what} {os.fspath(path)!r} does not exist")
-    if os.path.abspath(out) == os.path.abspath(os.fspath(matches)):
-        raise SfmInputError(f"out {out!r} is the matches file itself; write the filtered matches to another file")
-    pair_list = read_image_pairs(pairs)
-    depth = depth_source(depth_dir, depth_model, image_dir, dev, depth_family, point_depth)
-    summary = VerifySummary(pairs=len(pair_list), out=out)
+    plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size, depth_dir=opts.depth_dir)
+    depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
+    summary = VerifySummary(pairs=plan.pairs, skipped=plan.skipped, out=out)
     ffile = hloc_io.open_h5(features, "features file")
     mfile = hloc_io.open_h5(matches, "matches file")
     try:
-        previous = set()
-        if os.path.exists(out) and not overwrite:
-            with hloc_io.open_h5(out, "out file") as old:
-                previous = {key for key in _groups_with_matches(old)}
-        # every pair's group and images, checked before any work
-        plan = []
-        for n0, n1 in pair_list:
-            for n in (n0, n1):
-                if n not in ffile:
-                    raise UnknownImageError(f"pairs file {os.fspath(pairs)!r}: image {n!r} is not in the features file {os.fspath(features)!r}")
-                if "keypoints" not in ffile[n]:
-                    from .errors import MissingKeypointsError
-
-                    raise MissingKeypointsError(f"features file {os.fspath(features)!r}: image {n!r} has no keypoints")
-            key, rev = hloc_io.find_pair(mfile, n0, n1)
-            first, second = (n1, n0) if rev else (n0, n1)
-            plan.append((key, first, second))
-        if hasattr(depth, "path"):
-            for n in sorted({n for _, a, b in plan for n in (a, b)}):
-                depth.path(n)
-        todo = [p for p in plan if p[0] not in previous]
-        keep = sorted({p[0] for p in plan if p[0] in previous})
-        summary.skipped = len(plan) - len(todo)
-
-        def load(name):
-            return hloc_io.read_keypoints(ffile, name), hloc_io.read_image_size(ffile, name)
-
-        cache = _ImageCache(load, depth)
-        counts = []
-        for key, first, second in todo:  # checked before any work; read again batch by batch
-            hm = hloc_io.read_group(mfile, key, first, second)
-            hloc_io.check_matches(hm, len(cache(first)[0]), len(cache(second)[0]), f"matches file {os.fspath(matches)!r}")
-            counts.append(int((hm.matches0 > -1).sum()))
-        bar = _progress(len(todo), progress, "verifying")
+        cache = ImageCache(lambda name: (hloc_io.read_keypoints(ffile, name), hloc_io.read_image_size(ffile, name)), depth)
+        bar = progress_bar(len(plan.todo), opts.progress, "verifying")
         try:
-            with hloc_io.MatchesWriter(out, keep_from=out if keep else None, keep=keep) as writer:
-                for batch in _batches(todo, counts, batch_size):
+            with hloc_io.MatchesWriter(out, keep_from=out if plan.keep else None, keep=plan.keep) as writer:
+                for batch in plan.batches:
                     inputs, groups = [], []
                     for key, first, second in batch:
                         (k0, d0), (k1, d1) = cache(first), cache(second)
                         groups.append(hloc_io.read_group(mfile, key, first, second))
                         inputs.append(PairInput(k0, k1, groups[-1].index_pairs(), d0, d1, name=f"{first} {second}"))
-                    results = verify_pairs(inputs, strategy=strategy, method=method, threshold=threshold, device=dev,
-                                           min_num_inliers=min_num_inliers, seed=seed, filter_conf=filter_conf)
+                    results = verify_pairs(inputs, device=dev, **opts.verify_kwargs())
                     for hm, r in zip(groups, results):
                         writer.add(hm.group, *hloc_io.filtered_matches(hm, r.inlier_mask))
-                    _count(summary, results)
+                    summary.add(results)
                     if bar is not None:
                         bar.update(len(batch))
                 writer.commit()
@@ -379,6 +382,10 @@ def verify_hloc(
         mfile.close()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+verify_colmap_database.__signature__ = VerifyOptions.signature_of(verify_colmap_database)
+verify_hloc.__signature__ = VerifyOptions.signature_of(verify_hloc)
 
 
 def _groups_with_matches(hfile) -> list[str]:

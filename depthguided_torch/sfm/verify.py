@@ -5,8 +5,8 @@
 putative matches as index pairs, optional depth, optional intrinsics) and returns one
 :class:`PairVerification` per pair. It runs as one batch on the device: the pairs are padded to
 the largest match count, filtered by :func:`~depthguided_torch.core.filter.depth_guided_filter`
-in one call (pairs with depth and pairs without in two calls), and the models are fitted on the
-kept matches of every pair in one call each. The drivers (:mod:`.drivers`) and the Ray actors of
+in one call (pairs with depth and pairs without in two calls), and the models of every pair are
+taken or fitted in one batched call each. The drivers (:mod:`.drivers`) and the Ray actors of
 a scaled-out run call it on their own batches.
 
 How the two-view geometry is decided, mirroring COLMAP's estimator
@@ -15,10 +15,14 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
 
 1. fewer than ``min_num_inliers`` kept matches (or neither F nor H can be fitted): ``DEGENERATE``,
    no inlier matches, no models;
-2. F is fitted robustly on the kept matches (:func:`~depthguided_torch.core.epipolar.fit_fundamentals`,
-   Sampson distance <= ``threshold``) and H likewise
-   (:func:`~depthguided_torch.core.robust.fit_homographies`, transfer error < ``threshold``);
-   ``n_F`` and ``n_H`` are their inlier counts among the kept matches;
+2. F and H: with ``strategy="epipolar_local"`` the filter's global models
+   (:attr:`~depthguided_torch.core.filter.FilterResult.fundamental` and ``.homography``: it
+   fitted them on the pair's matches and kept only matches they explain), F after one
+   least-squares step on its inliers among the kept matches; with ``"paper"`` F is fitted
+   robustly on the kept matches (:func:`~depthguided_torch.core.epipolar.fit_fundamentals`) and H
+   likewise (:func:`~depthguided_torch.core.robust.fit_homographies`, RANSAC). ``n_F`` and
+   ``n_H`` count the kept matches with Sampson distance <= ``threshold`` / transfer error <
+   ``threshold``;
 3. with intrinsics for both images (COLMAP's rule: both cameras have a prior focal length), E is
    fitted on F's inliers: a weighted linear 8-point fit in camera coordinates (``K^-1 x``)
    projected onto the essential manifold, refined by Levenberg-Marquardt on the manifold (rotation
@@ -183,14 +187,49 @@ def _project_essential(E: torch.Tensor) -> torch.Tensor:
     return E / E.flatten(1).norm(dim=1).clamp_min(1e-300)[:, None, None]
 
 
-def _essential_ls(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Weighted linear 8-point fit of ``x1n^T E x0n = 0`` on normalised camera coordinates
-    ``(P, K, 2)``, projected onto the essential manifold."""
+def _linear_8pt(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted linear 8-point fit of ``x1n^T M x0n = 0`` on points ``(P, K, 2)`` -> ``M (P, 3, 3)``
+    (unit norm, no rank constraint)."""
     u0, v0, u1, v1 = x0n[..., 0], x0n[..., 1], x1n[..., 0], x1n[..., 1]
     A = torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1)
     M = (A * w[..., None]).transpose(-1, -2) @ A
     _, vecs = torch.linalg.eigh(M)
-    return _project_essential(vecs[..., 0].reshape(-1, 3, 3))
+    return vecs[..., 0].reshape(-1, 3, 3)
+
+
+def _essential_ls(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted linear 8-point fit of ``x1n^T E x0n = 0`` on normalised camera coordinates
+    ``(P, K, 2)``, projected onto the essential manifold."""
+    return _project_essential(_linear_8pt(x0n, x1n, w))
+
+
+def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
+    """One least-squares step on F's inliers: an 8-point fit on their Hartley-normalised
+    points (rank 2 enforced); per pair the polished F replaces F where it has more inliers among
+    the kept matches (Sampson distance <= threshold) and F had 8 inliers at least. Returns F
+    and its inliers."""
+    from ..core.epipolar import sampson_distance_sq
+
+    w = inliers.to(x0.dtype)
+    n = w.sum(-1).clamp_min(1)[:, None]
+
+    def normaliser(x):
+        c = (x * w[..., None]).sum(1) / n
+        s = (((x - c[:, None]) ** 2).sum(-1).sqrt() * w).sum(-1, keepdim=True) / n
+        s = 2 ** 0.5 / s.clamp_min(1e-12)
+        T = torch.zeros(x.shape[0], 3, 3, dtype=x.dtype, device=x.device)
+        T[:, 0, 0] = T[:, 1, 1] = s[:, 0]
+        T[:, :2, 2] = -s * c
+        T[:, 2, 2] = 1
+        return (x - c[:, None]) * s[:, None], T
+
+    (y0, T0), (y1, T1) = normaliser(x0), normaliser(x1)
+    U, S, Vh = torch.linalg.svd(_linear_8pt(y0, y1, w))
+    Fn = (U * torch.stack([S[:, 0], S[:, 1], torch.zeros_like(S[:, 2])], -1)[:, None, :]) @ Vh
+    F2 = T1.transpose(-1, -2) @ Fn @ T0
+    in2 = (sampson_distance_sq(F2, x0, x1) <= thr2) & kept
+    better = (in2.sum(-1) > inliers.sum(-1)) & (inliers.sum(-1) >= 8) & torch.isfinite(F2).flatten(1).all(-1)
+    return torch.where(better[:, None, None], F2, F), torch.where(better[:, None], in2, inliers)
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
@@ -221,46 +260,47 @@ def _pose_from_essential(E: torch.Tensor):
 
 def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
     """Levenberg-Marquardt on the essential manifold (rotation and unit translation, 5 dof),
-    minimising the weighted squared Sampson distances in pixels; batched over pairs."""
+    minimising the weighted squared Sampson distances in pixels; batched over pairs (and the
+    five finite-difference directions of the Jacobian evaluated in one call)."""
     from ..core.epipolar import sampson_distance_sq
 
-    K0i, K1i = torch.linalg.inv(K0), torch.linalg.inv(K1)
+    K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
     R, t = _pose_from_essential(E)
 
     def model(R, t):
         return _skew(t) @ R
 
-    def cost_terms(R, t):
-        return sampson_distance_sq(K1i.transpose(-1, -2) @ model(R, t) @ K0i, x0, x1) * weights
+    def cost_terms(R, t):  # R (P, C, 3, 3), t (P, C, 3) -> (P, C, K)
+        return sampson_distance_sq(K1i @ model(R, t) @ K0i, x0, x1) * weights[:, None]
 
-    def perturb(R, t, d):
-        R2 = R @ _rodrigues(d[:, :3])
+    e1 = torch.tensor([1.0, 0, 0], dtype=E.dtype, device=E.device)
+    e2 = torch.tensor([0, 1.0, 0], dtype=E.dtype, device=E.device)
+
+    def perturb(R, t, d):  # R (P, 3, 3), t (P, 3), steps d (P, C, 5) -> (P, C, 3, 3), (P, C, 3)
+        R2 = R[:, None] @ _rodrigues(d[..., :3])
         # the translation moves in its tangent plane (two directions orthogonal to t)
-        a = torch.where((t[:, :1].abs() < 0.9), torch.tensor([1.0, 0, 0], dtype=t.dtype, device=t.device),
-                        torch.tensor([0, 1.0, 0], dtype=t.dtype, device=t.device))
+        a = torch.where(t[:, :1].abs() < 0.9, e1, e2)
         b1 = torch.linalg.cross(t, a)
         b1 = b1 / b1.norm(dim=-1, keepdim=True)
         b2 = torch.linalg.cross(t, b1)
-        t2 = t + d[:, 3:4] * b1 + d[:, 4:5] * b2
+        t2 = t[:, None] + d[..., 3:4] * b1[:, None] + d[..., 4:5] * b2[:, None]
         return R2, t2 / t2.norm(dim=-1, keepdim=True)
 
-    lam = torch.full((E.shape[0],), 1e-3, dtype=E.dtype, device=E.device)
+    P = E.shape[0]
+    lam = torch.full((P,), 1e-3, dtype=E.dtype, device=E.device)
     eps = 1e-7
+    probes = (eps * torch.eye(5, dtype=E.dtype, device=E.device)).expand(P, 5, 5)
     for _ in range(iterations):
-        r0 = cost_terms(R, t).clamp_min(0).sqrt()
+        r0 = cost_terms(R[:, None], t[:, None])[:, 0].clamp_min(0).sqrt()
         cost = (r0 * r0).sum(-1)
-        J = []
-        for j in range(5):
-            d = torch.zeros(E.shape[0], 5, dtype=E.dtype, device=E.device)
-            d[:, j] = eps
-            J.append((cost_terms(*perturb(R, t, d)).clamp_min(0).sqrt() - r0) / eps)
-        J = torch.stack(J, -1)  # (P, K, 5)
+        J = ((cost_terms(*perturb(R, t, probes)).clamp_min(0).sqrt() - r0[:, None]) / eps).transpose(-1, -2)  # (P, K, 5)
         JtJ = J.transpose(-1, -2) @ J
         g = (J * r0[..., None]).sum(-2)
         A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
         step = -torch.linalg.solve(A, g[..., None])[..., 0]
-        R2, t2 = perturb(R, t, step)
-        cost2 = cost_terms(R2, t2).sum(-1)
+        R2, t2 = perturb(R, t, step[:, None])
+        cost2 = cost_terms(R2, t2)[:, 0].sum(-1)
+        R2, t2 = R2[:, 0], t2[:, 0]
         better = torch.isfinite(cost2) & (cost2 < cost)
         R = torch.where(better[:, None, None], R2, R)
         t = torch.where(better[:, None], t2, t)
@@ -365,10 +405,47 @@ def _pad(rows: list[np.ndarray], width: int, B: int, N: int, fill=0.0) -> np.nda
     return out
 
 
-def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -> list[PairVerification]:
-    from ..core.epipolar import fit_fundamentals, sampson_distance_sq
-    from ..core.robust import fit_homographies
+def _global_models(out, x0, x1, kept, threshold: float, conf):
+    """F and H of every pair (float64), whether each exists, and their inliers among the kept
+    matches (Sampson distance <= ``threshold``; transfer error < ``threshold``).
 
+    ``"epipolar_local"`` already fitted both on the pair's matches (:attr:`FilterResult.fundamental`,
+    :attr:`FilterResult.homography`) and kept only matches they explain: F and H are its models
+    (F after one least-squares step on its inliers among the kept matches, see
+    :func:`_polish_fundamental`) instead of a second robust fit; ``tests/test_sfm_verify.py``
+    checks that a refit on the kept matches agrees. The ``"paper"`` recipe has no global models:
+    F and H are fitted robustly on the kept matches. A model needs its minimal number of kept
+    matches (8 for F, 4 for H) either way.
+    """
+    from ..core.epipolar import sampson_distance_sq
+
+    thr2 = float(threshold) ** 2
+    n_kept = kept.sum(-1)
+    reuse = out.fundamental is not None and out.homography is not None
+    if reuse:
+        F, H = out.fundamental.to(x0.dtype), out.homography.to(x0.dtype)
+        f_ok = torch.isfinite(F).flatten(1).all(-1) & (n_kept >= 8)
+        h_ok = torch.isfinite(H).flatten(1).all(-1) & (n_kept >= 4)
+        eye = torch.eye(3, dtype=x0.dtype, device=x0.device).expand_as(H)
+        F, H = torch.where(f_ok[:, None, None], F, torch.zeros_like(F)), torch.where(h_ok[:, None, None], H, eye)
+    else:
+        from ..core.epipolar import fit_fundamentals
+        from ..core.robust import fit_homographies
+
+        fit_kw = {"confidence": conf.get("confidence", 0.999), "max_iters": conf.get("max_iters", 2000), "seed": conf["seed"]}
+        ffit = fit_fundamentals(x0, x1, kept, threshold=float(threshold), **fit_kw)
+        hfit = fit_homographies(x0, x1, kept, method="ransac", threshold=float(threshold), **fit_kw)
+        F, H, f_ok, h_ok = ffit.F.to(x0.dtype), hfit.H.to(x0.dtype), ffit.success, hfit.success
+    f_in = (sampson_distance_sq(F, x0, x1) <= thr2) & kept & f_ok[:, None]
+    if reuse:  # the filter fitted F on all matches (or its seeds) at its gate: one step on the kept ones
+        F, f_in = _polish_fundamental(F, x0, x1, kept, f_in, thr2)
+    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1) @ H.transpose(-1, -2)
+    h_err2 = ((h0[..., :2] / h0[..., 2:].clamp_min(1e-300) - x1) ** 2).sum(-1)
+    h_in = (h_err2 < thr2) & kept & h_ok[:, None]
+    return F, H, f_ok, h_ok, f_in, h_in
+
+
+def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -> list[PairVerification]:
     B = len(group)
     counts = [len(q["matches"]) for q in group]
     N = max(max(counts), 1)
@@ -384,15 +461,7 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -
     kept = out.inliers & mask
 
     thr2 = float(threshold) ** 2
-    fit_kw = {"confidence": conf.get("confidence", 0.999), "max_iters": conf.get("max_iters", 2000), "seed": conf["seed"]}
-    ffit = fit_fundamentals(x0, x1, kept, threshold=float(threshold), **fit_kw)
-    hfit = fit_homographies(x0, x1, kept, method="ransac", threshold=float(threshold), **fit_kw)
-    F = ffit.F.to(dtype)
-    f_in = (sampson_distance_sq(F, x0, x1) <= thr2) & kept & ffit.success[:, None]
-    H = hfit.H.to(dtype)
-    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1) @ H.transpose(-1, -2)
-    h_err2 = ((h0[..., :2] / h0[..., 2:].clamp_min(1e-300) - x1) ** 2).sum(-1)
-    h_in = (h_err2 < thr2) & kept & hfit.success[:, None]
+    F, H, f_ok, h_ok, f_in, h_in = _global_models(out, x0, x1, kept, threshold, conf)
     n_f, n_h = f_in.sum(-1), h_in.sum(-1)
 
     calib = [i for i, q in enumerate(group) if q["K0"] is not None]
@@ -409,7 +478,7 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -
     # one host transfer for the whole batch
     kept_h, n_kept = kept.cpu().numpy(), kept.sum(-1).cpu().numpy()
     n_f, n_h, n_e = n_f.cpu().numpy(), n_h.cpu().numpy(), n_e.cpu().numpy()
-    f_ok, h_ok = ffit.success.cpu().numpy(), hfit.success.cpu().numpy()
+    f_ok, h_ok = f_ok.cpu().numpy(), h_ok.cpu().numpy()
     F, E, H = F.cpu().numpy(), E.cpu().numpy(), H.cpu().numpy()
     results = []
     for b, q in enumerate(group):

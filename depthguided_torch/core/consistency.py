@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 
 from .check import InvalidInputError, check_choice
@@ -208,25 +209,32 @@ def _knn_tree(points, valid, k, queries, budget):
     tree_x[:, 0] += pb.double() * shift
     query_x[:, 0] += qb.double() * shift
     P = pb.numel()
-    want = min(k + 1 + _TREE_SLACK, P)
+    want = min(k + 1 + _TREE_SLACK, P)  # at most P: every proposal is a point
     tree = cKDTree(tree_x.numpy(), leafsize=16, balanced_tree=False, compact_nodes=False)
     dist, ind = tree.query(query_x.numpy(), k=want, workers=max(1, torch.get_num_threads()))
     dist = torch.from_numpy(dist.reshape(-1, want))
-    ind = torch.from_numpy(ind.reshape(-1, want).astype("int64"))
-    found = ind < P  # cKDTree marks missing neighbours with index P
-    ind = ind.clamp(max=P - 1)
-    row = pi[ind]
-    own = found & (pb[ind] == qb[:, None]) & (row != qi[:, None])
+    ind = torch.from_numpy(np.asarray(ind, dtype=np.int64).reshape(-1, want))
+    row = pi.index_select(0, ind.reshape(-1)).view_as(ind)
+    own = row != qi[:, None]
+    n_valid = valid.sum(1)
+    if bool((n_valid[big] < want).any()):  # a problem this small also sees other problems' points
+        own &= pb.index_select(0, ind.reshape(-1)).view_as(ind) == qb[:, None]
     d2 = _sq_dist(_take(points, qb, qi)[:, None, :].detach(), _take(points, qb, row).detach())
-    d2 = torch.where(own, d2, torch.full_like(d2, float("inf")))
-    cand = torch.where(own, row, torch.full_like(row, _BIG))
-    idx, val = _select_k(d2, cand, k)
+    d2 = d2.masked_fill(~own, float("inf"))
+    # the proposals come in (nearly) ascending order: one stable sort; where equal distances
+    # meet among the first k + 1, their order by index comes from _select_k
+    val, pos = torch.sort(d2, dim=1, stable=True)
+    val = val[:, : k + 1] if want > k else val
+    idx = row.gather(1, pos[:, :k])
+    tie = (val[:, 1:] == val[:, :-1]).any(1)
     # exact unless a point beyond the proposals could tie with or beat the k-th distance
-    farthest = torch.where(found, dist, torch.full_like(dist, float("inf"))).amax(1)
-    kth = val[:, -1].to(torch.float64).sqrt()
     # (margins: the rounding of the exact distances in their dtype, and of the tree's shift)
+    kth = val[:, k - 1].to(torch.float64).sqrt()
     rel = 16.0 * torch.finfo(points.dtype).eps
-    exact = (want == P) | (farthest > kth * (1.0 + rel) + 1e-13 * (B + 1) * shift)
+    exact = (dist[:, -1] > kth * (1.0 + rel) + 1e-13 * (B + 1) * shift) | (want == P)
+    ties = torch.nonzero(tie & exact).flatten()
+    if ties.numel():
+        idx[ties] = _select_k(d2[ties], torch.where(own[ties], row[ties], torch.full_like(row[ties], _BIG)), k)[0]
     out[qb, qi] = idx
     redo = torch.nonzero(~exact).flatten()
     if redo.numel():  # the grid search, exact at any number of ties

@@ -383,6 +383,8 @@ def test_filter_bad_inputs(args, kwargs, match):
         ({"confidence": 0}, "confidence"),
         ({"max_iters": 0}, "max_iters"),
         ({"max_iters": 2.5}, "max_iters"),
+        ({"plane_iters": 0}, "plane_iters"),
+        ({"plane_iters": 2.5}, "plane_iters"),
         ({"min_cluster_size": 0}, "min_cluster_size"),
         ({"min_samples": 1.5}, "min_samples"),
         ({"eps": float("nan")}, "eps"),

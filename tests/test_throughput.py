@@ -280,3 +280,20 @@ def test_preemptive_scoring_drops_all_but_the_best_of_a_chunk():
     all_rows = epipolar._inlier_counts(Fp, src, dst, rows, thr2)
     kept = count >= 0
     assert torch.equal(count[kept], all_rows[kept])
+
+
+def test_plane_iters_caps_the_global_homography_search(monkeypatch):
+    """The global homography of epipolar_local runs at most ``plane_iters`` hypotheses (it
+    serves the planar test); ``max_iters`` still bounds the fundamental matrix's search."""
+    from depthguided_torch.core import epipolar, filter as filt
+
+    seen = {}
+    real_h, real_f = filt.fit_homographies, epipolar.fit_fundamentals
+    monkeypatch.setattr(filt, "fit_homographies", lambda *a, **k: (seen.setdefault("H", k["max_iters"]), real_h(*a, **k))[1])
+    monkeypatch.setattr(epipolar, "fit_fundamentals", lambda *a, **k: (seen.setdefault("F", k["max_iters"]), real_f(*a, **k))[1])
+    p = stereo_pair(300, seed=5)
+    dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=1500)
+    assert seen == {"H": 500, "F": 1500}
+    seen.clear()
+    dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=300, plane_iters=800)
+    assert seen == {"H": 300, "F": 300}

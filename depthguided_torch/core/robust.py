@@ -306,13 +306,21 @@ def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor,
 _LOSS_TABLE_SIZE = 4096
 
 
-def _magsac_loss_table(device, dtype) -> torch.Tensor:
+#: the look-up table's losses are integers in units of ``2**-_LOSS_FIXED_BITS`` sigma_max^2
+_LOSS_FIXED_BITS = 20
+
+
+def _magsac_loss_table(device) -> torch.Tensor:
     """MAGSAC++ loss per unit ``sigma_max^2`` at ``x = err^2 / (2 sigma_max^2)`` on a grid of
-    ``[0, k^2 / 2]``, plus the outlier loss as the last entry (scoring by look-up, as OpenCV)."""
+    ``[0, k^2 / 2]``, plus the outlier loss as the last entry (scoring by look-up, as OpenCV).
+
+    In fixed point (int32): an integer sum is exact in any order, so it can use the vectorised
+    ``sum`` (a float sum would need a running sum, ten times slower, to be independent of
+    padding) and it is the same on every device."""
     x = torch.linspace(0.0, _K2_HALF, _LOSS_TABLE_SIZE, dtype=torch.float64)
     table = magsac_loss(2.0 * x, torch.tensor(1.0, dtype=torch.float64))
     table = torch.cat([table, torch.tensor([0.5 * _LOWER_K], dtype=torch.float64)])
-    return table.to(device=device, dtype=dtype)
+    return torch.round(table * 2.0**_LOSS_FIXED_BITS).to(device=device, dtype=torch.int32)
 
 
 def _row_features(src, dst):
@@ -355,15 +363,24 @@ def _score_chunk(method, num, den, rows, sigma, n, table):
     count = inl.sum(-1, dtype=torch.int32).long()
     if method == "ransac":
         return count.to(num.dtype), count
+    return -_magsac_table_loss(num, den, rows, sigma, table), count
+
+
+def _magsac_table_loss(num, den, rows, sigma, table):
+    """Summed MAGSAC++ loss ``(Pa, C)`` (float64, in table units) of squared errors
+    ``num / den`` by table look-up.
+
+    ``num`` and ``den`` are consumed (overwritten in place): the chunk's score tensors are the
+    largest buffers of the search, and every fresh one costs page faults and memory traffic."""
     scale = (_LOSS_TABLE_SIZE - 1) / _K2_HALF / (2.0 * sigma * sigma)
-    pos = (num * scale[:, None, None]).div_(den.clamp_min(1e-24))
+    pos = num.mul_(scale[:, None, None]).div_(den.clamp_min_(1e-24))
     # 0 * inf (sigma_n^2 underflows: threshold far below the coordinates' resolution) -> outlier
     pos = pos.nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(0, _LOSS_TABLE_SIZE)
-    loss = torch.take(table, pos.long())
+    index = pos.to(torch.int32)  # truncation, as .long() (which is ten times slower)
+    loss = torch.index_select(table, 0, index.view(-1)).view_as(index)
     if rows is not None:
-        loss = torch.where(rows, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
-    loss = row_sum(loss)
-    return -loss, count
+        loss.masked_fill_(~rows, 0)
+    return loss.sum(-1, dtype=torch.int64).to(torch.float64)
 
 
 def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters):
@@ -376,7 +393,8 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
     device = src.device
     rows_all = torch.arange(Kb, device=device)[None, :] < n[:, None]
     all_real = bool(rows_all.all())  # one host sync per block: no padding to mask in the scores
-    best_score = torch.full((Pb,), -float("inf"), dtype=src.dtype, device=device)
+    score_dtype = torch.float64 if method == "magsac++" else src.dtype  # see _magsac_table_loss
+    best_score = torch.full((Pb,), -float("inf"), dtype=score_dtype, device=device)
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
     pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
     best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
@@ -385,13 +403,13 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
         sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
         feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
     L = _LO_CANDIDATES
-    top_score = torch.full((Pb, L), -float("inf"), dtype=src.dtype, device=device)
+    top_score = torch.full((Pb, L), -float("inf"), dtype=score_dtype, device=device)
     top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
     top_idx = torch.full((Pb, L, 4), -1, dtype=torch.long, device=device)
     needed = torch.full((Pb,), lmeds_iters if method == "lmeds" else max_iters, dtype=torch.long, device=device)
     drawn = torch.zeros(Pb, dtype=torch.long, device=device)
     active = torch.ones(Pb, dtype=torch.bool, device=device)
-    table = _magsac_loss_table(device, src.dtype) if method == "magsac++" else None
+    table = _magsac_loss_table(device) if method == "magsac++" else None
     done = 0
     chunk = lmeds_iters if method == "lmeds" else _FIRST_CHUNK
     while True:

@@ -48,7 +48,6 @@ from .geometry import (
     _similarity,
     apply_transform,
     homography_from_4,
-    normalization_transform,
     project,
     row_sum,
     solve_minimal,
@@ -104,9 +103,12 @@ _M32 = 0xFFFFFFFF
 
 
 def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
-    """``(x * c) mod 2**32`` for ``x`` in ``[0, 2**32)`` without int64 overflow."""
-    # split the constant: x * c_lo < 2**48 and only the low 16 bits of x * c_hi count
-    return (x * (c & 0xFFFF) + (((x * (c >> 16)) & 0xFFFF) << 16)) & _M32
+    """``(x * c) mod 2**32`` for ``x`` and ``c`` in ``[0, 2**32)``.
+
+    The int64 product wraps modulo ``2**64`` (two's complement, on CPU and CUDA alike), which
+    leaves its low 32 bits exact: one multiply instead of a split product (per-op overhead
+    dominates the sampler of a single problem)."""
+    return (x * c) & _M32
 
 
 def _hash32(x: torch.Tensor) -> torch.Tensor:
@@ -308,6 +310,8 @@ _LOSS_TABLE_SIZE = 4096
 
 #: the look-up table's losses are integers in units of ``2**-_LOSS_FIXED_BITS`` sigma_max^2
 _LOSS_FIXED_BITS = 20
+#: bound of the table's entries (the loss grows up to the outlier loss)
+_LOSS_FIXED_MAX = int(round(0.5 * _LOWER_K * 2.0**_LOSS_FIXED_BITS)) + 1
 
 
 def _magsac_loss_table(device) -> torch.Tensor:
@@ -380,7 +384,9 @@ def _magsac_table_loss(num, den, rows, sigma, table):
     loss = torch.index_select(table, 0, index.view(-1)).view_as(index)
     if rows is not None:
         loss.masked_fill_(~rows, 0)
-    return loss.sum(-1, dtype=torch.int64).to(torch.float64)
+    # int32 sums are vectorised (int64 ones are not: 15x slower); both are exact
+    fits_int32 = loss.shape[-1] * _LOSS_FIXED_MAX < 2**31
+    return loss.sum(-1, dtype=torch.int32 if fits_int32 else torch.int64).to(torch.float64)
 
 
 def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters):
@@ -472,7 +478,11 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
         better = cand > prev
         best_score[act] = torch.where(better, cand, prev)
         best_count[act] = torch.where(better, count.gather(1, j[:, None])[:, 0], best_count[act])
-        _merge_top(top_score, top_g, top_idx, act, masked, g - 1, idx)
+        if L == 1:  # the best so far, just found: no merge needed
+            top_idx[act] = torch.where(better[:, None, None], idx.gather(1, j[:, None, None].expand(-1, 1, 4)), top_idx[act])
+            top_score[act] = best_score[act][:, None]
+        else:
+            _merge_top(top_score, top_g, top_idx, act, masked, g - 1, idx)
         drawn[act] = done + stop_at + 1
         finished = has_stop
         active[act] = ~finished
@@ -571,14 +581,10 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
                   chunk_budget=chunk_budget)
         return _fit_in_groups(src, dst, mask, groups, dtype, kw)
 
-    Ts = normalization_transform(src, mask)
-    Td = normalization_transform(dst, mask)
-    src_n = apply_transform(Ts, src)
-    dst_n = apply_transform(Td, dst)
-    scale_dst = Td[:, 0, 0]
+    src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask)
     thr2_n = (threshold * scale_dst) ** 2
     sigma_n = threshold * scale_dst
-    lmeds_iters = int(min(max_iters, _iteration_bound(torch.tensor([1]), torch.tensor([2]), confidence, 10**9)))
+    lmeds_iters = _lmeds_iterations(confidence, max_iters) if method == "lmeds" else 0
 
     # --- search (no autograd): compacted rows, blocks of similar size
     order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)  # real rows first
@@ -623,6 +629,22 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     inliers = inliers & success[:, None]
     weights = torch.where(success[:, None], weights, torch.zeros_like(weights)).to(dtype)
     return HomographyFit(H, inliers, weights, inliers.sum(-1), success, drawn)
+
+
+def _normalize_pair(src, dst, mask):
+    """Hartley-normalised ``src`` and ``dst`` (the search's coordinates) and the scale ``(P,)``
+    of ``dst``'s normalisation: :func:`normalization_transform` and :func:`apply_transform` on
+    both point sets stacked into one batch (half the ops; the same arithmetic per problem)."""
+    P = src.shape[0]
+    both = torch.cat([src, dst])
+    _, centre, scale = _hartley(both, mask.to(src.dtype).repeat(2, 1))
+    normalized = apply_transform(_similarity(centre, scale), both)
+    return normalized[:P], normalized[P:], scale[P:]
+
+
+def _lmeds_iterations(confidence: float, max_iters: int) -> int:
+    """Hypotheses LMedS draws: those needed at 50 % outliers."""
+    return int(min(max_iters, _iteration_bound(torch.tensor([1]), torch.tensor([2]), confidence, 10**9)))
 
 
 def _const(value: float, n: int, dtype: torch.dtype, device) -> torch.Tensor:
@@ -676,11 +698,13 @@ class _System:
 
     def __init__(self, src, dst, mask):
         f64 = torch.float64
-        m = mask.to(f64)
+        P = src.shape[0]
         self.mask = mask
-        self.s, cs, ss = _hartley(src.to(f64), m)
-        self.d, self.cd, self.sd = _hartley(dst.to(f64), m)
-        self.Ts = _similarity(cs, ss)
+        # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
+        both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), mask.to(f64).repeat(2, 1))
+        self.s, self.d = both[:P], both[P:]
+        self.cd, self.sd = centre[P:], scale[P:]
+        self.Ts = _similarity(centre[:P], scale[:P])
         self.inv_sd = (1.0 / self.sd)[:, None]
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)

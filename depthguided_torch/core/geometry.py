@@ -87,7 +87,7 @@ def project(H: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Project ``(..., K, 2)`` points with ``(..., 3, 3)`` homographies (broadcast over ``...``)."""
     uvw = torch.matmul(points, H[..., :, :2].transpose(-1, -2)) + H[..., None, :, 2]  # (..., K, 3)
     w = uvw[..., 2:]
-    w = torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
+    w = torch.where(w.abs() < 1e-12, 1e-12, w)
     return uvw[..., :2] / w
 
 

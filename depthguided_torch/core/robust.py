@@ -719,9 +719,8 @@ class _System:
         P = w.shape[0]
         # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
         # product with precomputed (P, 36, K) terms)
-        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).transpose(1, 2).reshape(P, 36)
-        S = torch.cat([S, torch.zeros_like(S[:, :1])], dim=1)
-        M = (S.index_select(1, _m_index(S)) * _m_sign(S)).reshape(P, 9, 9)
+        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 36)
+        M = (S @ _m_map(S)).view(P, 9, 9)
         # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
         finite = torch.isfinite(M).all(dim=(-1, -2))
         M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
@@ -733,7 +732,7 @@ class _System:
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
         diff = (project(Hn, self.s) - self.d) * self.inv_sd[..., None]
-        return diff[..., 0].square() + diff[..., 1].square()
+        return diff.square().sum(-1)  # a sum of two terms: the same as adding them
 
     def minimal(self, rows4, found):
         """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
@@ -749,41 +748,30 @@ class _System:
         return _denormalize(Hn, self.Ts, self.cd, self.sd)
 
 
-def _m_index():
-    """Gather map and signs of the 9x9 DLT normal matrix from the 36 block sums (+ a zero):
-    ``M = [[S1, 0, -Su], [0, S1, -Sv], [-Su, -Sv, Suv]]``."""
-    index = torch.full((9, 9), 36, dtype=torch.long)
-    sign = torch.ones(9, 9, dtype=torch.float64)
+def _m_map_cpu() -> torch.Tensor:
+    """``(36, 81)`` map from the block sums ``S[4 i + b]`` (row ``i`` of ``q q^T`` flattened,
+    block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT normal matrix
+    ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]``: one product instead of a gather and a
+    sign multiply; every entry of ``M`` is one term of it times +-1 (exact)."""
+    m = torch.zeros(36, 9, 9, dtype=torch.float64)
     blocks = {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1), (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}
-    for (bi, bj), (b, sg) in blocks.items():
+    for (bi, bj), (b, sign) in blocks.items():
         for r in range(3):
             for c in range(3):
-                index[3 * bi + r, 3 * bj + c] = 9 * b + 3 * r + c
-                sign[3 * bi + r, 3 * bj + c] = sg
-    return index.reshape(-1), sign.reshape(-1)
+                m[4 * (3 * r + c) + b, 3 * bi + r, 3 * bj + c] = sign
+    return m.reshape(36, 81)
 
 
-_M_INDEX, _M_SIGN = _m_index()
-_M_SIGN_CACHE = {}
+_M_MAP = _m_map_cpu()
+_M_MAP_CACHE = {}
 
 
-def _m_index(S):
-    key = S.device
-    if key not in _M_INDEX_CACHE:
-        with torch.inference_mode(False):
-            _M_INDEX_CACHE[key] = _M_INDEX.to(device=S.device)
-    return _M_INDEX_CACHE[key]
-
-
-_M_INDEX_CACHE = {}
-
-
-def _m_sign(S):
+def _m_map(S):
     key = (S.device, S.dtype)
-    if key not in _M_SIGN_CACHE:
+    if key not in _M_MAP_CACHE:
         with torch.inference_mode(False):  # a normal tensor: also used by differentiable fits
-            _M_SIGN_CACHE[key] = _M_SIGN.to(device=S.device, dtype=S.dtype)
-    return _M_SIGN_CACHE[key]
+            _M_MAP_CACHE[key] = _M_MAP.to(device=S.device, dtype=S.dtype)
+    return _M_MAP_CACHE[key]
 
 
 def _refine(method, system, Hn, found, threshold, n, need_quality=False):

@@ -7,7 +7,7 @@ import torch
 import depthguided_torch.core.consistency as consistency
 import depthguided_torch.core.epipolar as epipolar
 from depthguided_torch.core.consistency import _BIG, _select_k, local_affine_residuals
-from depthguided_torch.core.robust import _M32, _hash32, _sample_indices, _sampler_constants
+from depthguided_torch.core.robust import _M32, _hash32, _hash32_int, _sample_indices, _sampler_constants
 
 
 def reference_samples(seed, n, first, count, m, salt):
@@ -35,6 +35,14 @@ def test_eight_point_sampler_equals_the_skip_loop():
     assert torch.equal(got, reference_samples(5, n, 64, 40, 8, 0x68E31DA4))
     assert all(len(set(row)) == 8 for row in got.reshape(-1, 8).tolist())
     assert bool((got < n[:, None, None]).all())
+
+
+def test_hash_equals_exact_integer_arithmetic():
+    """The tensor hash (int64 products that wrap) equals the hash in exact integers."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.randint(0, 2**32, (2000,), generator=g), torch.tensor([0, 1, 2**31, 2**32 - 1, 2**32 - 2])])
+    assert _hash32(x).tolist() == [_hash32_int(v) for v in x.tolist()]
+    assert _hash32(x[:, None] ^ 0x85EBCA6B).flatten().tolist() == [_hash32_int(v ^ 0x85EBCA6B) for v in x.tolist()]
 
 
 def test_select_k_orders_ties_by_index():

@@ -121,6 +121,16 @@ def _hash32(x: torch.Tensor) -> torch.Tensor:
     return x ^ (x >> 16)
 
 
+def _hash32_int(x: int) -> int:
+    """:func:`_hash32` of a Python integer (for per-call constants: no tensor ops)."""
+    x &= _M32
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _M32
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & _M32
+    return x ^ (x >> 16)
+
+
 def _sample_indices(seed: int, n: torch.Tensor, first: int, count: int, m: int = 4, salt: int = 0x85EBCA6B) -> torch.Tensor:
     """``m`` distinct indices in ``[0, n)`` for hypotheses ``first .. first + count - 1``.
 
@@ -134,7 +144,7 @@ def _sample_indices(seed: int, n: torch.Tensor, first: int, count: int, m: int =
         ``(Pa, count, m)`` long.
     """
     device = n.device
-    base = _hash32(_hash32(torch.full_like(n, seed & _M32) ^ salt) ^ (n & _M32))  # (Pa,)
+    base = _hash32(_hash32_int((seed & _M32) ^ salt) ^ (n & _M32))  # (Pa,)
     hg, salts, ks = _sampler_constants(first, count, m, device)
     stream = _hash32(base[:, None] ^ hg[None, :])  # (Pa, C)
     draws = _hash32(stream[..., None] ^ salts)  # (Pa, C, m)
@@ -288,19 +298,21 @@ def _iteration_bound(count: torch.Tensor, n: torch.Tensor, confidence: float, ma
     return bound.clamp(1, max_iters).long()
 
 
-def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor, int]]:
-    """Group problems with at least 4 rows into blocks of similar size."""
+def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor, int, bool]]:
+    """Group problems with at least 4 rows into blocks of similar size: ``(ids, width, full)``
+    with the problems in order of size (stable), the block's largest size and whether every
+    problem of the block has that size (no padding)."""
     n_cpu = n.cpu()
     ids = torch.nonzero(n_cpu >= 4)[:, 0]
     if ids.numel() == 0:
         return []
     order = ids[torch.argsort(n_cpu[ids], stable=True)]
     sizes = n_cpu[order].tolist()
-    blocks: List[Tuple[torch.Tensor, int]] = []
+    blocks: List[Tuple[torch.Tensor, int, bool]] = []
     start = 0
     for i in range(1, len(sizes) + 1):
         if i == len(sizes) or sizes[i] > 2 * sizes[start] + 8 or (i - start + 1) * sizes[i] * 32 > chunk_budget:
-            blocks.append((order[start:i].to(n.device), int(sizes[i - 1])))
+            blocks.append((order[start:i].to(n.device), int(sizes[i - 1]), sizes[start] == sizes[i - 1]))
             start = i
     return blocks
 
@@ -389,16 +401,15 @@ def _magsac_table_loss(num, den, rows, sigma, table):
     return loss.sum(-1, dtype=torch.int32 if fits_int32 else torch.int64).to(torch.float64)
 
 
-def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters):
-    """Best minimal sample of every problem in a block (normalised, compacted coordinates).
+def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters, all_real):
+    """Best minimal sample of every problem in a block (normalised, compacted coordinates;
+    ``all_real``: every problem has ``Kb`` rows, no padding).
 
     Returns the sample indices of the ``_LO_CANDIDATES`` best hypotheses ``(Pb, L, 4)`` (best
     first, ties to the earlier hypothesis; -1 where none was good) and hypotheses drawn.
     """
     Pb, Kb, _ = src.shape
     device = src.device
-    rows_all = torch.arange(Kb, device=device)[None, :] < n[:, None]
-    all_real = bool(rows_all.all())  # one host sync per block: no padding to mask in the scores
     score_dtype = torch.float64 if method == "magsac++" else src.dtype  # see _magsac_table_loss
     best_score = torch.full((Pb,), -float("inf"), dtype=score_dtype, device=device)
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
@@ -408,11 +419,13 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
     if pretest:
         sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
         feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
+        few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
+    rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
+    thr_all = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
     L = _LO_CANDIDATES
     top_score = torch.full((Pb, L), -float("inf"), dtype=score_dtype, device=device)
     top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
     top_idx = torch.full((Pb, L, 4), -1, dtype=torch.long, device=device)
-    needed = torch.full((Pb,), lmeds_iters if method == "lmeds" else max_iters, dtype=torch.long, device=device)
     drawn = torch.zeros(Pb, dtype=torch.long, device=device)
     active = torch.ones(Pb, dtype=torch.bool, device=device)
     table = _magsac_loss_table(device) if method == "magsac++" else None
@@ -423,27 +436,38 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
         if act.numel() == 0 or done >= max_iters:
             break
         Pa = act.numel()
+        # while every problem of the block is active (the first chunks; a single problem's only
+        # one), per-problem state is used and replaced whole: no gathers and scatters (per-op
+        # overhead dominates small fits)
+        everyone = Pa == Pb
+        take = (lambda x: x) if everyone else (lambda x: x[act])
+
+        def put(state, value):
+            if everyone:
+                return value
+            state[act] = value
+            return state
+
         C = max(1, min(chunk, chunk_budget // max(Pa * Kb, 1), max_iters - done, _MAX_CHUNK))
-        s, d, na, rows = src[act], dst[act], n[act], rows_all[act]
+        s, d, na = take(src), take(dst), take(n)
         idx = _sample_indices(seed, na, done, C)  # (Pa, C, 4)
         s4 = s.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
         d4 = d.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
         Hc, good = solve_minimal(s4, d4)
         Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=device))
-        thr = thr2[act].sqrt().clamp_max(torch.finfo(s.dtype).max)  # 0 * inf = nan
+        thr = take(thr_all)
         if pretest:
             # pre-test on a fixed subset of rows: only hypotheses with at least half the subset
             # inliers of the best so far (a running maximum in hypothesis order, so chunking does
             # not matter) are scored on all rows; problems with few rows score every hypothesis
-            pn, pd = _error_terms(Hc, feats_sub if Pa == Pb else feats_sub[act], den_scale=thr)
-            pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), torch.full_like(good, -1, dtype=torch.int32))
-            run_pc = torch.cummax(torch.cat([best_pc[act][:, None], pc], dim=1), dim=1).values[:, 1:]
+            pn, pd = _error_terms(Hc, take(feats_sub), den_scale=thr)
+            pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), -1)
+            run_pc = torch.cummax(torch.cat([take(best_pc)[:, None], pc], dim=1), dim=1).values[:, 1:]
             # the subset decides only once the best so far has a clear majority of it: with few
             # inliers (SUIRD's hardest pairs: 11 %) a subset count is too noisy to reject on
-            keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | (na < 4 * _PRETEST_ROWS)[:, None])
-            best_pc[act] = run_pc[:, -1]
-            kept = keep.sum(1)
-            S = int(kept.max())  # one host sync per chunk
+            keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | take(few_rows))
+            best_pc = put(best_pc, run_pc[:, -1])
+            S = int(keep.sum(1).max())  # one host sync per chunk
         else:
             keep, S = good, C
         if S * 4 > C * 3:  # few rejected: score the whole chunk
@@ -452,47 +476,46 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
             at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
             Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
         # RANSAC compares num <= den directly: the threshold scales den inside the product
-        num, den = _error_terms(Hs, feats if Pa == Pb else feats[act], den_scale=thr if method == "ransac" else None)
-        score, count = _score_chunk(method, num, den, None if all_real else rows[:, None, :], sigma[act], na, table)
+        num, den = _error_terms(Hs, take(feats), den_scale=thr if method == "ransac" else None)
+        score, count = _score_chunk(method, num, den, None if all_real else take(rows_all), take(sigma), na, table)
         if at is not None:
             score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=device).scatter(1, at, score)
             count = torch.zeros((Pa, C), dtype=count.dtype, device=device).scatter(1, at, count)
-        score = torch.where(keep, score, torch.full_like(score, -float("inf")))
-        count = torch.where(keep, count, torch.zeros_like(count))
+        score = torch.where(keep, score, -float("inf"))
+        count = torch.where(keep, count, 0)
         # sequential semantics: running best (previous chunks included) after every hypothesis
-        prev = best_score[act]
+        prev, prev_count = take(best_score), take(best_count)
         run_vals, run_arg = torch.cummax(torch.cat([prev[:, None], score], dim=1), dim=1)
-        run_count = torch.cat([best_count[act][:, None], count], dim=1).gather(1, run_arg)[:, 1:]
-        g = done + 1 + torch.arange(C, device=device)
+        run_count = torch.cat([prev_count[:, None], count], dim=1).gather(1, run_arg)[:, 1:]
+        offsets = torch.arange(C, device=device)
         if method == "lmeds":
             need = torch.full_like(run_count, lmeds_iters)
         else:
             need = _iteration_bound(run_count, na[:, None].expand_as(run_count), confidence, max_iters)
-        stop_here = g[None, :] >= need
-        has_stop = stop_here.any(1)
-        stop_at = torch.where(has_stop, stop_here.long().argmax(1), torch.full_like(na, C - 1))
-        allowed = torch.arange(C, device=device)[None, :] <= stop_at[:, None]
-        masked = torch.where(allowed, score, torch.full_like(score, -float("inf")))
+        stop_here = (offsets + (done + 1))[None, :] >= need
+        finished = stop_here.any(1)
+        stop_at = torch.where(finished, stop_here.long().argmax(1), C - 1)
+        masked = torch.where(offsets[None, :] <= stop_at[:, None], score, -float("inf"))
         j = masked.argmax(1)
         cand = masked.gather(1, j[:, None])[:, 0]
         better = cand > prev
-        best_score[act] = torch.where(better, cand, prev)
-        best_count[act] = torch.where(better, count.gather(1, j[:, None])[:, 0], best_count[act])
-        if L == 1:  # the best so far, just found: no merge needed
-            top_idx[act] = torch.where(better[:, None, None], idx.gather(1, j[:, None, None].expand(-1, 1, 4)), top_idx[act])
-            top_score[act] = best_score[act][:, None]
+        best_score = put(best_score, torch.where(better, cand, prev))
+        best_count = put(best_count, torch.where(better, count.gather(1, j[:, None])[:, 0], prev_count))
+        if L == 1:  # the best so far, just found: no merge needed (top_score is best_score)
+            best_idx = idx.gather(1, j[:, None, None].expand(-1, 1, 4))
+            top_idx = put(top_idx, torch.where(better[:, None, None], best_idx, take(top_idx)))
         else:
-            _merge_top(top_score, top_g, top_idx, act, masked, g - 1, idx)
-        drawn[act] = done + stop_at + 1
-        finished = has_stop
-        active[act] = ~finished
-        needed[act] = need.gather(1, stop_at[:, None])[:, 0]
+            _merge_top(top_score, top_g, top_idx, act, masked, offsets + done, idx)
+        drawn = put(drawn, stop_at + (done + 1))
+        active = put(active, ~finished)
         done += C
-        # next chunk: what the slowest active problem still needs, at most doubling the work so far
-        remaining = needed[act][~finished] - done
-        if remaining.numel():
-            chunk = max(1, min(int(remaining.max()), done))
-    top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, torch.full_like(top_idx, -1))
+        # next chunk: what the slowest active problem still needs (unfinished ones need more
+        # than ``done``), at most doubling the work so far
+        remaining = (need.gather(1, stop_at[:, None])[:, 0] - done).masked_fill_(finished, 0)
+        chunk = max(1, min(int(remaining.max()), done))
+    if L == 1:
+        top_score = best_score[:, None]
+    top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, -1)
     return top_idx, drawn
 
 
@@ -567,8 +590,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     dtype = src.dtype if src.dtype == torch.float64 else torch.float32
     P, K, _ = src.shape
     device = src.device
-    src = torch.where(mask[..., None], src.to(dtype), torch.zeros((), dtype=dtype, device=device))
-    dst = torch.where(mask[..., None], dst.to(dtype), torch.zeros((), dtype=dtype, device=device))
+    src, dst = src.to(dtype), dst.to(dtype)
     n = mask.sum(-1)
     if P == 0 or K < 4:
         return _failed(P, K, dtype, device)
@@ -580,27 +602,32 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
         kw = dict(method=method, threshold=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                   chunk_budget=chunk_budget)
         return _fit_in_groups(src, dst, mask, groups, dtype, kw)
+    (ids, width, full), = groups  # all problems, all rows
+    if not full:  # padding values are ignored
+        src = torch.where(mask[..., None], src, torch.zeros((), dtype=dtype, device=device))
+        dst = torch.where(mask[..., None], dst, torch.zeros((), dtype=dtype, device=device))
 
     src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask)
     thr2_n = (threshold * scale_dst) ** 2
     sigma_n = threshold * scale_dst
     lmeds_iters = _lmeds_iterations(confidence, max_iters) if method == "lmeds" else 0
 
-    # --- search (no autograd): compacted rows, blocks of similar size
-    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)  # real rows first
+    # --- search (no autograd): compacted rows, problems in order of size
     L = _LO_CANDIDATES
-    cand_rows = torch.full((P, L, 4), -1, dtype=torch.long, device=device)
-    drawn = torch.zeros(P, dtype=torch.long, device=device)
+    search = dict(method=method, seed=seed, confidence=confidence, max_iters=max_iters, chunk_budget=chunk_budget,
+                  lmeds_iters=lmeds_iters, all_real=full)
     with torch.no_grad():
-        for ids, width in groups:  # one group: all problems, all rows
-            rows = order[ids, :width]
+        if full:  # no padding: the rows and (sorted stably by size) the problems are in order
+            cand_rows, drawn = _search_block(src_n.detach(), dst_n.detach(), n, thr2=thr2_n, sigma=sigma_n, **search)
+        else:
+            rows = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[ids, :width]  # real rows first
             bs = src_n.detach()[ids[:, None], rows]
             bd = dst_n.detach()[ids[:, None], rows]
-            idx, it = _search_block(
-                bs, bd, n[ids], method, thr2_n[ids], sigma_n[ids], seed, confidence, max_iters, chunk_budget, lmeds_iters
-            )
+            idx, it = _search_block(bs, bd, n[ids], thr2=thr2_n[ids], sigma=sigma_n[ids], **search)
             picked = rows.gather(1, idx.clamp_min(0).reshape(len(ids), -1)).reshape(len(ids), L, 4)
+            cand_rows = torch.full((P, L, 4), -1, dtype=torch.long, device=device)
             cand_rows[ids] = torch.where(idx >= 0, picked, torch.full_like(picked, -1))
+            drawn = torch.zeros(P, dtype=torch.long, device=device)
             drawn[ids] = it
         # --- local optimisation of the best candidates; the best refined model wins
         winner = _select_candidate(src, dst, mask, cand_rows, n, method, threshold, chunk_budget)
@@ -664,7 +691,7 @@ def _fit_in_groups(src, dst, mask, groups, dtype, kw) -> HomographyFit:
     weights = torch.zeros(P, K, dtype=dtype, device=device)
     success = torch.zeros(P, dtype=torch.bool, device=device)
     drawn = torch.zeros(P, dtype=torch.long, device=device)
-    for ids, width in groups:
+    for ids, width, _ in groups:
         rows = order[ids, :width]
         at = (ids[:, None].expand_as(rows), rows)
         part = _fit(src[at], dst[at], mask[at], **kw)

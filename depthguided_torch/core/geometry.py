@@ -145,8 +145,7 @@ def _triple_areas(p4: torch.Tensor) -> torch.Tensor:
     f = p4.flatten(-2)  # (..., 8): x0 y0 x1 y1 ...
     ia, ib, io, iso = _area_index(f.device)
     prod = (f.index_select(-1, ia) - f.index_select(-1, io)) * (f.index_select(-1, ib) - f.index_select(-1, iso))
-    prod = prod.unflatten(-1, (4, 2))
-    return prod[..., 0] - prod[..., 1]
+    return prod[..., :4] - prod[..., 4:]  # the a_x b_y terms of the 4 triples, then the a_y b_x ones
 
 
 _AREA_INDEX = {}
@@ -156,24 +155,36 @@ def _area_index(device):
     if device not in _AREA_INDEX:
         with torch.inference_mode(False):
             j, k, i = (1, 1, 2, 2), (2, 3, 3, 3), (0, 0, 0, 1)
-            xy = lambda pts: torch.tensor([2 * q + c for q in pts for c in (0, 1)], device=device)
-            yx = lambda pts: torch.tensor([2 * q + c for q in pts for c in (1, 0)], device=device)
+            xy = lambda pts: torch.tensor([2 * q + c for c in (0, 1) for q in pts], device=device)
+            yx = lambda pts: torch.tensor([2 * q + c for c in (1, 0) for q in pts], device=device)
             _AREA_INDEX[device] = (xy(j), yx(k), xy(i), yx(i))
     return _AREA_INDEX[device]
+
+
+_LAMBDA_TERMS = {}
+
+
+def _lambda_terms(device, dtype):
+    """Index and signs that pick ``lambda = (A123, -A023, A013)`` from the 4 triple areas."""
+    key = (device, dtype)
+    if key not in _LAMBDA_TERMS:
+        with torch.inference_mode(False):
+            _LAMBDA_TERMS[key] = (torch.tensor([3, 2, 1], device=device), torch.tensor([1.0, -1.0, 1.0], dtype=dtype, device=device))
+    return _LAMBDA_TERMS[key]
 
 
 def _sample_scale_sq(p4: torch.Tensor) -> torch.Tensor:
     """Squared size ``(...)`` of 4-point samples: the largest squared distance from point 0."""
     d = p4[..., 1:, :] - p4[..., :1, :]
-    d2 = d[..., 0].square() + d[..., 1].square()
+    d2 = d[..., 0].square() + d[..., 1].square()  # (reductions over tiny last dims are slow)
     return torch.maximum(torch.maximum(d2[..., 0], d2[..., 1]), d2[..., 2])
 
 
-def _good_from_areas(src4, dst4, area_s, area_d, rel_eps):
-    tiny = torch.finfo(src4.dtype).tiny
-    tol_s = (rel_eps * _sample_scale_sq(src4) + tiny)[..., None]
-    tol_d = (rel_eps * _sample_scale_sq(dst4) + tiny)[..., None]
-    ok = (area_s.abs() > tol_s) & (area_d.abs() > tol_d) & (area_s * area_d > 0)
+def _good_from_areas(pairs4, areas, rel_eps):
+    """Non-degenerate samples ``(...)`` from the stacked samples ``(2, ..., 4, 2)`` (src, dst)
+    and their triple areas ``(2, ..., 4)``."""
+    tol = (rel_eps * _sample_scale_sq(pairs4) + torch.finfo(pairs4.dtype).tiny)[..., None]
+    ok = (areas.abs() > tol).all(0) & (areas[0] * areas[1] > 0)
     return ok.all(-1)
 
 
@@ -188,7 +199,8 @@ def sample_is_good(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6
     Returns:
         ``(...)`` bool.
     """
-    return _good_from_areas(src4, dst4, _triple_areas(src4), _triple_areas(dst4), rel_eps)
+    pairs4 = torch.stack([src4, dst4])
+    return _good_from_areas(pairs4, _triple_areas(pairs4), rel_eps)
 
 
 def _columns_adjugate(p4: torch.Tensor) -> torch.Tensor:
@@ -200,12 +212,13 @@ def _columns_adjugate(p4: torch.Tensor) -> torch.Tensor:
     return torch.stack([ys - yt, xt - xs, xs * yt - xt * ys], dim=-1)  # row i = c_{i+1} x c_{i+2}
 
 
-def _homography_from_areas(src4, dst4, area_s, area_d):
+def _homography_from_areas(src4, dst4, areas):
     """``H = B_dst adj(B_src)`` with the projective bases ``B = M diag(lambda)``,
     ``lambda = adj(M) p3 = (A123, -A023, A013)``: ``H = M_dst diag(g) adj(M_src)`` with
-    ``g_i = lambda_dst_i * prod_{j != i} lambda_src_j``."""
-    ls = torch.stack([area_s[..., 3], -area_s[..., 2], area_s[..., 1]], dim=-1)
-    ld = torch.stack([area_d[..., 3], -area_d[..., 2], area_d[..., 1]], dim=-1)
+    ``g_i = lambda_dst_i * prod_{j != i} lambda_src_j``. ``areas``: ``(2, ..., 4)`` triple areas
+    of ``src4`` and ``dst4``."""
+    index, sign = _lambda_terms(areas.device, areas.dtype)
+    ls, ld = (areas.index_select(-1, index) * sign).unbind(0)
     g = ld * ls.roll(-1, -1) * ls.roll(-2, -1)  # (..., 3)
     Md = torch.cat([dst4[..., :3, :], torch.ones_like(dst4[..., :3, :1])], dim=-1).transpose(-1, -2)
     H = (Md * g[..., None, :]) @ _columns_adjugate(src4)
@@ -220,16 +233,17 @@ def homography_from_4(src4: torch.Tensor, dst4: torch.Tensor) -> torch.Tensor:
     Degenerate samples give non-finite or meaningless matrices; filter them with
     :func:`sample_is_good` first.
     """
-    return _homography_from_areas(src4, dst4, _triple_areas(src4), _triple_areas(dst4))
+    return _homography_from_areas(src4, dst4, _triple_areas(torch.stack([src4, dst4])))
 
 
 def solve_minimal(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[torch.Tensor, torch.Tensor]:
     """:func:`homography_from_4` and :func:`sample_is_good` in one pass (they share the samples'
-    triangle areas). Returns ``H (..., 3, 3)`` and ``good (...)``; ``good`` also requires a
-    finite ``H``."""
-    area_s, area_d = _triple_areas(src4), _triple_areas(dst4)
-    H = _homography_from_areas(src4, dst4, area_s, area_d)
-    good = _good_from_areas(src4, dst4, area_s, area_d, rel_eps) & torch.isfinite(H.flatten(-2).sum(-1))
+    triangle areas, computed for ``src4`` and ``dst4`` stacked). Returns ``H (..., 3, 3)`` and
+    ``good (...)``; ``good`` also requires a finite ``H``."""
+    pairs4 = torch.stack([src4, dst4])
+    areas = _triple_areas(pairs4)
+    H = _homography_from_areas(src4, dst4, areas)
+    good = _good_from_areas(pairs4, areas, rel_eps) & torch.isfinite(H.flatten(-2).sum(-1))
     return H, good
 
 

@@ -638,24 +638,23 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     # error 1e6 px from the origin)
     f64 = torch.float64
     eye = torch.eye(3, dtype=f64, device=device).expand(P, 3, 3)
-    system = _System(src, dst, mask)
+    system = _System(src, dst, mask, padded=not full)
     Hn, found = system.minimal(best_rows, best_rows[:, 0] >= 0)
     Hn, thr2, _, err2 = _refine(method, system, Hn, found, threshold, n)
     H = system.pixel(Hn)
     found = found & torch.isfinite(H).all(dim=(-1, -2))
 
-    inliers = ((err2 < thr2[:, None]) if method == "magsac++" else (err2 <= thr2[:, None])) & mask & found[:, None]
+    inliers = system.real((err2 < thr2[:, None]) if method == "magsac++" else (err2 <= thr2[:, None])) & found[:, None]
     if method == "magsac++":
         weights = magsac_weight(err2, _const(threshold, P, f64, device)[:, None])
     else:
         weights = (1.0 - err2 / thr2[:, None].clamp_min(1e-12)).clamp(0.0, 1.0)
-    weights = torch.where(mask & found[:, None], weights, torch.zeros_like(weights))
     num_inliers = inliers.sum(-1)
-    success = found & (num_inliers >= 4)
+    success = found & (num_inliers >= 4)  # implies found
     H = torch.where(success[:, None, None], H, eye).to(dtype)
     inliers = inliers & success[:, None]
-    weights = torch.where(success[:, None], weights, torch.zeros_like(weights)).to(dtype)
-    return HomographyFit(H, inliers, weights, inliers.sum(-1), success, drawn)
+    weights = torch.where(system.real(success[:, None].expand_as(weights)), weights, 0.0).to(dtype)
+    return HomographyFit(H, inliers, weights, torch.where(success, num_inliers, 0), success, drawn)
 
 
 def _normalize_pair(src, dst, mask):
@@ -723,10 +722,11 @@ class _System:
     residuals are evaluated in normalised coordinates (returned in pixel units). Differentiable
     w.r.t. ``src`` and ``dst``."""
 
-    def __init__(self, src, dst, mask):
+    def __init__(self, src, dst, mask, padded=True):
         f64 = torch.float64
         P = src.shape[0]
         self.mask = mask
+        self.padded = padded  # False: every row is real (``mask`` all True)
         # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
         both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), mask.to(f64).repeat(2, 1))
         self.s, self.d = both[:P], both[P:]
@@ -741,6 +741,10 @@ class _System:
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
+    def real(self, rows):
+        """``rows & mask`` (bool ``(P, K)``), skipped without padding."""
+        return rows & self.mask if self.padded else rows
+
     def dlt(self, w):
         """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
         P = w.shape[0]
@@ -750,16 +754,16 @@ class _System:
         M = (S @ _m_map(S)).view(P, 9, 9)
         # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
         finite = torch.isfinite(M).all(dim=(-1, -2))
-        M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
-        _, vecs = torch.linalg.eigh(M)
+        M = torch.where(finite[:, None, None], M, _eye9(M))
+        _, vecs = torch.linalg.eigh(M)  # of a finite symmetric matrix: finite (or it raises)
         Hn = vecs[..., 0].reshape(P, 3, 3)
-        ok = ((w > 0).sum(-1) >= 4) & finite & torch.isfinite(Hn).all(dim=(-1, -2))
+        ok = ((w > 0).sum(-1) >= 4) & finite
         return Hn, ok
 
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
         diff = (project(Hn, self.s) - self.d) * self.inv_sd[..., None]
-        return diff.square().sum(-1)  # a sum of two terms: the same as adding them
+        return diff[..., 0].square() + diff[..., 1].square()  # (a sum over the last dim is slower)
 
     def minimal(self, rows4, found):
         """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
@@ -791,6 +795,17 @@ def _m_map_cpu() -> torch.Tensor:
 
 _M_MAP = _m_map_cpu()
 _M_MAP_CACHE = {}
+
+
+_EYE9 = {}
+
+
+def _eye9(M):
+    key = (M.device, M.dtype)
+    if key not in _EYE9:
+        with torch.inference_mode(False):
+            _EYE9[key] = torch.eye(9, dtype=M.dtype, device=M.device)
+    return _EYE9[key]
 
 
 def _m_map(S):
@@ -867,15 +882,14 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
 
     A re-fit at the threshold on the set it was fitted on changes nothing, so those iterations
     stop once no problem's inlier set changed (one host sync per iteration)."""
-    mask = system.mask
     t2 = thr2[:, None]
-    inl = (err2 <= t2) & mask
+    inl = system.real(err2 <= t2)
     cnt = inl.sum(-1)
     for factor in tuple(schedule) + (1.0,) * _REFINE_ITERS:
-        fit_on = inl if factor == 1.0 else (err2 <= (factor * factor) * t2) & mask
+        fit_on = inl if factor == 1.0 else system.real(err2 <= (factor * factor) * t2)
         H2, ok = system.dlt(fit_on)
         err2_new = system.err2(H2)
-        inl2 = (err2_new <= t2) & mask
+        inl2 = system.real(err2_new <= t2)
         cnt2 = inl2.sum(-1)
         better = ok & found & (cnt2 >= cnt)
         Hn = torch.where(better[:, None, None], H2, Hn)
@@ -898,11 +912,13 @@ def _sigma_consensus(system, Hn, err2, found, threshold):
     zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
 
     def total_loss(e2):
-        return row_sum(torch.where(mask, magsac_loss(e2, sigma), zero))
+        loss = magsac_loss(e2, sigma)
+        return row_sum(torch.where(mask, loss, zero) if system.padded else loss)
 
     loss = total_loss(err2.detach())
     for _ in range(_IRLS_ITERS):
-        w = magsac_weight(err2, sigma) * mask
+        w = magsac_weight(err2, sigma)
+        w = w * mask if system.padded else w
         H2, ok = system.dlt(w)
         err2_new = system.err2(H2)
         loss2 = total_loss(err2_new.detach())

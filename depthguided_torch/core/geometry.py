@@ -27,6 +27,7 @@ __all__ = [
     "homography_from_4",
     "sample_is_good",
     "solve_minimal",
+    "solve_minimal_planar",
     "weighted_dlt",
     "denormalize_homography",
 ]
@@ -245,6 +246,41 @@ def solve_minimal(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6)
     H = _homography_from_areas(src4, dst4, areas)
     good = _good_from_areas(pairs4, areas, rel_eps) & torch.isfinite(H.flatten(-2).sum(-1))
     return H, good
+
+
+def solve_minimal_planar(samples: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`solve_minimal` on samples laid out planar: ``(2, 4, 2, ...)`` (src / dst, point,
+    x / y, then the batch), bit for bit the same ``H (..., 3, 3)`` and ``good (...)``.
+
+    With the batch last every op runs on long contiguous rows; the ``(..., 4, 2)`` layout makes
+    each op work on tiny trailing dimensions, which is several times slower on CPU for the
+    thousands of hypotheses of a search chunk. ``H = M_dst diag(g) adj(M_src)`` is summed in the
+    order of the small-matrix ``bmm`` kernel that :func:`_homography_from_areas` uses
+    (``((p0 + p1) + p2)``), and the normalisation runs in the usual layout."""
+    f = samples.reshape(2, 8, *samples.shape[3:])  # x0 y0 x1 y1 ... of src and of dst
+    ia, ib, io, iso = _area_index(f.device)
+    prod = (f.index_select(1, ia) - f.index_select(1, io)) * (f.index_select(1, ib) - f.index_select(1, iso))
+    areas = prod[:, :4] - prod[:, 4:]  # (2, 4, ...) triple areas of src and dst
+    # degenerate samples: as _good_from_areas
+    d = samples[:, 1:] - samples[:, :1]
+    d2 = d[:, :, 0].square() + d[:, :, 1].square()  # (2, 3, ...)
+    size_sq = torch.maximum(torch.maximum(d2[:, 0], d2[:, 1]), d2[:, 2])
+    tol = (rel_eps * size_sq + torch.finfo(samples.dtype).tiny)[:, None]
+    ok = ((areas.abs() > tol).all(0) & (areas[0] * areas[1] > 0)).all(0)
+    # the homography: as _homography_from_areas
+    index, sign = _lambda_terms(areas.device, areas.dtype)
+    ls, ld = (areas.index_select(1, index) * sign.view(3, *([1] * (areas.ndim - 2)))).unbind(0)
+    g = ld * ls.roll(-1, 0) * ls.roll(-2, 0)  # (3, ...)
+    xd, yd = samples[1, :3, 0], samples[1, :3, 1]
+    md_g = torch.stack([xd * g, yd * g, g])  # (3 rows, 3 columns j, ...): M_dst diag(g)
+    x, y = samples[0, :3, 0], samples[0, :3, 1]
+    xs, ys, xt, yt = x.roll(-1, 0), y.roll(-1, 0), x.roll(-2, 0), y.roll(-2, 0)
+    adj = torch.stack([ys - yt, xt - xs, xs * yt - xt * ys], dim=1)  # (3 rows j, 3 columns, ...)
+    terms = md_g[:, :, None] * adj[None]  # (3, 3 j, 3, ...)
+    H = terms[:, 0] + terms[:, 1] + terms[:, 2]
+    H = H.movedim((0, 1), (-2, -1)).contiguous()
+    H = H / H.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
+    return H, ok & torch.isfinite(H.flatten(-2).sum(-1))
 
 
 def weighted_dlt(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

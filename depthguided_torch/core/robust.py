@@ -50,7 +50,7 @@ from .geometry import (
     homography_from_4,
     project,
     row_sum,
-    solve_minimal,
+    solve_minimal_planar,
     transfer_error_terms,
 )
 from .check import InvalidInputError, check_choice, check_positive, check_same_device, describe
@@ -416,6 +416,7 @@ def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_ite
     pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
     best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
     feats = _row_features(src, dst)  # (Pb, 9, Kb), once per block
+    planar = torch.cat([src, dst], dim=-1).transpose(1, 2).contiguous()  # (Pb, 4, Kb): x, y, x', y'
     if pretest:
         sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
         feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
@@ -449,11 +450,9 @@ def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_ite
             return state
 
         C = max(1, min(chunk, chunk_budget // max(Pa * Kb, 1), max_iters - done, _MAX_CHUNK))
-        s, d, na = take(src), take(dst), take(n)
+        na = take(n)
         idx = _sample_indices(seed, na, done, C)  # (Pa, C, 4)
-        s4 = s.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
-        d4 = d.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
-        Hc, good = solve_minimal(s4, d4)
+        Hc, good = solve_minimal_planar(_planar_samples(take(planar), idx))
         Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=device))
         thr = take(thr_all)
         if pretest:
@@ -517,6 +516,14 @@ def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_ite
         top_score = best_score[:, None]
     top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, -1)
     return top_idx, drawn
+
+
+def _planar_samples(planar, idx):
+    """The samples ``idx (Pa, C, 4)`` of ``planar (Pa, 4, K)`` coordinates as
+    :func:`~depthguided_torch.geometry.solve_minimal_planar` takes them: ``(2, 4, 2, Pa, C)``."""
+    Pa, C, _ = idx.shape
+    picked = planar.gather(2, idx.reshape(Pa, 1, C * 4).expand(-1, 4, -1))  # (Pa, 4 coordinates, C * 4)
+    return picked.view(Pa, 2, 2, C, 4).permute(1, 4, 2, 0, 3).contiguous()
 
 
 def _merge_top(top_score, top_g, top_idx, act, score, g, idx):

@@ -748,6 +748,14 @@ class _System:
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
+    def subset(self, ids):
+        """The view of problems ``ids`` only (for refinement steps that only some need)."""
+        sub = object.__new__(_System)
+        for name in ("mask", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult"):
+            setattr(sub, name, getattr(self, name)[ids])
+        sub.padded = self.padded
+        return sub
+
     def real(self, rows):
         """``rows & mask`` (bool ``(P, K)``), skipped without padding."""
         return rows & self.mask if self.padded else rows
@@ -887,52 +895,85 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
     ``schedule``, then up to ``_REFINE_ITERS`` times at the threshold itself, keeping a step only
     if the number of inliers at the threshold does not drop. Returns ``Hn`` and its squared errors.
 
-    A re-fit at the threshold on the set it was fitted on changes nothing, so those iterations
-    stop once no problem's inlier set changed (one host sync per iteration)."""
+    A re-fit at the threshold on the set it was fitted on changes nothing, so after a step at
+    the threshold only the problems whose inlier set changed take the next one (all done: stop;
+    one host sync per step)."""
     t2 = thr2[:, None]
     inl = system.real(err2 <= t2)
     cnt = inl.sum(-1)
+    live = None  # the problems whose next step can change something (None: all)
     for factor in tuple(schedule) + (1.0,) * _REFINE_ITERS:
-        fit_on = inl if factor == 1.0 else system.real(err2 <= (factor * factor) * t2)
-        H2, ok = system.dlt(fit_on)
-        err2_new = system.err2(H2)
-        inl2 = system.real(err2_new <= t2)
+        sub, pick = _live_view(system, live)
+        e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
+        fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
+        H2, ok = sub.dlt(fit_on)
+        err2_new = sub.err2(H2)
+        inl2 = sub.real(err2_new <= pick(t2))
         cnt2 = inl2.sum(-1)
-        better = ok & found & (cnt2 >= cnt)
-        Hn = torch.where(better[:, None, None], H2, Hn)
-        err2 = torch.where(better[:, None], err2_new, err2)
-        inl = torch.where(better[:, None], inl2, inl)
-        cnt = torch.where(better, cnt2, cnt)
-        # the next re-fit at the threshold would be on the set just fitted (or just rejected)
-        # for every problem: it would change nothing
-        if factor == 1.0 and torch.equal(inl, fit_on):
-            break
+        better = ok & pick(found) & (cnt2 >= cnt_now)
+        inl_next = torch.where(better[:, None], inl2, inl_now)
+        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
+        inl = _put_live(inl, live, inl_next)
+        cnt = _put_live(cnt, live, torch.where(better, cnt2, cnt_now))
+        if factor == 1.0:
+            # the next re-fit at the threshold would be on the set just fitted (or just
+            # rejected) for the problems whose inlier set did not change: nothing would change
+            live = _still_live(live, (inl_next != fit_on).any(-1))
+            if live is not None and live.numel() == 0:
+                break
     return Hn, err2
 
 
+def _live_view(system, live):
+    """The system and a row selector for the problems ``live`` (None: all, no gathers)."""
+    if live is None:
+        return system, lambda x: x
+    return system.subset(live), lambda x: x[live]
+
+
+def _put_live(full, live, part):
+    """``full`` with the rows ``live`` replaced by ``part`` (out of place: differentiable)."""
+    return part if live is None else full.index_put((live,), part)
+
+
+def _still_live(live, again):
+    """The problems of ``live`` for which ``again`` (over ``live``) is True; None while that is
+    still all of them (one host sync)."""
+    ids = torch.nonzero(again)[:, 0]
+    if ids.numel() == again.shape[0]:
+        return live
+    return ids if live is None else live[ids]
+
+
 def _sigma_consensus(system, Hn, err2, found, threshold):
-    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops
-    (stops once no problem's step was kept: the next one would be the same). ``err2``: squared
-    errors of ``Hn``; returns ``Hn``, ``sigma^2``, the loss and the errors."""
-    mask = system.mask
+    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
+    A problem whose step was not kept would take the same step again: only the others go on
+    (none left: stop; one host sync per step). ``err2``: squared errors of ``Hn``; returns
+    ``Hn``, ``sigma^2``, the loss and the errors."""
     sigma = _const(threshold, err2.shape[0], err2.dtype, err2.device)[:, None]
     zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
 
-    def total_loss(e2):
-        loss = magsac_loss(e2, sigma)
-        return row_sum(torch.where(mask, loss, zero) if system.padded else loss)
+    def total_loss(sub, e2, sig):
+        loss = magsac_loss(e2, sig)
+        return row_sum(torch.where(sub.mask, loss, zero) if sub.padded else loss)
 
-    loss = total_loss(err2.detach())
+    loss = total_loss(system, err2.detach(), sigma)
+    live = None
     for _ in range(_IRLS_ITERS):
-        w = magsac_weight(err2, sigma)
-        w = w * mask if system.padded else w
-        H2, ok = system.dlt(w)
-        err2_new = system.err2(H2)
-        loss2 = total_loss(err2_new.detach())
-        better = ok & found & (loss2 < loss)
-        if not bool(better.any()):  # the next step would be the same for every problem
+        sub, pick = _live_view(system, live)
+        e2, sig = pick(err2), pick(sigma)
+        w = magsac_weight(e2, sig)
+        w = w * sub.mask if sub.padded else w
+        H2, ok = sub.dlt(w)
+        err2_new = sub.err2(H2)
+        loss2 = total_loss(sub, err2_new.detach(), sig)
+        loss_now = pick(loss)
+        better = ok & pick(found) & (loss2 < loss_now)
+        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
+        loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
+        live = _still_live(live, better)
+        if live is not None and live.numel() == 0:
             break
-        Hn = torch.where(better[:, None, None], H2, Hn)
-        err2 = torch.where(better[:, None], err2_new, err2)
-        loss = torch.where(better, loss2, loss)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

@@ -89,3 +89,19 @@ def test_sliced_fundamental_scoring_equals_one_pass(monkeypatch):
     assert bool(whole.success.any())
     for a, b in ((whole.F, sliced.F), (whole.inliers, sliced.inliers), (whole.success, sliced.success)):
         assert torch.equal(a, b)
+
+
+def test_planar_minimal_solver_equals_solve_minimal():
+    """The search's planar minimal solver gives solve_minimal's H and good, bit for bit."""
+    from depthguided_torch.core.geometry import solve_minimal, solve_minimal_planar
+
+    g = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        s = torch.randn(16, 300, 4, 2, generator=g, dtype=dtype) * 2
+        d = s * 1.5 + torch.randn(16, 300, 4, 2, generator=g, dtype=dtype) * 0.5
+        s[0, 0, 2] = s[0, 0, 1]  # degenerate: two equal points
+        d[1, 0, 3] = (d[1, 0, 0] + d[1, 0, 1]) / 2  # collinear
+        H, good = solve_minimal(s, d)
+        Hp, goodp = solve_minimal_planar(torch.stack([s, d]).movedim((1, 2), (-2, -1)).contiguous())
+        assert torch.equal(H, Hp) and torch.equal(good, goodp)
+        assert not good[0, 0] and not good[1, 0] and good.float().mean() > 0.3

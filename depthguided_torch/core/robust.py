@@ -65,7 +65,7 @@ MAGSAC_SIGMA_QUANTILE = 3.64
 _SQRT_PI_2 = math.sqrt(math.pi) / 2.0
 _REFINE_ITERS = 2
 _IRLS_ITERS = 3
-_FIRST_CHUNK = 128
+_FIRST_CHUNK = 64  # a performance knob only: results do not depend on chunking
 _MAX_CHUNK = 1024
 #: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
 #: least 4x as many rows)

@@ -33,6 +33,12 @@ __all__ = [
 ]
 
 
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last dim: what ``x.norm(dim=-1)`` runs, without its Python
+    dispatch layers (they cost more than the kernel on small tensors)."""
+    return torch.linalg.vector_norm(x, 2, -1)
+
+
 def row_sum(x: torch.Tensor) -> torch.Tensor:
     """Sum over the last (rows) dimension that zero padding anywhere does not change, bit for bit.
 
@@ -51,7 +57,7 @@ def _hartley(points: torch.Tensor, weights: torch.Tensor):
     total = row_sum(weights).clamp_min(torch.finfo(points.dtype).tiny)
     centre = row_sum((points * weights[..., None]).transpose(-1, -2)) / total[:, None]  # (P, 2)
     diff = points - centre[:, None]
-    mean_dist = row_sum(diff.norm(dim=-1) * weights) / total  # norm: no overflow of the squares
+    mean_dist = row_sum(_norm(diff) * weights) / total  # norm: no overflow of the squares
     scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), torch.ones_like(mean_dist))
     return diff * scale[:, None, None], centre, scale
 
@@ -223,7 +229,7 @@ def _homography_from_areas(src4, dst4, areas):
     g = ld * ls.roll(-1, -1) * ls.roll(-2, -1)  # (..., 3)
     Md = torch.cat([dst4[..., :3, :], torch.ones_like(dst4[..., :3, :1])], dim=-1).transpose(-1, -2)
     H = (Md * g[..., None, :]) @ _columns_adjugate(src4)
-    return H / H.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
+    return H / _norm(H.flatten(-2)).clamp_min(1e-30)[..., None, None]
 
 
 def homography_from_4(src4: torch.Tensor, dst4: torch.Tensor) -> torch.Tensor:
@@ -279,7 +285,7 @@ def solve_minimal_planar(samples: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[
     terms = md_g[:, :, None] * adj[None]  # (3, 3 j, 3, ...)
     H = terms[:, 0] + terms[:, 1] + terms[:, 2]
     H = H.movedim((0, 1), (-2, -1)).contiguous()
-    H = H / H.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
+    H = H / _norm(H.flatten(-2)).clamp_min(1e-30)[..., None, None]
     return H, ok & torch.isfinite(H.flatten(-2).sum(-1))
 
 
@@ -344,7 +350,7 @@ def _denormalize(Hn, Ts, centre_d, scale_d):
     Td_inv = torch.stack([inv, zero, centre_d[:, 0], zero, inv, centre_d[:, 1], zero, zero, one], dim=-1).reshape(-1, 3, 3)
     H = Td_inv @ Hn @ Ts
     h22 = H[:, 2, 2]
-    norm = H.flatten(-2).norm(dim=-1)
+    norm = _norm(H.flatten(-2))
     use_h22 = h22.abs() > 1e-8 * norm
     denom = torch.where(use_h22, h22, norm.clamp_min(1e-30))
     return H / denom[:, None, None]

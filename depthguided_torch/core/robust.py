@@ -682,6 +682,8 @@ def _lmeds_iterations(confidence: float, max_iters: int) -> int:
 
 def _const(value: float, n: int, dtype: torch.dtype, device) -> torch.Tensor:
     """``(n,)`` tensor of ``value``: inf where it overflows ``dtype`` (``torch.full`` raises there)."""
+    if dtype == torch.float64:  # no overflow: one op
+        return torch.full((n,), float(value), dtype=dtype, device=device)
     return torch.tensor(float(value), dtype=torch.float64, device=device).to(dtype).expand(n).clone()
 
 

@@ -51,14 +51,23 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
     return torch.cumsum(x, dim=-1)[..., -1]
 
 
-def _hartley(points: torch.Tensor, weights: torch.Tensor):
+def _hartley(points: torch.Tensor, weights: Optional[torch.Tensor]):
     """Hartley-normalised points ``(P, K, 2)``, weighted centroids ``(P, 2)`` and scales ``(P,)``
-    (see :func:`normalization_transform`); ``weights`` are in the points' dtype."""
-    total = row_sum(weights).clamp_min(torch.finfo(points.dtype).tiny)
-    centre = row_sum((points * weights[..., None]).transpose(-1, -2)) / total[:, None]  # (P, 2)
+    (see :func:`normalization_transform`); ``weights`` are in the points' dtype, None: all ones
+    (the same numbers without the multiplications by one)."""
+    P, K = points.shape[:2]
+    if weights is None and K >= 2**24:  # a running sum of ones would saturate in float32
+        weights = torch.ones(P, K, dtype=points.dtype, device=points.device)
+    if weights is None:
+        total = torch.full((P,), float(K), dtype=points.dtype, device=points.device).clamp_min(torch.finfo(points.dtype).tiny)
+        centre = row_sum(points.transpose(-1, -2)) / total[:, None]  # (P, 2)
+    else:
+        total = row_sum(weights).clamp_min(torch.finfo(points.dtype).tiny)
+        centre = row_sum((points * weights[..., None]).transpose(-1, -2)) / total[:, None]  # (P, 2)
     diff = points - centre[:, None]
-    mean_dist = row_sum(_norm(diff) * weights) / total  # norm: no overflow of the squares
-    scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), torch.ones_like(mean_dist))
+    dist = _norm(diff)  # norm: no overflow of the squares
+    mean_dist = row_sum(dist if weights is None else dist * weights) / total
+    scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), 1.0)
     return diff * scale[:, None, None], centre, scale
 
 

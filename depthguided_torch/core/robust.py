@@ -614,7 +614,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
         src = torch.where(mask[..., None], src, torch.zeros((), dtype=dtype, device=device))
         dst = torch.where(mask[..., None], dst, torch.zeros((), dtype=dtype, device=device))
 
-    src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask)
+    src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask if not full else None)
     thr2_n = (threshold * scale_dst) ** 2
     sigma_n = threshold * scale_dst
     lmeds_iters = _lmeds_iterations(confidence, max_iters) if method == "lmeds" else 0
@@ -667,10 +667,12 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
 def _normalize_pair(src, dst, mask):
     """Hartley-normalised ``src`` and ``dst`` (the search's coordinates) and the scale ``(P,)``
     of ``dst``'s normalisation: :func:`normalization_transform` and :func:`apply_transform` on
-    both point sets stacked into one batch (half the ops; the same arithmetic per problem)."""
+    both point sets stacked into one batch (half the ops; the same arithmetic per problem).
+    ``mask`` None: every row is real."""
     P = src.shape[0]
     both = torch.cat([src, dst])
-    _, centre, scale = _hartley(both, mask.to(src.dtype).repeat(2, 1))
+    weights = None if mask is None else mask.to(src.dtype)
+    _, centre, scale = _hartley(both, None if mask is None else torch.cat([weights, weights]))
     normalized = apply_transform(_similarity(centre, scale), both)
     return normalized[:P], normalized[P:], scale[P:]
 
@@ -737,7 +739,8 @@ class _System:
         self.mask = mask
         self.padded = padded  # False: every row is real (``mask`` all True)
         # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
-        both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), mask.to(f64).repeat(2, 1))
+        weights = mask.to(f64) if padded else None
+        both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
         self.s, self.d = both[:P], both[P:]
         self.cd, self.sd = centre[P:], scale[P:]
         self.Ts = _similarity(centre[:P], scale[:P])

@@ -270,6 +270,7 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
     if src.shape != dst.shape:
         raise InvalidInputError(f"src and dst must have the same shape, got {tuple(src.shape)} and {tuple(dst.shape)}")
     device = check_same_device(src=src, dst=dst, mask=mask if isinstance(mask, torch.Tensor) else None)
+    all_real = mask is None
     if mask is None:
         mask = torch.ones(src.shape[:2], dtype=torch.bool, device=device)
     elif not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != tuple(src.shape[:2]):
@@ -280,7 +281,10 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
         raise InvalidInputError(f"confidence must be a number in (0, 1), got {confidence!r}")
     check_positive("max_iters", max_iters, integer=True)
     check_positive("chunk_budget", chunk_budget, integer=True)
-    if src.numel():
+    if all_real and src.numel():
+        if not bool(torch.isfinite(src).all() & torch.isfinite(dst).all()):
+            raise InvalidInputError("src and dst must be finite on real rows (mask True); found NaN or inf")
+    elif src.numel():
         finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
         if bool((mask & ~finite).any()):
             raise InvalidInputError("src and dst must be finite on real rows (mask True); found NaN or inf")
@@ -294,7 +298,7 @@ def _iteration_bound(count: torch.Tensor, n: torch.Tensor, confidence: float, ma
     p_good = w**4
     log_fail = math.log1p(-confidence)
     denom = torch.log1p(-p_good.clamp(max=1.0 - 1e-16))
-    bound = torch.where(p_good > 1e-16, torch.ceil(log_fail / denom), torch.full_like(w, float(max_iters)))
+    bound = torch.where(p_good > 1e-16, torch.ceil(log_fail / denom), float(max_iters))
     return bound.clamp(1, max_iters).long()
 
 
@@ -339,12 +343,13 @@ def _magsac_loss_table(device) -> torch.Tensor:
     return torch.round(table * 2.0**_LOSS_FIXED_BITS).to(device=device, dtype=torch.int32)
 
 
-def _row_features(src, dst):
+def _row_features(planar):
     """``(P, 9, K)`` row features ``(x'x, x'y, x', x, y, 1, y'x, y'y, y')`` of
     :func:`~depthguided_torch.geometry.transfer_error_terms`, ordered so that the residuals
-    ``u - x' w``, ``v - y' w`` and ``w`` use the contiguous feature windows 0-5, 3-8 and 3-5."""
-    p = torch.cat([src, torch.ones_like(src[..., :1])], dim=-1)  # (P, K, 3)
-    return torch.cat([p * dst[..., :1], p, p * dst[..., 1:]], dim=-1).transpose(1, 2).contiguous()
+    ``u - x' w``, ``v - y' w`` and ``w`` use the contiguous feature windows 0-5, 3-8 and 3-5;
+    from the planar coordinates ``(P, 4, K)`` (x, y, x', y'): products of contiguous rows."""
+    x, y, u, v = planar.unbind(1)
+    return torch.stack([x * u, y * u, u, x, y, torch.ones_like(x), x * v, y * v, v], dim=1)
 
 
 def _error_terms(H, feats, den_scale=None):
@@ -415,8 +420,8 @@ def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_ite
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
     pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
     best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
-    feats = _row_features(src, dst)  # (Pb, 9, Kb), once per block
     planar = torch.cat([src, dst], dim=-1).transpose(1, 2).contiguous()  # (Pb, 4, Kb): x, y, x', y'
+    feats = _row_features(planar)  # (Pb, 9, Kb), once per block
     if pretest:
         sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
         feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
@@ -490,7 +495,7 @@ def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_ite
         if method == "lmeds":
             need = torch.full_like(run_count, lmeds_iters)
         else:
-            need = _iteration_bound(run_count, na[:, None].expand_as(run_count), confidence, max_iters)
+            need = _iteration_bound(run_count, na[:, None], confidence, max_iters)
         stop_here = (offsets + (done + 1))[None, :] >= need
         finished = stop_here.any(1)
         stop_at = torch.where(finished, stop_here.long().argmax(1), C - 1)
@@ -744,7 +749,7 @@ class _System:
         self.s, self.d = both[:P], both[P:]
         self.cd, self.sd = centre[P:], scale[P:]
         self.Ts = _similarity(centre[:P], scale[:P])
-        self.inv_sd = (1.0 / self.sd)[:, None]
+        self.inv_sd = (1.0 / self.sd)[:, None, None]
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
         xy = x * y
@@ -777,12 +782,12 @@ class _System:
         M = torch.where(finite[:, None, None], M, _eye9(M))
         _, vecs = torch.linalg.eigh(M)  # of a finite symmetric matrix: finite (or it raises)
         Hn = vecs[..., 0].reshape(P, 3, 3)
-        ok = ((w > 0).sum(-1) >= 4) & finite
+        ok = ((w if w.dtype == torch.bool else w > 0).sum(-1) >= 4) & finite
         return Hn, ok
 
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
-        diff = (project(Hn, self.s) - self.d) * self.inv_sd[..., None]
+        diff = (project(Hn, self.s) - self.d) * self.inv_sd
         return diff[..., 0].square() + diff[..., 1].square()  # (a sum over the last dim is slower)
 
     def minimal(self, rows4, found):

@@ -277,22 +277,21 @@ def solve_minimal_planar(samples: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[
     prod = (f.index_select(1, ia) - f.index_select(1, io)) * (f.index_select(1, ib) - f.index_select(1, iso))
     areas = prod[:, :4] - prod[:, 4:]  # (2, 4, ...) triple areas of src and dst
     # degenerate samples: as _good_from_areas
-    d = samples[:, 1:] - samples[:, :1]
-    d2 = d[:, :, 0].square() + d[:, :, 1].square()  # (2, 3, ...)
-    size_sq = torch.maximum(torch.maximum(d2[:, 0], d2[:, 1]), d2[:, 2])
+    dx, dy = (samples[:, 1:] - samples[:, :1]).unbind(2)
+    d0, d1, d2 = (dx.square() + dy.square()).unbind(1)  # (2, ...) each
+    size_sq = torch.maximum(torch.maximum(d0, d1), d2)
     tol = (rel_eps * size_sq + torch.finfo(samples.dtype).tiny)[:, None]
     ok = ((areas.abs() > tol).all(0) & (areas[0] * areas[1] > 0)).all(0)
     # the homography: as _homography_from_areas
     index, sign = _lambda_terms(areas.device, areas.dtype)
     ls, ld = (areas.index_select(1, index) * sign.view(3, *([1] * (areas.ndim - 2)))).unbind(0)
     g = ld * ls.roll(-1, 0) * ls.roll(-2, 0)  # (3, ...)
-    xd, yd = samples[1, :3, 0], samples[1, :3, 1]
+    (x, y), (xd, yd) = (pts.unbind(1) for pts in samples[:, :3].unbind(0))  # points 0-2: (3, ...)
     md_g = torch.stack([xd * g, yd * g, g])  # (3 rows, 3 columns j, ...): M_dst diag(g)
-    x, y = samples[0, :3, 0], samples[0, :3, 1]
     xs, ys, xt, yt = x.roll(-1, 0), y.roll(-1, 0), x.roll(-2, 0), y.roll(-2, 0)
     adj = torch.stack([ys - yt, xt - xs, xs * yt - xt * ys], dim=1)  # (3 rows j, 3 columns, ...)
-    terms = md_g[:, :, None] * adj[None]  # (3, 3 j, 3, ...)
-    H = terms[:, 0] + terms[:, 1] + terms[:, 2]
+    t0, t1, t2 = (md_g[:, :, None] * adj[None]).unbind(1)  # (3, 3, ...) for j = 0, 1, 2
+    H = t0 + t1 + t2
     H = H.movedim((0, 1), (-2, -1)).contiguous()
     H = H / _norm(H.flatten(-2)).clamp_min(1e-30)[..., None, None]
     return H, ok & torch.isfinite(H.flatten(-2).sum(-1))

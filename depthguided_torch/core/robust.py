@@ -111,9 +111,11 @@ def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
     return (x * c) & _M32
 
 
-def _hash32(x: torch.Tensor) -> torch.Tensor:
-    """A 32-bit integer mixer (lowbias32), element-wise on int64 tensors."""
-    x = x & _M32
+def _hash32(x: torch.Tensor, in_range: bool = False) -> torch.Tensor:
+    """A 32-bit integer mixer (lowbias32), element-wise on int64 tensors (``in_range``: ``x``
+    is already in ``[0, 2**32)``, as XORs of hashes and 32-bit constants are)."""
+    if not in_range:
+        x = x & _M32
     x = x ^ (x >> 16)
     x = _mul32(x, 0x7FEB352D)
     x = x ^ (x >> 15)
@@ -144,10 +146,10 @@ def _sample_indices(seed: int, n: torch.Tensor, first: int, count: int, m: int =
         ``(Pa, count, m)`` long.
     """
     device = n.device
-    base = _hash32(_hash32_int((seed & _M32) ^ salt) ^ (n & _M32))  # (Pa,)
+    base = _hash32(_hash32_int((seed & _M32) ^ salt) ^ (n & _M32), in_range=True)  # (Pa,)
     hg, salts, ks = _sampler_constants(first, count, m, device)
-    stream = _hash32(base[:, None] ^ hg[None, :])  # (Pa, C)
-    draws = _hash32(stream[..., None] ^ salts)  # (Pa, C, m)
+    stream = _hash32(base[:, None] ^ hg[None, :], in_range=True)  # (Pa, C)
+    draws = _hash32(stream[..., None] ^ salts, in_range=True)  # (Pa, C, m)
     r = ((draws * (n[:, None, None] - ks)) >> 32).unbind(-1)  # pick k uniform in [0, n - k)
     if m > 4:
         return _skip_taken(r)
@@ -282,7 +284,7 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
     check_positive("max_iters", max_iters, integer=True)
     check_positive("chunk_budget", chunk_budget, integer=True)
     if all_real and src.numel():
-        if not bool(torch.isfinite(src).all() & torch.isfinite(dst).all()):
+        if not (bool(torch.isfinite(src).all()) and bool(torch.isfinite(dst).all())):
             raise InvalidInputError("src and dst must be finite on real rows (mask True); found NaN or inf")
     elif src.numel():
         finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
@@ -306,17 +308,15 @@ def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor,
     """Group problems with at least 4 rows into blocks of similar size: ``(ids, width, full)``
     with the problems in order of size (stable), the block's largest size and whether every
     problem of the block has that size (no padding)."""
-    n_cpu = n.cpu()
-    ids = torch.nonzero(n_cpu >= 4)[:, 0]
-    if ids.numel() == 0:
-        return []
-    order = ids[torch.argsort(n_cpu[ids], stable=True)]
-    sizes = n_cpu[order].tolist()
+    rows = n.tolist()  # one host sync; the planning is plain Python (a few ops, whatever P)
+    order = sorted((p for p in range(len(rows)) if rows[p] >= 4), key=rows.__getitem__)  # stable
+    sizes = [rows[p] for p in order]
     blocks: List[Tuple[torch.Tensor, int, bool]] = []
     start = 0
     for i in range(1, len(sizes) + 1):
         if i == len(sizes) or sizes[i] > 2 * sizes[start] + 8 or (i - start + 1) * sizes[i] * 32 > chunk_budget:
-            blocks.append((order[start:i].to(n.device), int(sizes[i - 1]), sizes[start] == sizes[i - 1]))
+            ids = torch.tensor(order[start:i], dtype=torch.long).to(n.device)
+            blocks.append((ids, int(sizes[i - 1]), sizes[start] == sizes[i - 1]))
             start = i
     return blocks
 
@@ -515,8 +515,10 @@ def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_ite
         done += C
         # next chunk: what the slowest active problem still needs (unfinished ones need more
         # than ``done``), at most doubling the work so far
-        remaining = (need.gather(1, stop_at[:, None])[:, 0] - done).masked_fill_(finished, 0)
-        chunk = max(1, min(int(remaining.max()), done))
+        remaining = int((need.gather(1, stop_at[:, None])[:, 0] - done).masked_fill_(finished, 0).max())
+        if remaining == 0:  # every problem finished (unfinished ones need more than ``done``)
+            break
+        chunk = max(1, min(remaining, done))
     if L == 1:
         top_score = best_score[:, None]
     top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, -1)

@@ -46,7 +46,6 @@ from .geometry import (
     _denormalize,
     _hartley,
     _similarity,
-    apply_transform,
     homography_from_4,
     project,
     row_sum,
@@ -680,7 +679,9 @@ def _normalize_pair(src, dst, mask):
     both = torch.cat([src, dst])
     weights = None if mask is None else mask.to(src.dtype)
     _, centre, scale = _hartley(both, None if mask is None else torch.cat([weights, weights]))
-    normalized = apply_transform(_similarity(centre, scale), both)
+    # apply_transform(_similarity(centre, scale), both) written out: its product with
+    # [[s, 0], [0, s]] is x s + y 0 = x s exactly, then the same shift is added
+    normalized = both * scale[:, None, None] + (-scale[:, None] * centre)[:, None, :]
     return normalized[:P], normalized[P:], scale[P:]
 
 

@@ -283,7 +283,7 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
     check_positive("max_iters", max_iters, integer=True)
     check_positive("chunk_budget", chunk_budget, integer=True)
     if all_real and src.numel():
-        if not (bool(torch.isfinite(src).all()) and bool(torch.isfinite(dst).all())):
+        if not bool(torch.isfinite(src).all() & torch.isfinite(dst).all()):  # one host sync
             raise InvalidInputError("src and dst must be finite on real rows (mask True); found NaN or inf")
     elif src.numel():
         finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)

@@ -13,7 +13,8 @@ How it works
    counter-based hash of ``(seed, number of real rows, hypothesis index)``: no per-problem RNG
    state, so a problem's result does not depend on which other problems share the batch or how
    the work is chunked. Samples are 4 distinct real rows; degenerate ones (collinear triples,
-   orientation flips) are rejected. Each sample is solved in closed form and pre-tested on 32
+   orientation flips) are rejected. Each sample is solved in closed form (on samples laid out
+   planar, hypotheses last, so that every op runs on contiguous rows) and pre-tested on 32
    fixed rows of its problem (problems of at least 128 rows); once the best so far (a running
    maximum in hypothesis order) has at least half of those rows as inliers, only hypotheses with
    at least half its pre-test inliers are scored on every row, in one tensor op for the chunk
@@ -23,15 +24,17 @@ How it works
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
    ``(P, 9, K) @ (P, K, 4)`` product of per-row terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
-   reweighted least squares for MAGSAC++, both stopping early once no problem would change.
+   reweighted least squares for MAGSAC++; a problem that a further step cannot change (its
+   inlier set did not change, or its step was not kept) takes no more steps.
    The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
 
 Fits whose inputs need no gradient run in ``torch.inference_mode`` (less per-op overhead, the
 same arithmetic) and return normal tensors. The search's error terms of a chunk are three batched
 products on the row-feature windows each residual uses.
 
-The only host synchronisations are two per chunk (which problems are still active, how many
-hypotheses passed the pre-test) and one per refinement step, none per hypothesis.
+The only host synchronisations are one for planning the blocks, three per chunk (which problems
+are still active, how many hypotheses passed the pre-test, how many more the slowest problem
+needs) and one per refinement step, none per hypothesis.
 """
 
 from __future__ import annotations

@@ -27,9 +27,16 @@ __all__ = [
     "homography_from_4",
     "sample_is_good",
     "solve_minimal",
+    "solve_minimal_planar",
     "weighted_dlt",
     "denormalize_homography",
 ]
+
+
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last dim: what ``x.norm(dim=-1)`` runs, without its Python
+    dispatch layers (they cost more than the kernel on small tensors)."""
+    return torch.linalg.vector_norm(x, 2, -1)
 
 
 def row_sum(x: torch.Tensor) -> torch.Tensor:
@@ -44,14 +51,23 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
     return torch.cumsum(x, dim=-1)[..., -1]
 
 
-def _hartley(points: torch.Tensor, weights: torch.Tensor):
+def _hartley(points: torch.Tensor, weights: Optional[torch.Tensor]):
     """Hartley-normalised points ``(P, K, 2)``, weighted centroids ``(P, 2)`` and scales ``(P,)``
-    (see :func:`normalization_transform`); ``weights`` are in the points' dtype."""
-    total = row_sum(weights).clamp_min(torch.finfo(points.dtype).tiny)
-    centre = row_sum((points * weights[..., None]).transpose(-1, -2)) / total[:, None]  # (P, 2)
+    (see :func:`normalization_transform`); ``weights`` are in the points' dtype, None: all ones
+    (the same numbers without the multiplications by one)."""
+    P, K = points.shape[:2]
+    if weights is None and K >= 2**24:  # a running sum of ones would saturate in float32
+        weights = torch.ones(P, K, dtype=points.dtype, device=points.device)
+    if weights is None:
+        total = torch.full((P,), float(K), dtype=points.dtype, device=points.device).clamp_min(torch.finfo(points.dtype).tiny)
+        centre = row_sum(points.transpose(-1, -2)) / total[:, None]  # (P, 2)
+    else:
+        total = row_sum(weights).clamp_min(torch.finfo(points.dtype).tiny)
+        centre = row_sum((points * weights[..., None]).transpose(-1, -2)) / total[:, None]  # (P, 2)
     diff = points - centre[:, None]
-    mean_dist = row_sum(diff.norm(dim=-1) * weights) / total  # norm: no overflow of the squares
-    scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), torch.ones_like(mean_dist))
+    dist = _norm(diff)  # norm: no overflow of the squares
+    mean_dist = row_sum(dist if weights is None else dist * weights) / total
+    scale = torch.where(mean_dist > 1e-12, (2.0**0.5) / mean_dist.clamp_min(1e-12), 1.0)
     return diff * scale[:, None, None], centre, scale
 
 
@@ -87,7 +103,7 @@ def project(H: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Project ``(..., K, 2)`` points with ``(..., 3, 3)`` homographies (broadcast over ``...``)."""
     uvw = torch.matmul(points, H[..., :, :2].transpose(-1, -2)) + H[..., None, :, 2]  # (..., K, 3)
     w = uvw[..., 2:]
-    w = torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
+    w = torch.where(w.abs() < 1e-12, 1e-12, w)
     return uvw[..., :2] / w
 
 
@@ -145,8 +161,7 @@ def _triple_areas(p4: torch.Tensor) -> torch.Tensor:
     f = p4.flatten(-2)  # (..., 8): x0 y0 x1 y1 ...
     ia, ib, io, iso = _area_index(f.device)
     prod = (f.index_select(-1, ia) - f.index_select(-1, io)) * (f.index_select(-1, ib) - f.index_select(-1, iso))
-    prod = prod.unflatten(-1, (4, 2))
-    return prod[..., 0] - prod[..., 1]
+    return prod[..., :4] - prod[..., 4:]  # the a_x b_y terms of the 4 triples, then the a_y b_x ones
 
 
 _AREA_INDEX = {}
@@ -156,24 +171,36 @@ def _area_index(device):
     if device not in _AREA_INDEX:
         with torch.inference_mode(False):
             j, k, i = (1, 1, 2, 2), (2, 3, 3, 3), (0, 0, 0, 1)
-            xy = lambda pts: torch.tensor([2 * q + c for q in pts for c in (0, 1)], device=device)
-            yx = lambda pts: torch.tensor([2 * q + c for q in pts for c in (1, 0)], device=device)
+            xy = lambda pts: torch.tensor([2 * q + c for c in (0, 1) for q in pts], device=device)
+            yx = lambda pts: torch.tensor([2 * q + c for c in (1, 0) for q in pts], device=device)
             _AREA_INDEX[device] = (xy(j), yx(k), xy(i), yx(i))
     return _AREA_INDEX[device]
+
+
+_LAMBDA_TERMS = {}
+
+
+def _lambda_terms(device, dtype):
+    """Index and signs that pick ``lambda = (A123, -A023, A013)`` from the 4 triple areas."""
+    key = (device, dtype)
+    if key not in _LAMBDA_TERMS:
+        with torch.inference_mode(False):
+            _LAMBDA_TERMS[key] = (torch.tensor([3, 2, 1], device=device), torch.tensor([1.0, -1.0, 1.0], dtype=dtype, device=device))
+    return _LAMBDA_TERMS[key]
 
 
 def _sample_scale_sq(p4: torch.Tensor) -> torch.Tensor:
     """Squared size ``(...)`` of 4-point samples: the largest squared distance from point 0."""
     d = p4[..., 1:, :] - p4[..., :1, :]
-    d2 = d[..., 0].square() + d[..., 1].square()
+    d2 = d[..., 0].square() + d[..., 1].square()  # (reductions over tiny last dims are slow)
     return torch.maximum(torch.maximum(d2[..., 0], d2[..., 1]), d2[..., 2])
 
 
-def _good_from_areas(src4, dst4, area_s, area_d, rel_eps):
-    tiny = torch.finfo(src4.dtype).tiny
-    tol_s = (rel_eps * _sample_scale_sq(src4) + tiny)[..., None]
-    tol_d = (rel_eps * _sample_scale_sq(dst4) + tiny)[..., None]
-    ok = (area_s.abs() > tol_s) & (area_d.abs() > tol_d) & (area_s * area_d > 0)
+def _good_from_areas(pairs4, areas, rel_eps):
+    """Non-degenerate samples ``(...)`` from the stacked samples ``(2, ..., 4, 2)`` (src, dst)
+    and their triple areas ``(2, ..., 4)``."""
+    tol = (rel_eps * _sample_scale_sq(pairs4) + torch.finfo(pairs4.dtype).tiny)[..., None]
+    ok = (areas.abs() > tol).all(0) & (areas[0] * areas[1] > 0)
     return ok.all(-1)
 
 
@@ -188,7 +215,8 @@ def sample_is_good(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6
     Returns:
         ``(...)`` bool.
     """
-    return _good_from_areas(src4, dst4, _triple_areas(src4), _triple_areas(dst4), rel_eps)
+    pairs4 = torch.stack([src4, dst4])
+    return _good_from_areas(pairs4, _triple_areas(pairs4), rel_eps)
 
 
 def _columns_adjugate(p4: torch.Tensor) -> torch.Tensor:
@@ -200,16 +228,17 @@ def _columns_adjugate(p4: torch.Tensor) -> torch.Tensor:
     return torch.stack([ys - yt, xt - xs, xs * yt - xt * ys], dim=-1)  # row i = c_{i+1} x c_{i+2}
 
 
-def _homography_from_areas(src4, dst4, area_s, area_d):
+def _homography_from_areas(src4, dst4, areas):
     """``H = B_dst adj(B_src)`` with the projective bases ``B = M diag(lambda)``,
     ``lambda = adj(M) p3 = (A123, -A023, A013)``: ``H = M_dst diag(g) adj(M_src)`` with
-    ``g_i = lambda_dst_i * prod_{j != i} lambda_src_j``."""
-    ls = torch.stack([area_s[..., 3], -area_s[..., 2], area_s[..., 1]], dim=-1)
-    ld = torch.stack([area_d[..., 3], -area_d[..., 2], area_d[..., 1]], dim=-1)
+    ``g_i = lambda_dst_i * prod_{j != i} lambda_src_j``. ``areas``: ``(2, ..., 4)`` triple areas
+    of ``src4`` and ``dst4``."""
+    index, sign = _lambda_terms(areas.device, areas.dtype)
+    ls, ld = (areas.index_select(-1, index) * sign).unbind(0)
     g = ld * ls.roll(-1, -1) * ls.roll(-2, -1)  # (..., 3)
     Md = torch.cat([dst4[..., :3, :], torch.ones_like(dst4[..., :3, :1])], dim=-1).transpose(-1, -2)
     H = (Md * g[..., None, :]) @ _columns_adjugate(src4)
-    return H / H.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
+    return H / _norm(H.flatten(-2)).clamp_min(1e-30)[..., None, None]
 
 
 def homography_from_4(src4: torch.Tensor, dst4: torch.Tensor) -> torch.Tensor:
@@ -220,17 +249,52 @@ def homography_from_4(src4: torch.Tensor, dst4: torch.Tensor) -> torch.Tensor:
     Degenerate samples give non-finite or meaningless matrices; filter them with
     :func:`sample_is_good` first.
     """
-    return _homography_from_areas(src4, dst4, _triple_areas(src4), _triple_areas(dst4))
+    return _homography_from_areas(src4, dst4, _triple_areas(torch.stack([src4, dst4])))
 
 
 def solve_minimal(src4: torch.Tensor, dst4: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[torch.Tensor, torch.Tensor]:
     """:func:`homography_from_4` and :func:`sample_is_good` in one pass (they share the samples'
-    triangle areas). Returns ``H (..., 3, 3)`` and ``good (...)``; ``good`` also requires a
-    finite ``H``."""
-    area_s, area_d = _triple_areas(src4), _triple_areas(dst4)
-    H = _homography_from_areas(src4, dst4, area_s, area_d)
-    good = _good_from_areas(src4, dst4, area_s, area_d, rel_eps) & torch.isfinite(H.flatten(-2).sum(-1))
+    triangle areas, computed for ``src4`` and ``dst4`` stacked). Returns ``H (..., 3, 3)`` and
+    ``good (...)``; ``good`` also requires a finite ``H``."""
+    pairs4 = torch.stack([src4, dst4])
+    areas = _triple_areas(pairs4)
+    H = _homography_from_areas(src4, dst4, areas)
+    good = _good_from_areas(pairs4, areas, rel_eps) & torch.isfinite(H.flatten(-2).sum(-1))
     return H, good
+
+
+def solve_minimal_planar(samples: torch.Tensor, rel_eps: float = 1e-6) -> Tuple[torch.Tensor, torch.Tensor]:
+    """:func:`solve_minimal` on samples laid out planar: ``(2, 4, 2, ...)`` (src / dst, point,
+    x / y, then the batch), bit for bit the same ``H (..., 3, 3)`` and ``good (...)``.
+
+    With the batch last every op runs on long contiguous rows; the ``(..., 4, 2)`` layout makes
+    each op work on tiny trailing dimensions, which is several times slower on CPU for the
+    thousands of hypotheses of a search chunk. ``H = M_dst diag(g) adj(M_src)`` is summed in the
+    order of the small-matrix ``bmm`` kernel that :func:`_homography_from_areas` uses
+    (``((p0 + p1) + p2)``), and the normalisation runs in the usual layout."""
+    f = samples.reshape(2, 8, *samples.shape[3:])  # x0 y0 x1 y1 ... of src and of dst
+    ia, ib, io, iso = _area_index(f.device)
+    prod = (f.index_select(1, ia) - f.index_select(1, io)) * (f.index_select(1, ib) - f.index_select(1, iso))
+    areas = prod[:, :4] - prod[:, 4:]  # (2, 4, ...) triple areas of src and dst
+    # degenerate samples: as _good_from_areas
+    dx, dy = (samples[:, 1:] - samples[:, :1]).unbind(2)
+    d0, d1, d2 = (dx.square() + dy.square()).unbind(1)  # (2, ...) each
+    size_sq = torch.maximum(torch.maximum(d0, d1), d2)
+    tol = (rel_eps * size_sq + torch.finfo(samples.dtype).tiny)[:, None]
+    ok = ((areas.abs() > tol).all(0) & (areas[0] * areas[1] > 0)).all(0)
+    # the homography: as _homography_from_areas
+    index, sign = _lambda_terms(areas.device, areas.dtype)
+    ls, ld = (areas.index_select(1, index) * sign.view(3, *([1] * (areas.ndim - 2)))).unbind(0)
+    g = ld * ls.roll(-1, 0) * ls.roll(-2, 0)  # (3, ...)
+    (x, y), (xd, yd) = (pts.unbind(1) for pts in samples[:, :3].unbind(0))  # points 0-2: (3, ...)
+    md_g = torch.stack([xd * g, yd * g, g])  # (3 rows, 3 columns j, ...): M_dst diag(g)
+    xs, ys, xt, yt = x.roll(-1, 0), y.roll(-1, 0), x.roll(-2, 0), y.roll(-2, 0)
+    adj = torch.stack([ys - yt, xt - xs, xs * yt - xt * ys], dim=1)  # (3 rows j, 3 columns, ...)
+    t0, t1, t2 = (md_g[:, :, None] * adj[None]).unbind(1)  # (3, 3, ...) for j = 0, 1, 2
+    H = t0 + t1 + t2
+    H = H.movedim((0, 1), (-2, -1)).contiguous()
+    H = H / _norm(H.flatten(-2)).clamp_min(1e-30)[..., None, None]
+    return H, ok & torch.isfinite(H.flatten(-2).sum(-1))
 
 
 def weighted_dlt(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -294,7 +358,7 @@ def _denormalize(Hn, Ts, centre_d, scale_d):
     Td_inv = torch.stack([inv, zero, centre_d[:, 0], zero, inv, centre_d[:, 1], zero, zero, one], dim=-1).reshape(-1, 3, 3)
     H = Td_inv @ Hn @ Ts
     h22 = H[:, 2, 2]
-    norm = H.flatten(-2).norm(dim=-1)
+    norm = _norm(H.flatten(-2))
     use_h22 = h22.abs() > 1e-8 * norm
     denom = torch.where(use_h22, h22, norm.clamp_min(1e-30))
     return H / denom[:, None, None]

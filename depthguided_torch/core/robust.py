@@ -13,7 +13,8 @@ How it works
    counter-based hash of ``(seed, number of real rows, hypothesis index)``: no per-problem RNG
    state, so a problem's result does not depend on which other problems share the batch or how
    the work is chunked. Samples are 4 distinct real rows; degenerate ones (collinear triples,
-   orientation flips) are rejected. Each sample is solved in closed form and pre-tested on 32
+   orientation flips) are rejected. Each sample is solved in closed form (on samples laid out
+   planar, hypotheses last, so that every op runs on contiguous rows) and pre-tested on 32
    fixed rows of its problem (problems of at least 128 rows); once the best so far (a running
    maximum in hypothesis order) has at least half of those rows as inliers, only hypotheses with
    at least half its pre-test inliers are scored on every row, in one tensor op for the chunk
@@ -23,15 +24,17 @@ How it works
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
    ``(P, 9, K) @ (P, K, 4)`` product of per-row terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
-   reweighted least squares for MAGSAC++, both stopping early once no problem would change.
+   reweighted least squares for MAGSAC++; a problem that a further step cannot change (its
+   inlier set did not change, or its step was not kept) takes no more steps.
    The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
 
 Fits whose inputs need no gradient run in ``torch.inference_mode`` (less per-op overhead, the
 same arithmetic) and return normal tensors. The search's error terms of a chunk are three batched
 products on the row-feature windows each residual uses.
 
-The only host synchronisations are two per chunk (which problems are still active, how many
-hypotheses passed the pre-test) and one per refinement step, none per hypothesis.
+The only host synchronisations are one for planning the blocks, three per chunk (which problems
+are still active, how many hypotheses passed the pre-test, how many more the slowest problem
+needs) and one per refinement step, none per hypothesis.
 """
 
 from __future__ import annotations
@@ -46,12 +49,10 @@ from .geometry import (
     _denormalize,
     _hartley,
     _similarity,
-    apply_transform,
     homography_from_4,
-    normalization_transform,
     project,
     row_sum,
-    solve_minimal,
+    solve_minimal_planar,
     transfer_error_terms,
 )
 from .check import InvalidInputError, check_choice, check_positive, check_same_device, describe
@@ -66,7 +67,7 @@ MAGSAC_SIGMA_QUANTILE = 3.64
 _SQRT_PI_2 = math.sqrt(math.pi) / 2.0
 _REFINE_ITERS = 2
 _IRLS_ITERS = 3
-_FIRST_CHUNK = 128
+_FIRST_CHUNK = 64  # a performance knob only: results do not depend on chunking
 _MAX_CHUNK = 1024
 #: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
 #: least 4x as many rows)
@@ -104,18 +105,33 @@ _M32 = 0xFFFFFFFF
 
 
 def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
-    """``(x * c) mod 2**32`` for ``x`` in ``[0, 2**32)`` without int64 overflow."""
-    # split the constant: x * c_lo < 2**48 and only the low 16 bits of x * c_hi count
-    return (x * (c & 0xFFFF) + (((x * (c >> 16)) & 0xFFFF) << 16)) & _M32
+    """``(x * c) mod 2**32`` for ``x`` and ``c`` in ``[0, 2**32)``.
+
+    The int64 product wraps modulo ``2**64`` (two's complement, on CPU and CUDA alike), which
+    leaves its low 32 bits exact: one multiply instead of a split product (per-op overhead
+    dominates the sampler of a single problem)."""
+    return (x * c) & _M32
 
 
-def _hash32(x: torch.Tensor) -> torch.Tensor:
-    """A 32-bit integer mixer (lowbias32), element-wise on int64 tensors."""
-    x = x & _M32
+def _hash32(x: torch.Tensor, in_range: bool = False) -> torch.Tensor:
+    """A 32-bit integer mixer (lowbias32), element-wise on int64 tensors (``in_range``: ``x``
+    is already in ``[0, 2**32)``, as XORs of hashes and 32-bit constants are)."""
+    if not in_range:
+        x = x & _M32
     x = x ^ (x >> 16)
     x = _mul32(x, 0x7FEB352D)
     x = x ^ (x >> 15)
     x = _mul32(x, 0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def _hash32_int(x: int) -> int:
+    """:func:`_hash32` of a Python integer (for per-call constants: no tensor ops)."""
+    x &= _M32
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _M32
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & _M32
     return x ^ (x >> 16)
 
 
@@ -132,10 +148,10 @@ def _sample_indices(seed: int, n: torch.Tensor, first: int, count: int, m: int =
         ``(Pa, count, m)`` long.
     """
     device = n.device
-    base = _hash32(_hash32(torch.full_like(n, seed & _M32) ^ salt) ^ (n & _M32))  # (Pa,)
+    base = _hash32(_hash32_int((seed & _M32) ^ salt) ^ (n & _M32), in_range=True)  # (Pa,)
     hg, salts, ks = _sampler_constants(first, count, m, device)
-    stream = _hash32(base[:, None] ^ hg[None, :])  # (Pa, C)
-    draws = _hash32(stream[..., None] ^ salts)  # (Pa, C, m)
+    stream = _hash32(base[:, None] ^ hg[None, :], in_range=True)  # (Pa, C)
+    draws = _hash32(stream[..., None] ^ salts, in_range=True)  # (Pa, C, m)
     r = ((draws * (n[:, None, None] - ks)) >> 32).unbind(-1)  # pick k uniform in [0, n - k)
     if m > 4:
         return _skip_taken(r)
@@ -258,6 +274,7 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
     if src.shape != dst.shape:
         raise InvalidInputError(f"src and dst must have the same shape, got {tuple(src.shape)} and {tuple(dst.shape)}")
     device = check_same_device(src=src, dst=dst, mask=mask if isinstance(mask, torch.Tensor) else None)
+    all_real = mask is None
     if mask is None:
         mask = torch.ones(src.shape[:2], dtype=torch.bool, device=device)
     elif not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != tuple(src.shape[:2]):
@@ -268,7 +285,10 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
         raise InvalidInputError(f"confidence must be a number in (0, 1), got {confidence!r}")
     check_positive("max_iters", max_iters, integer=True)
     check_positive("chunk_budget", chunk_budget, integer=True)
-    if src.numel():
+    if all_real and src.numel():
+        if not bool(torch.isfinite(src).all() & torch.isfinite(dst).all()):  # one host sync
+            raise InvalidInputError("src and dst must be finite on real rows (mask True); found NaN or inf")
+    elif src.numel():
         finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
         if bool((mask & ~finite).any()):
             raise InvalidInputError("src and dst must be finite on real rows (mask True); found NaN or inf")
@@ -282,23 +302,23 @@ def _iteration_bound(count: torch.Tensor, n: torch.Tensor, confidence: float, ma
     p_good = w**4
     log_fail = math.log1p(-confidence)
     denom = torch.log1p(-p_good.clamp(max=1.0 - 1e-16))
-    bound = torch.where(p_good > 1e-16, torch.ceil(log_fail / denom), torch.full_like(w, float(max_iters)))
+    bound = torch.where(p_good > 1e-16, torch.ceil(log_fail / denom), float(max_iters))
     return bound.clamp(1, max_iters).long()
 
 
-def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor, int]]:
-    """Group problems with at least 4 rows into blocks of similar size."""
-    n_cpu = n.cpu()
-    ids = torch.nonzero(n_cpu >= 4)[:, 0]
-    if ids.numel() == 0:
-        return []
-    order = ids[torch.argsort(n_cpu[ids], stable=True)]
-    sizes = n_cpu[order].tolist()
-    blocks: List[Tuple[torch.Tensor, int]] = []
+def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor, int, bool]]:
+    """Group problems with at least 4 rows into blocks of similar size: ``(ids, width, full)``
+    with the problems in order of size (stable), the block's largest size and whether every
+    problem of the block has that size (no padding)."""
+    rows = n.tolist()  # one host sync; the planning is plain Python (a few ops, whatever P)
+    order = sorted((p for p in range(len(rows)) if rows[p] >= 4), key=rows.__getitem__)  # stable
+    sizes = [rows[p] for p in order]
+    blocks: List[Tuple[torch.Tensor, int, bool]] = []
     start = 0
     for i in range(1, len(sizes) + 1):
         if i == len(sizes) or sizes[i] > 2 * sizes[start] + 8 or (i - start + 1) * sizes[i] * 32 > chunk_budget:
-            blocks.append((order[start:i].to(n.device), int(sizes[i - 1])))
+            ids = torch.tensor(order[start:i], dtype=torch.long).to(n.device)
+            blocks.append((ids, int(sizes[i - 1]), sizes[start] == sizes[i - 1]))
             start = i
     return blocks
 
@@ -306,21 +326,32 @@ def _plan_blocks(n: torch.Tensor, chunk_budget: int) -> List[Tuple[torch.Tensor,
 _LOSS_TABLE_SIZE = 4096
 
 
-def _magsac_loss_table(device, dtype) -> torch.Tensor:
+#: the look-up table's losses are integers in units of ``2**-_LOSS_FIXED_BITS`` sigma_max^2
+_LOSS_FIXED_BITS = 20
+#: bound of the table's entries (the loss grows up to the outlier loss)
+_LOSS_FIXED_MAX = int(round(0.5 * _LOWER_K * 2.0**_LOSS_FIXED_BITS)) + 1
+
+
+def _magsac_loss_table(device) -> torch.Tensor:
     """MAGSAC++ loss per unit ``sigma_max^2`` at ``x = err^2 / (2 sigma_max^2)`` on a grid of
-    ``[0, k^2 / 2]``, plus the outlier loss as the last entry (scoring by look-up, as OpenCV)."""
+    ``[0, k^2 / 2]``, plus the outlier loss as the last entry (scoring by look-up, as OpenCV).
+
+    In fixed point (int32): an integer sum is exact in any order, so it can use the vectorised
+    ``sum`` (a float sum would need a running sum, ten times slower, to be independent of
+    padding) and it is the same on every device."""
     x = torch.linspace(0.0, _K2_HALF, _LOSS_TABLE_SIZE, dtype=torch.float64)
     table = magsac_loss(2.0 * x, torch.tensor(1.0, dtype=torch.float64))
     table = torch.cat([table, torch.tensor([0.5 * _LOWER_K], dtype=torch.float64)])
-    return table.to(device=device, dtype=dtype)
+    return torch.round(table * 2.0**_LOSS_FIXED_BITS).to(device=device, dtype=torch.int32)
 
 
-def _row_features(src, dst):
+def _row_features(planar):
     """``(P, 9, K)`` row features ``(x'x, x'y, x', x, y, 1, y'x, y'y, y')`` of
     :func:`~depthguided_torch.geometry.transfer_error_terms`, ordered so that the residuals
-    ``u - x' w``, ``v - y' w`` and ``w`` use the contiguous feature windows 0-5, 3-8 and 3-5."""
-    p = torch.cat([src, torch.ones_like(src[..., :1])], dim=-1)  # (P, K, 3)
-    return torch.cat([p * dst[..., :1], p, p * dst[..., 1:]], dim=-1).transpose(1, 2).contiguous()
+    ``u - x' w``, ``v - y' w`` and ``w`` use the contiguous feature windows 0-5, 3-8 and 3-5;
+    from the planar coordinates ``(P, 4, K)`` (x, y, x', y'): products of contiguous rows."""
+    x, y, u, v = planar.unbind(1)
+    return torch.stack([x * u, y * u, u, x, y, torch.ones_like(x), x * v, y * v, v], dim=1)
 
 
 def _error_terms(H, feats, den_scale=None):
@@ -355,43 +386,57 @@ def _score_chunk(method, num, den, rows, sigma, n, table):
     count = inl.sum(-1, dtype=torch.int32).long()
     if method == "ransac":
         return count.to(num.dtype), count
+    return -_magsac_table_loss(num, den, rows, sigma, table), count
+
+
+def _magsac_table_loss(num, den, rows, sigma, table):
+    """Summed MAGSAC++ loss ``(Pa, C)`` (float64, in table units) of squared errors
+    ``num / den`` by table look-up.
+
+    ``num`` and ``den`` are consumed (overwritten in place): the chunk's score tensors are the
+    largest buffers of the search, and every fresh one costs page faults and memory traffic."""
     scale = (_LOSS_TABLE_SIZE - 1) / _K2_HALF / (2.0 * sigma * sigma)
-    pos = (num * scale[:, None, None]).div_(den.clamp_min(1e-24))
+    pos = num.mul_(scale[:, None, None]).div_(den.clamp_min_(1e-24))
     # 0 * inf (sigma_n^2 underflows: threshold far below the coordinates' resolution) -> outlier
     pos = pos.nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(0, _LOSS_TABLE_SIZE)
-    loss = torch.take(table, pos.long())
+    index = pos.to(torch.int32)  # truncation, as .long() (which is ten times slower)
+    loss = torch.index_select(table, 0, index.view(-1)).view_as(index)
     if rows is not None:
-        loss = torch.where(rows, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
-    loss = row_sum(loss)
-    return -loss, count
+        loss.masked_fill_(~rows, 0)
+    # int32 sums are vectorised (int64 ones are not: 15x slower); both are exact
+    fits_int32 = loss.shape[-1] * _LOSS_FIXED_MAX < 2**31
+    return loss.sum(-1, dtype=torch.int32 if fits_int32 else torch.int64).to(torch.float64)
 
 
-def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters):
-    """Best minimal sample of every problem in a block (normalised, compacted coordinates).
+def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters, all_real):
+    """Best minimal sample of every problem in a block (normalised, compacted coordinates;
+    ``all_real``: every problem has ``Kb`` rows, no padding).
 
     Returns the sample indices of the ``_LO_CANDIDATES`` best hypotheses ``(Pb, L, 4)`` (best
     first, ties to the earlier hypothesis; -1 where none was good) and hypotheses drawn.
     """
     Pb, Kb, _ = src.shape
     device = src.device
-    rows_all = torch.arange(Kb, device=device)[None, :] < n[:, None]
-    all_real = bool(rows_all.all())  # one host sync per block: no padding to mask in the scores
-    best_score = torch.full((Pb,), -float("inf"), dtype=src.dtype, device=device)
+    score_dtype = torch.float64 if method == "magsac++" else src.dtype  # see _magsac_table_loss
+    best_score = torch.full((Pb,), -float("inf"), dtype=score_dtype, device=device)
     best_count = torch.zeros(Pb, dtype=torch.long, device=device)
     pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
     best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
-    feats = _row_features(src, dst)  # (Pb, 9, Kb), once per block
+    planar = torch.cat([src, dst], dim=-1).transpose(1, 2).contiguous()  # (Pb, 4, Kb): x, y, x', y'
+    feats = _row_features(planar)  # (Pb, 9, Kb), once per block
     if pretest:
         sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
         feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
+        few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
+    rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
+    thr_all = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
     L = _LO_CANDIDATES
-    top_score = torch.full((Pb, L), -float("inf"), dtype=src.dtype, device=device)
+    top_score = torch.full((Pb, L), -float("inf"), dtype=score_dtype, device=device)
     top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
     top_idx = torch.full((Pb, L, 4), -1, dtype=torch.long, device=device)
-    needed = torch.full((Pb,), lmeds_iters if method == "lmeds" else max_iters, dtype=torch.long, device=device)
     drawn = torch.zeros(Pb, dtype=torch.long, device=device)
     active = torch.ones(Pb, dtype=torch.bool, device=device)
-    table = _magsac_loss_table(device, src.dtype) if method == "magsac++" else None
+    table = _magsac_loss_table(device) if method == "magsac++" else None
     done = 0
     chunk = lmeds_iters if method == "lmeds" else _FIRST_CHUNK
     while True:
@@ -399,27 +444,36 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
         if act.numel() == 0 or done >= max_iters:
             break
         Pa = act.numel()
+        # while every problem of the block is active (the first chunks; a single problem's only
+        # one), per-problem state is used and replaced whole: no gathers and scatters (per-op
+        # overhead dominates small fits)
+        everyone = Pa == Pb
+        take = (lambda x: x) if everyone else (lambda x: x[act])
+
+        def put(state, value):
+            if everyone:
+                return value
+            state[act] = value
+            return state
+
         C = max(1, min(chunk, chunk_budget // max(Pa * Kb, 1), max_iters - done, _MAX_CHUNK))
-        s, d, na, rows = src[act], dst[act], n[act], rows_all[act]
+        na = take(n)
         idx = _sample_indices(seed, na, done, C)  # (Pa, C, 4)
-        s4 = s.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
-        d4 = d.gather(1, idx.reshape(Pa, -1, 1).expand(-1, -1, 2)).reshape(Pa, C, 4, 2)
-        Hc, good = solve_minimal(s4, d4)
+        Hc, good = solve_minimal_planar(_planar_samples(take(planar), idx))
         Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=device))
-        thr = thr2[act].sqrt().clamp_max(torch.finfo(s.dtype).max)  # 0 * inf = nan
+        thr = take(thr_all)
         if pretest:
             # pre-test on a fixed subset of rows: only hypotheses with at least half the subset
             # inliers of the best so far (a running maximum in hypothesis order, so chunking does
             # not matter) are scored on all rows; problems with few rows score every hypothesis
-            pn, pd = _error_terms(Hc, feats_sub if Pa == Pb else feats_sub[act], den_scale=thr)
-            pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), torch.full_like(good, -1, dtype=torch.int32))
-            run_pc = torch.cummax(torch.cat([best_pc[act][:, None], pc], dim=1), dim=1).values[:, 1:]
+            pn, pd = _error_terms(Hc, take(feats_sub), den_scale=thr)
+            pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), -1)
+            run_pc = torch.cummax(torch.cat([take(best_pc)[:, None], pc], dim=1), dim=1).values[:, 1:]
             # the subset decides only once the best so far has a clear majority of it: with few
             # inliers (SUIRD's hardest pairs: 11 %) a subset count is too noisy to reject on
-            keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | (na < 4 * _PRETEST_ROWS)[:, None])
-            best_pc[act] = run_pc[:, -1]
-            kept = keep.sum(1)
-            S = int(kept.max())  # one host sync per chunk
+            keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | take(few_rows))
+            best_pc = put(best_pc, run_pc[:, -1])
+            S = int(keep.sum(1).max())  # one host sync per chunk
         else:
             keep, S = good, C
         if S * 4 > C * 3:  # few rejected: score the whole chunk
@@ -428,44 +482,57 @@ def _search_block(src, dst, n, method, thr2, sigma, seed, confidence, max_iters,
             at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
             Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
         # RANSAC compares num <= den directly: the threshold scales den inside the product
-        num, den = _error_terms(Hs, feats if Pa == Pb else feats[act], den_scale=thr if method == "ransac" else None)
-        score, count = _score_chunk(method, num, den, None if all_real else rows[:, None, :], sigma[act], na, table)
+        num, den = _error_terms(Hs, take(feats), den_scale=thr if method == "ransac" else None)
+        score, count = _score_chunk(method, num, den, None if all_real else take(rows_all), take(sigma), na, table)
         if at is not None:
             score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=device).scatter(1, at, score)
             count = torch.zeros((Pa, C), dtype=count.dtype, device=device).scatter(1, at, count)
-        score = torch.where(keep, score, torch.full_like(score, -float("inf")))
-        count = torch.where(keep, count, torch.zeros_like(count))
+        score = torch.where(keep, score, -float("inf"))
+        count = torch.where(keep, count, 0)
         # sequential semantics: running best (previous chunks included) after every hypothesis
-        prev = best_score[act]
+        prev, prev_count = take(best_score), take(best_count)
         run_vals, run_arg = torch.cummax(torch.cat([prev[:, None], score], dim=1), dim=1)
-        run_count = torch.cat([best_count[act][:, None], count], dim=1).gather(1, run_arg)[:, 1:]
-        g = done + 1 + torch.arange(C, device=device)
+        run_count = torch.cat([prev_count[:, None], count], dim=1).gather(1, run_arg)[:, 1:]
+        offsets = torch.arange(C, device=device)
         if method == "lmeds":
             need = torch.full_like(run_count, lmeds_iters)
         else:
-            need = _iteration_bound(run_count, na[:, None].expand_as(run_count), confidence, max_iters)
-        stop_here = g[None, :] >= need
-        has_stop = stop_here.any(1)
-        stop_at = torch.where(has_stop, stop_here.long().argmax(1), torch.full_like(na, C - 1))
-        allowed = torch.arange(C, device=device)[None, :] <= stop_at[:, None]
-        masked = torch.where(allowed, score, torch.full_like(score, -float("inf")))
+            need = _iteration_bound(run_count, na[:, None], confidence, max_iters)
+        stop_here = (offsets + (done + 1))[None, :] >= need
+        finished = stop_here.any(1)
+        stop_at = torch.where(finished, stop_here.long().argmax(1), C - 1)
+        masked = torch.where(offsets[None, :] <= stop_at[:, None], score, -float("inf"))
         j = masked.argmax(1)
         cand = masked.gather(1, j[:, None])[:, 0]
         better = cand > prev
-        best_score[act] = torch.where(better, cand, prev)
-        best_count[act] = torch.where(better, count.gather(1, j[:, None])[:, 0], best_count[act])
-        _merge_top(top_score, top_g, top_idx, act, masked, g - 1, idx)
-        drawn[act] = done + stop_at + 1
-        finished = has_stop
-        active[act] = ~finished
-        needed[act] = need.gather(1, stop_at[:, None])[:, 0]
+        best_score = put(best_score, torch.where(better, cand, prev))
+        best_count = put(best_count, torch.where(better, count.gather(1, j[:, None])[:, 0], prev_count))
+        if L == 1:  # the best so far, just found: no merge needed (top_score is best_score)
+            best_idx = idx.gather(1, j[:, None, None].expand(-1, 1, 4))
+            top_idx = put(top_idx, torch.where(better[:, None, None], best_idx, take(top_idx)))
+        else:
+            _merge_top(top_score, top_g, top_idx, act, masked, offsets + done, idx)
+        drawn = put(drawn, stop_at + (done + 1))
+        active = put(active, ~finished)
         done += C
-        # next chunk: what the slowest active problem still needs, at most doubling the work so far
-        remaining = needed[act][~finished] - done
-        if remaining.numel():
-            chunk = max(1, min(int(remaining.max()), done))
-    top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, torch.full_like(top_idx, -1))
+        # next chunk: what the slowest active problem still needs (unfinished ones need more
+        # than ``done``), at most doubling the work so far
+        remaining = int((need.gather(1, stop_at[:, None])[:, 0] - done).masked_fill_(finished, 0).max())
+        if remaining == 0:  # every problem finished (unfinished ones need more than ``done``)
+            break
+        chunk = max(1, min(remaining, done))
+    if L == 1:
+        top_score = best_score[:, None]
+    top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, -1)
     return top_idx, drawn
+
+
+def _planar_samples(planar, idx):
+    """The samples ``idx (Pa, C, 4)`` of ``planar (Pa, 4, K)`` coordinates as
+    :func:`~depthguided_torch.geometry.solve_minimal_planar` takes them: ``(2, 4, 2, Pa, C)``."""
+    Pa, C, _ = idx.shape
+    picked = planar.gather(2, idx.reshape(Pa, 1, C * 4).expand(-1, 4, -1))  # (Pa, 4 coordinates, C * 4)
+    return picked.view(Pa, 2, 2, C, 4).permute(1, 4, 2, 0, 3).contiguous()
 
 
 def _merge_top(top_score, top_g, top_idx, act, score, g, idx):
@@ -539,8 +606,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     dtype = src.dtype if src.dtype == torch.float64 else torch.float32
     P, K, _ = src.shape
     device = src.device
-    src = torch.where(mask[..., None], src.to(dtype), torch.zeros((), dtype=dtype, device=device))
-    dst = torch.where(mask[..., None], dst.to(dtype), torch.zeros((), dtype=dtype, device=device))
+    src, dst = src.to(dtype), dst.to(dtype)
     n = mask.sum(-1)
     if P == 0 or K < 4:
         return _failed(P, K, dtype, device)
@@ -552,31 +618,32 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
         kw = dict(method=method, threshold=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                   chunk_budget=chunk_budget)
         return _fit_in_groups(src, dst, mask, groups, dtype, kw)
+    (ids, width, full), = groups  # all problems, all rows
+    if not full:  # padding values are ignored
+        src = torch.where(mask[..., None], src, torch.zeros((), dtype=dtype, device=device))
+        dst = torch.where(mask[..., None], dst, torch.zeros((), dtype=dtype, device=device))
 
-    Ts = normalization_transform(src, mask)
-    Td = normalization_transform(dst, mask)
-    src_n = apply_transform(Ts, src)
-    dst_n = apply_transform(Td, dst)
-    scale_dst = Td[:, 0, 0]
+    src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask if not full else None)
     thr2_n = (threshold * scale_dst) ** 2
     sigma_n = threshold * scale_dst
-    lmeds_iters = int(min(max_iters, _iteration_bound(torch.tensor([1]), torch.tensor([2]), confidence, 10**9)))
+    lmeds_iters = _lmeds_iterations(confidence, max_iters) if method == "lmeds" else 0
 
-    # --- search (no autograd): compacted rows, blocks of similar size
-    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)  # real rows first
+    # --- search (no autograd): compacted rows, problems in order of size
     L = _LO_CANDIDATES
-    cand_rows = torch.full((P, L, 4), -1, dtype=torch.long, device=device)
-    drawn = torch.zeros(P, dtype=torch.long, device=device)
+    search = dict(method=method, seed=seed, confidence=confidence, max_iters=max_iters, chunk_budget=chunk_budget,
+                  lmeds_iters=lmeds_iters, all_real=full)
     with torch.no_grad():
-        for ids, width in groups:  # one group: all problems, all rows
-            rows = order[ids, :width]
+        if full:  # no padding: the rows and (sorted stably by size) the problems are in order
+            cand_rows, drawn = _search_block(src_n.detach(), dst_n.detach(), n, thr2=thr2_n, sigma=sigma_n, **search)
+        else:
+            rows = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[ids, :width]  # real rows first
             bs = src_n.detach()[ids[:, None], rows]
             bd = dst_n.detach()[ids[:, None], rows]
-            idx, it = _search_block(
-                bs, bd, n[ids], method, thr2_n[ids], sigma_n[ids], seed, confidence, max_iters, chunk_budget, lmeds_iters
-            )
+            idx, it = _search_block(bs, bd, n[ids], thr2=thr2_n[ids], sigma=sigma_n[ids], **search)
             picked = rows.gather(1, idx.clamp_min(0).reshape(len(ids), -1)).reshape(len(ids), L, 4)
+            cand_rows = torch.full((P, L, 4), -1, dtype=torch.long, device=device)
             cand_rows[ids] = torch.where(idx >= 0, picked, torch.full_like(picked, -1))
+            drawn = torch.zeros(P, dtype=torch.long, device=device)
             drawn[ids] = it
         # --- local optimisation of the best candidates; the best refined model wins
         winner = _select_candidate(src, dst, mask, cand_rows, n, method, threshold, chunk_budget)
@@ -587,28 +654,49 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     # error 1e6 px from the origin)
     f64 = torch.float64
     eye = torch.eye(3, dtype=f64, device=device).expand(P, 3, 3)
-    system = _System(src, dst, mask)
+    system = _System(src, dst, mask, padded=not full)
     Hn, found = system.minimal(best_rows, best_rows[:, 0] >= 0)
     Hn, thr2, _, err2 = _refine(method, system, Hn, found, threshold, n)
     H = system.pixel(Hn)
     found = found & torch.isfinite(H).all(dim=(-1, -2))
 
-    inliers = ((err2 < thr2[:, None]) if method == "magsac++" else (err2 <= thr2[:, None])) & mask & found[:, None]
+    inliers = system.real((err2 < thr2[:, None]) if method == "magsac++" else (err2 <= thr2[:, None])) & found[:, None]
     if method == "magsac++":
         weights = magsac_weight(err2, _const(threshold, P, f64, device)[:, None])
     else:
         weights = (1.0 - err2 / thr2[:, None].clamp_min(1e-12)).clamp(0.0, 1.0)
-    weights = torch.where(mask & found[:, None], weights, torch.zeros_like(weights))
     num_inliers = inliers.sum(-1)
-    success = found & (num_inliers >= 4)
+    success = found & (num_inliers >= 4)  # implies found
     H = torch.where(success[:, None, None], H, eye).to(dtype)
     inliers = inliers & success[:, None]
-    weights = torch.where(success[:, None], weights, torch.zeros_like(weights)).to(dtype)
-    return HomographyFit(H, inliers, weights, inliers.sum(-1), success, drawn)
+    weights = torch.where(system.real(success[:, None].expand_as(weights)), weights, 0.0).to(dtype)
+    return HomographyFit(H, inliers, weights, torch.where(success, num_inliers, 0), success, drawn)
+
+
+def _normalize_pair(src, dst, mask):
+    """Hartley-normalised ``src`` and ``dst`` (the search's coordinates) and the scale ``(P,)``
+    of ``dst``'s normalisation: :func:`normalization_transform` and :func:`apply_transform` on
+    both point sets stacked into one batch (half the ops; the same arithmetic per problem).
+    ``mask`` None: every row is real."""
+    P = src.shape[0]
+    both = torch.cat([src, dst])
+    weights = None if mask is None else mask.to(src.dtype)
+    _, centre, scale = _hartley(both, None if mask is None else torch.cat([weights, weights]))
+    # apply_transform(_similarity(centre, scale), both) written out: its product with
+    # [[s, 0], [0, s]] is x s + y 0 = x s exactly, then the same shift is added
+    normalized = both * scale[:, None, None] + (-scale[:, None] * centre)[:, None, :]
+    return normalized[:P], normalized[P:], scale[P:]
+
+
+def _lmeds_iterations(confidence: float, max_iters: int) -> int:
+    """Hypotheses LMedS draws: those needed at 50 % outliers."""
+    return int(min(max_iters, _iteration_bound(torch.tensor([1]), torch.tensor([2]), confidence, 10**9)))
 
 
 def _const(value: float, n: int, dtype: torch.dtype, device) -> torch.Tensor:
     """``(n,)`` tensor of ``value``: inf where it overflows ``dtype`` (``torch.full`` raises there)."""
+    if dtype == torch.float64:  # no overflow: one op
+        return torch.full((n,), float(value), dtype=dtype, device=device)
     return torch.tensor(float(value), dtype=torch.float64, device=device).to(dtype).expand(n).clone()
 
 
@@ -624,7 +712,7 @@ def _fit_in_groups(src, dst, mask, groups, dtype, kw) -> HomographyFit:
     weights = torch.zeros(P, K, dtype=dtype, device=device)
     success = torch.zeros(P, dtype=torch.bool, device=device)
     drawn = torch.zeros(P, dtype=torch.long, device=device)
-    for ids, width in groups:
+    for ids, width, _ in groups:
         rows = order[ids, :width]
         at = (ids[:, None].expand_as(rows), rows)
         part = _fit(src[at], dst[at], mask[at], **kw)
@@ -656,14 +744,18 @@ class _System:
     residuals are evaluated in normalised coordinates (returned in pixel units). Differentiable
     w.r.t. ``src`` and ``dst``."""
 
-    def __init__(self, src, dst, mask):
+    def __init__(self, src, dst, mask, padded=True):
         f64 = torch.float64
-        m = mask.to(f64)
+        P = src.shape[0]
         self.mask = mask
-        self.s, cs, ss = _hartley(src.to(f64), m)
-        self.d, self.cd, self.sd = _hartley(dst.to(f64), m)
-        self.Ts = _similarity(cs, ss)
-        self.inv_sd = (1.0 / self.sd)[:, None]
+        self.padded = padded  # False: every row is real (``mask`` all True)
+        # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
+        weights = mask.to(f64) if padded else None
+        both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
+        self.s, self.d = both[:P], both[P:]
+        self.cd, self.sd = centre[P:], scale[P:]
+        self.Ts = _similarity(centre[:P], scale[:P])
+        self.inv_sd = (1.0 / self.sd)[:, None, None]
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
         xy = x * y
@@ -672,26 +764,37 @@ class _System:
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
+    def subset(self, ids):
+        """The view of problems ``ids`` only (for refinement steps that only some need)."""
+        sub = object.__new__(_System)
+        for name in ("mask", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult"):
+            setattr(sub, name, getattr(self, name)[ids])
+        sub.padded = self.padded
+        return sub
+
+    def real(self, rows):
+        """``rows & mask`` (bool ``(P, K)``), skipped without padding."""
+        return rows & self.mask if self.padded else rows
+
     def dlt(self, w):
         """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
         P = w.shape[0]
         # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
         # product with precomputed (P, 36, K) terms)
-        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).transpose(1, 2).reshape(P, 36)
-        S = torch.cat([S, torch.zeros_like(S[:, :1])], dim=1)
-        M = (S.index_select(1, _m_index(S)) * _m_sign(S)).reshape(P, 9, 9)
+        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 36)
+        M = (S @ _m_map(S)).view(P, 9, 9)
         # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
         finite = torch.isfinite(M).all(dim=(-1, -2))
-        M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
-        _, vecs = torch.linalg.eigh(M)
+        M = torch.where(finite[:, None, None], M, _eye9(M))
+        _, vecs = torch.linalg.eigh(M)  # of a finite symmetric matrix: finite (or it raises)
         Hn = vecs[..., 0].reshape(P, 3, 3)
-        ok = ((w > 0).sum(-1) >= 4) & finite & torch.isfinite(Hn).all(dim=(-1, -2))
+        ok = ((w if w.dtype == torch.bool else w > 0).sum(-1) >= 4) & finite
         return Hn, ok
 
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
-        diff = (project(Hn, self.s) - self.d) * self.inv_sd[..., None]
-        return diff[..., 0].square() + diff[..., 1].square()
+        diff = (project(Hn, self.s) - self.d) * self.inv_sd
+        return diff[..., 0].square() + diff[..., 1].square()  # (a sum over the last dim is slower)
 
     def minimal(self, rows4, found):
         """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
@@ -707,41 +810,41 @@ class _System:
         return _denormalize(Hn, self.Ts, self.cd, self.sd)
 
 
-def _m_index():
-    """Gather map and signs of the 9x9 DLT normal matrix from the 36 block sums (+ a zero):
-    ``M = [[S1, 0, -Su], [0, S1, -Sv], [-Su, -Sv, Suv]]``."""
-    index = torch.full((9, 9), 36, dtype=torch.long)
-    sign = torch.ones(9, 9, dtype=torch.float64)
+def _m_map_cpu() -> torch.Tensor:
+    """``(36, 81)`` map from the block sums ``S[4 i + b]`` (row ``i`` of ``q q^T`` flattened,
+    block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT normal matrix
+    ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]``: one product instead of a gather and a
+    sign multiply; every entry of ``M`` is one term of it times +-1 (exact)."""
+    m = torch.zeros(36, 9, 9, dtype=torch.float64)
     blocks = {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1), (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}
-    for (bi, bj), (b, sg) in blocks.items():
+    for (bi, bj), (b, sign) in blocks.items():
         for r in range(3):
             for c in range(3):
-                index[3 * bi + r, 3 * bj + c] = 9 * b + 3 * r + c
-                sign[3 * bi + r, 3 * bj + c] = sg
-    return index.reshape(-1), sign.reshape(-1)
+                m[4 * (3 * r + c) + b, 3 * bi + r, 3 * bj + c] = sign
+    return m.reshape(36, 81)
 
 
-_M_INDEX, _M_SIGN = _m_index()
-_M_SIGN_CACHE = {}
+_M_MAP = _m_map_cpu()
+_M_MAP_CACHE = {}
 
 
-def _m_index(S):
-    key = S.device
-    if key not in _M_INDEX_CACHE:
+_EYE9 = {}
+
+
+def _eye9(M):
+    key = (M.device, M.dtype)
+    if key not in _EYE9:
         with torch.inference_mode(False):
-            _M_INDEX_CACHE[key] = _M_INDEX.to(device=S.device)
-    return _M_INDEX_CACHE[key]
+            _EYE9[key] = torch.eye(9, dtype=M.dtype, device=M.device)
+    return _EYE9[key]
 
 
-_M_INDEX_CACHE = {}
-
-
-def _m_sign(S):
+def _m_map(S):
     key = (S.device, S.dtype)
-    if key not in _M_SIGN_CACHE:
+    if key not in _M_MAP_CACHE:
         with torch.inference_mode(False):  # a normal tensor: also used by differentiable fits
-            _M_SIGN_CACHE[key] = _M_SIGN.to(device=S.device, dtype=S.dtype)
-    return _M_SIGN_CACHE[key]
+            _M_MAP_CACHE[key] = _M_MAP.to(device=S.device, dtype=S.dtype)
+    return _M_MAP_CACHE[key]
 
 
 def _refine(method, system, Hn, found, threshold, n, need_quality=False):
@@ -808,51 +911,85 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
     ``schedule``, then up to ``_REFINE_ITERS`` times at the threshold itself, keeping a step only
     if the number of inliers at the threshold does not drop. Returns ``Hn`` and its squared errors.
 
-    A re-fit at the threshold on the set it was fitted on changes nothing, so those iterations
-    stop once no problem's inlier set changed (one host sync per iteration)."""
-    mask = system.mask
+    A re-fit at the threshold on the set it was fitted on changes nothing, so after a step at
+    the threshold only the problems whose inlier set changed take the next one (all done: stop;
+    one host sync per step)."""
     t2 = thr2[:, None]
-    inl = (err2 <= t2) & mask
+    inl = system.real(err2 <= t2)
     cnt = inl.sum(-1)
+    live = None  # the problems whose next step can change something (None: all)
     for factor in tuple(schedule) + (1.0,) * _REFINE_ITERS:
-        fit_on = inl if factor == 1.0 else (err2 <= (factor * factor) * t2) & mask
-        H2, ok = system.dlt(fit_on)
-        err2_new = system.err2(H2)
-        inl2 = (err2_new <= t2) & mask
+        sub, pick = _live_view(system, live)
+        e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
+        fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
+        H2, ok = sub.dlt(fit_on)
+        err2_new = sub.err2(H2)
+        inl2 = sub.real(err2_new <= pick(t2))
         cnt2 = inl2.sum(-1)
-        better = ok & found & (cnt2 >= cnt)
-        Hn = torch.where(better[:, None, None], H2, Hn)
-        err2 = torch.where(better[:, None], err2_new, err2)
-        inl = torch.where(better[:, None], inl2, inl)
-        cnt = torch.where(better, cnt2, cnt)
-        # the next re-fit at the threshold would be on the set just fitted (or just rejected)
-        # for every problem: it would change nothing
-        if factor == 1.0 and torch.equal(inl, fit_on):
-            break
+        better = ok & pick(found) & (cnt2 >= cnt_now)
+        inl_next = torch.where(better[:, None], inl2, inl_now)
+        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
+        inl = _put_live(inl, live, inl_next)
+        cnt = _put_live(cnt, live, torch.where(better, cnt2, cnt_now))
+        if factor == 1.0:
+            # the next re-fit at the threshold would be on the set just fitted (or just
+            # rejected) for the problems whose inlier set did not change: nothing would change
+            live = _still_live(live, (inl_next != fit_on).any(-1))
+            if live is not None and live.numel() == 0:
+                break
     return Hn, err2
 
 
+def _live_view(system, live):
+    """The system and a row selector for the problems ``live`` (None: all, no gathers)."""
+    if live is None:
+        return system, lambda x: x
+    return system.subset(live), lambda x: x[live]
+
+
+def _put_live(full, live, part):
+    """``full`` with the rows ``live`` replaced by ``part`` (out of place: differentiable)."""
+    return part if live is None else full.index_put((live,), part)
+
+
+def _still_live(live, again):
+    """The problems of ``live`` for which ``again`` (over ``live``) is True; None while that is
+    still all of them (one host sync)."""
+    ids = torch.nonzero(again)[:, 0]
+    if ids.numel() == again.shape[0]:
+        return live
+    return ids if live is None else live[ids]
+
+
 def _sigma_consensus(system, Hn, err2, found, threshold):
-    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops
-    (stops once no problem's step was kept: the next one would be the same). ``err2``: squared
-    errors of ``Hn``; returns ``Hn``, ``sigma^2``, the loss and the errors."""
-    mask = system.mask
+    """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
+    A problem whose step was not kept would take the same step again: only the others go on
+    (none left: stop; one host sync per step). ``err2``: squared errors of ``Hn``; returns
+    ``Hn``, ``sigma^2``, the loss and the errors."""
     sigma = _const(threshold, err2.shape[0], err2.dtype, err2.device)[:, None]
     zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
 
-    def total_loss(e2):
-        return row_sum(torch.where(mask, magsac_loss(e2, sigma), zero))
+    def total_loss(sub, e2, sig):
+        loss = magsac_loss(e2, sig)
+        return row_sum(torch.where(sub.mask, loss, zero) if sub.padded else loss)
 
-    loss = total_loss(err2.detach())
+    loss = total_loss(system, err2.detach(), sigma)
+    live = None
     for _ in range(_IRLS_ITERS):
-        w = magsac_weight(err2, sigma) * mask
-        H2, ok = system.dlt(w)
-        err2_new = system.err2(H2)
-        loss2 = total_loss(err2_new.detach())
-        better = ok & found & (loss2 < loss)
-        if not bool(better.any()):  # the next step would be the same for every problem
+        sub, pick = _live_view(system, live)
+        e2, sig = pick(err2), pick(sigma)
+        w = magsac_weight(e2, sig)
+        w = w * sub.mask if sub.padded else w
+        H2, ok = sub.dlt(w)
+        err2_new = sub.err2(H2)
+        loss2 = total_loss(sub, err2_new.detach(), sig)
+        loss_now = pick(loss)
+        better = ok & pick(found) & (loss2 < loss_now)
+        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
+        loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
+        live = _still_live(live, better)
+        if live is not None and live.numel() == 0:
             break
-        Hn = torch.where(better[:, None, None], H2, Hn)
-        err2 = torch.where(better[:, None], err2_new, err2)
-        loss = torch.where(better, loss2, loss)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

@@ -273,7 +273,7 @@ def test_preemptive_scoring_drops_all_but_the_best_of_a_chunk():
     rows = torch.ones_like(mask)
     thr2 = torch.full((1,), 1.5**2, dtype=torch.float64)
     act = torch.zeros(1, dtype=torch.long)
-    Fc, count = epipolar._score_hypotheses(act, 0, n, 0, 64, s, d, src, dst, rows, thr2, to_pixels, torch.float64)
+    Fc, count = epipolar._score_hypotheses(act, 0, n, 0, 64, 64, s, d, src, dst, rows, thr2, to_pixels, torch.float64)
     assert count.shape == (1, 64) and int((count >= 0).sum()) == epipolar._PRESCORE_KEEP
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1)[..., None, None]
@@ -297,3 +297,53 @@ def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     seen.clear()
     dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=300, plane_iters=800)
     assert seen == {"H": 300, "F": 300}
+
+
+def test_sequential_winner_equals_a_chunk_by_chunk_search():
+    """Round 2 of the fundamental-matrix search scores many chunks at once and emulates the
+    chunk-by-chunk search on the device: the same winner and inlier count as a loop that
+    stops each problem after the first chunk where its iteration bound is reached."""
+    import math
+
+    from depthguided_torch.core import epipolar
+
+    g = torch.Generator().manual_seed(0)
+    G, chunk, done, max_iters, conf = 40, 8, 8, 70, 0.999
+    C = max_iters - done  # 62: 7 full chunks and a short one
+    n = torch.randint(20, 60, (G,), generator=g)
+    count = torch.randint(-1, 60, (G, C), generator=g).minimum(n[:, None])
+    best = torch.randint(-1, 30, (G,), generator=g)
+    Fc = torch.randn(G, C, 3, 3, generator=g, dtype=torch.float64)
+    best_F = torch.randn(G, 3, 3, generator=g, dtype=torch.float64)
+    bound_of = lambda b, m: epipolar._iteration_bound_8(b, m, conf, max_iters)
+    got_best, got_F = epipolar._sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of)
+    for p in range(G):  # the reference: one chunk at a time
+        b, F, d = int(best[p]), best_F[p], done
+        while d < max_iters:
+            a, e = d - done, min(d - done + chunk, C)
+            cb, j = count[p, a:e].max(0)
+            if int(cb) > b:
+                b, F = int(cb), Fc[p, a + int(j)]
+            d += e - a
+            w = max(b, 0) / int(n[p])
+            bound = math.ceil(math.log1p(-conf) / math.log1p(-min(w**8, 1 - 1e-16))) if w**8 > 1e-16 else max_iters
+            if min(max(bound, 1), max_iters) <= d:
+                break
+        assert int(got_best[p]) == b and torch.equal(got_F[p], F), p
+
+
+def test_fundamental_search_syncs_do_not_depend_on_problems_or_rows():
+    """Two rounds whatever the batch: the host syncs of fit_fundamentals are the same for one
+    problem and for 48 problems of mixed inlier ratios, and for 1000 and 8000 rows."""
+    from test_host_syncs import HostSyncCounter
+
+    def syncs(P, N):
+        pairs = [stereo_pair(N, outliers=0.2 + 0.5 * (i % 5) / 4, seed=i) for i in range(P)]
+        k0 = torch.stack([torch.as_tensor(p["kpts0"]) for p in pairs])
+        k1 = torch.stack([torch.as_tensor(p["kpts1"]) for p in pairs])
+        with HostSyncCounter() as c:
+            fit_fundamentals(k0, k1, threshold=1.5, seed=0)
+        return sum(c.calls.values())
+
+    counts = {(P, N): syncs(P, N) for P, N in ((1, 1000), (48, 1000), (1, 8000))}
+    assert len(set(counts.values())) == 1, counts

@@ -2,10 +2,17 @@
 
 Used by the ``"epipolar_local"`` strategy of the filter as a global epipolar gate. Same design
 as :mod:`depthguided_torch.core.robust`: every problem's minimal samples come from the counter-based
-hash of ``(seed, real rows, hypothesis index)``, all hypotheses of a chunk are scored on all
-rows in one tensor op, the adaptive stopping rule is evaluated per problem, and the winner is
-refined by 8-point fits on its inliers, each kept where it lowers the truncated squared Sampson
-error (MSAC score) of all rows.
+hash of ``(seed, real rows, hypothesis index)``, hypotheses are scored in chunks of ``chunk``
+(preemptively where problems are large: see ``_PRESCORE_ROWS``), the adaptive stopping rule is
+evaluated per problem after every chunk, and the winner is refined by 8-point fits on its
+inliers, each kept where it lowers the truncated squared Sampson error (MSAC score) of all rows.
+
+The search runs in two rounds whatever the batch: the first chunk of every problem, then one
+host read of the chunks each problem may still need (its iteration bound only shrinks as its
+best model improves) and, per group of similar need, all those chunks at once, with the
+chunk-by-chunk stopping emulated on the device (:func:`_sequential_winner`): the same models as
+a chunk-by-chunk loop, with a host-sync count that does not grow with the batch, the rows or the
+inlier ratio (one for the block plan, one per block for round 2's plan).
 
 The residual is the Sampson distance in pixels (``sqrt`` of the first-order geometric error),
 the quantity OpenCV's ``findFundamentalMat`` thresholds.
@@ -129,6 +136,8 @@ def _plan_blocks(n_cpu: torch.Tensor):
 
 #: (problem, hypothesis, row) scores per slice of a chunk at most on the CPU (see :func:`_fit_block`)
 _SCORE_ELEMENTS = 2**18
+#: the same on other devices (GPU memory of a round's scores)
+_SCORE_ELEMENTS_DEVICE = 2**26
 
 #: preemptive scoring: where problems have more than twice ``_PRESCORE_ROWS`` rows, every
 #: hypothesis of a chunk is first scored on ``_PRESCORE_ROWS`` rows spread evenly over the
@@ -146,10 +155,11 @@ def _inlier_counts(Fp, src, dst, rows, thr2):
     return torch.count_nonzero((err <= thr2[:, None, None]) & rows[:, None], dim=-1)
 
 
-def _score_hypotheses(act, seed, n, done, C, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
-    """Hypotheses ``done .. done + C - 1`` of the problems ``act``: normalised ``F (A, C, 3, 3)``
-    and their inlier counts ``(A, C)`` (-1 for a non-finite model, and for the hypotheses that
-    preemptive scoring drops)."""
+def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
+    """Hypotheses ``done .. done + C - 1`` of the problems ``act`` (``C / chunk`` chunks of
+    ``chunk`` from ``done``): normalised ``F (A, C, 3, 3)`` and their inlier counts ``(A, C)``
+    (-1 for a non-finite model, and for the hypotheses that preemptive scoring drops: it keeps
+    the best ``_PRESCORE_KEEP`` of every chunk)."""
     A, K = len(act), src_c.shape[1]
     idx = _sample_indices(seed, n[act], done, C, m=8, salt=0x68E31DA4)
 
@@ -161,21 +171,82 @@ def _score_hypotheses(act, seed, n, done, C, sc, dc, src_c, dst_c, rows, thr2, t
     Fp = Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
     finite = torch.isfinite(Fc).all(-1).all(-1)
     src_a, dst_a, rows_a, thr2_a = src_c[act], dst_c[act], rows[act], thr2[act]
-    if K <= 2 * _PRESCORE_ROWS or C <= _PRESCORE_KEEP:
+    if K <= 2 * _PRESCORE_ROWS or chunk <= _PRESCORE_KEEP:
         count = _inlier_counts(Fp, src_a, dst_a, rows_a, thr2_a)
         return Fc, torch.where(finite, count, torch.full_like(count, -1))
-    m = _PRESCORE_ROWS
+    m, t = _PRESCORE_ROWS, _PRESCORE_KEEP
     j = torch.arange(m, device=act.device, dtype=torch.float64)
     sub = ((j[None] + 0.5) * n[act, None].double() / m).long().clamp(max=K - 1)  # (A, m) real rows, spread evenly
-    take = lambda t: t.gather(1, sub[..., None].expand(-1, -1, t.shape[-1]))
+    take = lambda x: x.gather(1, sub[..., None].expand(-1, -1, x.shape[-1]))
     pre = _inlier_counts(Fp, take(src_a), take(dst_a), rows_a.gather(1, sub), thr2_a)
     pre = torch.where(finite, pre, torch.full_like(pre, -1))
-    top = torch.sort(pre, dim=1, descending=True, stable=True).indices[:, :_PRESCORE_KEEP]  # (A, t), ties: first
-    Ft = Fp.gather(1, top[..., None, None].expand(-1, -1, 3, 3))
-    count_t = _inlier_counts(Ft, src_a, dst_a, rows_a, thr2_a)
-    count_t = torch.where(finite.gather(1, top), count_t, torch.full_like(count_t, -1))
-    count = torch.full((A, C), -1, dtype=count_t.dtype, device=act.device).scatter(1, top, count_t)
-    return Fc, count
+    nch = -(-C // chunk)
+    pad = nch * chunk - C  # the last chunk may be short (max_iters): pads rank last and are dropped
+    pre = torch.cat([pre, torch.full((A, pad), -2, dtype=pre.dtype, device=act.device)], 1) if pad else pre
+    local = torch.sort(pre.view(A, nch, chunk), dim=-1, descending=True, stable=True).indices[..., :t]  # ties: first
+    top = (local + chunk * torch.arange(nch, device=act.device)[:, None]).reshape(A, nch * t)
+    real = top < C
+    top_c = top.clamp(max=C - 1)
+    count_t = _inlier_counts(Fp.gather(1, top_c[..., None, None].expand(-1, -1, 3, 3)), src_a, dst_a, rows_a, thr2_a)
+    count_t = torch.where(finite.gather(1, top_c) & real, count_t, torch.full_like(count_t, -1))
+    count = torch.full((A, nch * chunk), -1, dtype=count_t.dtype, device=act.device).scatter(1, top, count_t)
+    return Fc, count[:, :C]
+
+
+def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
+    """:func:`_score_hypotheses` of the problems ``ids`` in slices of about ``_SCORE_ELEMENTS``
+    (problem, hypothesis, row) scores on the CPU (cache-sized temporaries), ``_SCORE_ELEMENTS_DEVICE``
+    elsewhere; every problem's numbers are its own either way."""
+    K = src_c.shape[1]
+    budget = _SCORE_ELEMENTS if ids.device.type == "cpu" else _SCORE_ELEMENTS_DEVICE
+    step = max(1, budget // (C * K))
+    parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
+             for a in range(0, ids.numel(), step)]
+    return parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
+
+
+def _iteration_bound_8(best: torch.Tensor, n: torch.Tensor, confidence: float, max_iters: int) -> torch.Tensor:
+    """Hypotheses needed (float, in ``[1, max_iters]``) at ``best`` inliers of ``n`` rows: the
+    bound for 8-point samples, ``w^8`` instead of ``w^4``."""
+    w = best.clamp_min(0).double() / n.double()
+    p_good = w**8
+    bound = torch.where(p_good > 1e-16, torch.ceil(math.log1p(-confidence) / torch.log1p(-p_good.clamp(max=1 - 1e-16))),
+                        torch.full_like(w, float(max_iters)))
+    return bound.clamp(1, max_iters)
+
+
+def _plan_round(need, device):
+    """Round 2's groups ``(ids, chunks)`` from every problem's chunks still needed (a host list):
+    problems in power-of-2 classes of need, each group running its largest need (so no problem
+    runs more than twice the chunks it needs, and one problem alone runs exactly its own)."""
+    classes = {}
+    for p, c in enumerate(need):
+        if c > 0:
+            classes.setdefault((c - 1).bit_length(), []).append(p)
+    return [(torch.tensor(ps, device=device), max(need[p] for p in ps)) for _, ps in sorted(classes.items())]
+
+
+def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of):
+    """The best model after the chunks of ``Fc (G, C, 3, 3)`` / ``count (G, C)`` (hypotheses
+    from ``done``), exactly as a chunk-by-chunk search would end: a chunk's best replaces the
+    model where it has more inliers, and a problem stops after the first chunk at which its
+    iteration bound is reached (later chunks are ignored). No host syncs."""
+    G, C = count.shape
+    nch = -(-C // chunk)
+    pad = nch * chunk - C
+    cnt = torch.cat([count, torch.full((G, pad), -2, dtype=count.dtype, device=count.device)], 1) if pad else count
+    cb, jb = cnt.view(G, nch, chunk).max(-1)  # each chunk's best, first index on ties
+    run = torch.cummax(torch.maximum(cb, best[:, None]), dim=1).values  # the best after each chunk
+    done_c = torch.clamp(done + chunk * (torch.arange(nch, device=count.device) + 1), max=done + C)
+    stop = bound_of(run, n[:, None]) <= done_c
+    last = torch.where(stop.any(1), stop.int().argmax(1), torch.full_like(best, nch - 1))
+    cb = torch.where(torch.arange(nch, device=count.device)[None] <= last[:, None], cb, torch.full_like(cb, -2))
+    final = torch.maximum(best, cb.amax(1))
+    first = (cb == final[:, None]).int().argmax(1)  # the first chunk that reached it
+    j = jb.gather(1, first[:, None])[:, 0] + chunk * first
+    improved = final > best
+    F_new = Fc[torch.arange(G, device=count.device), j].double()
+    return final, torch.where(improved[:, None, None], F_new, best_F)
 
 
 def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk) -> FundamentalFit:
@@ -196,32 +267,23 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     to_pixels = lambda Fn, a: T1[a].transpose(-1, -2)[:, None] @ Fn @ T0[a][:, None]
     best_F = torch.zeros(P, 3, 3, dtype=torch.float64, device=device)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
-    active = n >= 8
-    done = 0
+    score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
+    bound_of = lambda best_, n_: _iteration_bound_8(best_, n_, confidence, max_iters)
     with torch.no_grad():
-        while done < max_iters:
-            act = torch.nonzero(active)[:, 0]
-            if act.numel() == 0:
-                break
-            C = min(chunk, max_iters - done)
-            # on the CPU, the active problems in slices of about _SCORE_ELEMENTS (problem,
-            # hypothesis, row) scores: cache-sized temporaries; every problem's numbers are its
-            # own either way
-            step = max(1, _SCORE_ELEMENTS // (C * K)) if device.type == "cpu" else act.numel()
-            parts = [_score_hypotheses(act[a : a + step], seed, n, done, C, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
-                     for a in range(0, act.numel(), step)]
-            Fc, count = (parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])))
-            cbest, j = count.max(1)
-            better = cbest > best[act]
-            best[act] = torch.where(better, cbest, best[act])
-            best_F[act] = torch.where(better[:, None, None], Fc[torch.arange(len(act), device=device), j].double(), best_F[act])
-            done += C
-            # the bound for 8-point samples: w^8 instead of w^4
-            w = best[act].clamp_min(0).double() / n[act].double()
-            p_good = w**8
-            bound = torch.where(p_good > 1e-16, torch.ceil(math.log1p(-confidence) / torch.log1p(-p_good.clamp(max=1 - 1e-16))),
-                                torch.full_like(w, float(max_iters)))
-            active[act] = bound.clamp(1, max_iters) > done
+        # round 1: the first chunk of every problem (a block's problems all have 8 rows or more)
+        everyone = torch.arange(P, device=device)
+        C = min(chunk, max_iters)
+        Fc, count = score(everyone, 0, C)
+        best, j = count.max(1)
+        best_F = torch.where((best > -1)[:, None, None], Fc[everyone, j].double(), best_F)  # -1: no finite model yet
+        done = C
+        # the chunks a problem may still need: its bound only shrinks as its best model
+        # improves; one host read plans round 2
+        need = torch.where(bound_of(best, n) > done, torch.ceil((bound_of(best, n) - done) / chunk), torch.zeros_like(n, dtype=torch.float64))
+        for ids, nch in _plan_round(need.long().tolist(), device) if done < max_iters else []:
+            Ci = min(nch * chunk, max_iters - done)
+            Fc, count = score(ids, done, Ci)
+            best[ids], best_F[ids] = _sequential_winner(Fc, count, best[ids], best_F[ids], n[ids], done, chunk, bound_of)
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows
     Fn = best_F.to(dtype)

@@ -293,10 +293,12 @@ def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     monkeypatch.setattr(epipolar, "fit_fundamentals", lambda *a, **k: (seen.setdefault("F", k["max_iters"]), real_f(*a, **k))[1])
     p = stereo_pair(300, seed=5)
     dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=1500)
-    assert seen == {"H": 500, "F": 1500}
-    seen.clear()
-    dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=300, plane_iters=800)
-    assert seen == {"H": 300, "F": 300}
+    assert seen == {"H": 1000, "F": 1500}
+    for max_iters, plane_iters, H in ((300, 200, 200), (300, 1000, 300)):
+        seen.clear()
+        dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0,
+                               max_iters=max_iters, plane_iters=plane_iters)
+        assert seen == {"H": H, "F": max_iters}
 
 
 def test_sequential_winner_equals_a_chunk_by_chunk_search():

@@ -69,7 +69,7 @@ default_conf = {
     "seed_shared": 2,  # shared neighbours that make a seed
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
-    "plane_iters": 500,  # hypotheses at most of the global homography: its planar test needs a dominant plane, which a few hundred find; more only polish a plane that decides nothing (non-planar scenes ran all max_iters)
+    "plane_iters": 1000,  # hypotheses at most of the global homography: its planar test needs a dominant plane (inlier ratio 0.3 or more: 850 hypotheses at confidence 0.999); more only polish a plane that decides nothing (non-planar scenes ran all max_iters)
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
@@ -398,7 +398,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        with few inliers (SUIRD's hardest pair: 11 % inliers), all matches keep the pairs whose
        seeds miss a plane. The homography's search stops after ``plane_iters`` hypotheses: it
        serves the planar test and adds a dominant plane's inliers, and a dominant plane is
-       found in a few hundred.
+       found within it (850 hypotheses for an inlier ratio of 0.3).
     2. Epipolar gate: candidates are the matches within the gate (Sampson distance) of the
        fundamental matrix, plus the inliers of the global homography. The gate is
        ``f_threshold``, widened per pair to ``noise_sigmas`` times the keypoint noise estimated

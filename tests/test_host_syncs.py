@@ -145,9 +145,9 @@ def test_fit_homographies_syncs_do_not_scale_with_batch_or_rows(engine_counts, m
         assert total < 2 * base, f"{method}: host syncs for P, K = {key}: {dict(engine_counts[(method, *key)])}; P = 1, K = 1000: {base}"
 
 
-# The issue's goal is stricter: the same count whatever B and N. Not met yet: the engine checks its
-# stopping rule once per chunk of hypotheses and the number of chunks follows the memory budget
-# (problems x hypotheses x rows) and the size classes of a ragged batch; the kNN grid plans one
+# The issue's goal is stricter: the same count whatever B and N. The engine meets it (its search
+# runs a number of rounds set by max_iters, each with a fixed number of reads); the filter not
+# yet: the fundamental-matrix search reads the host once per chunk, and the kNN grid plans one
 # group per size class and retries the queries whose neighbours may lie outside their block.
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 13: syncs are bounded (see above) but not yet constant in B and N")
@@ -157,8 +157,25 @@ def test_epipolar_local_syncs_are_constant(epipolar_local_counts):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 13: one stopping check per chunk; chunks follow the memory budget")
 def test_fit_homographies_syncs_are_constant(engine_counts):
     for method in dg.METHODS:
         base = engine_counts[(method, 1, 1000)]
-        assert all(engine_counts[(method, *key)] == base for key in SIZES)
+        assert all(engine_counts[(method, *key)] == base for key in SIZES), {
+            key: dict(engine_counts[(method, *key)]) for key in SIZES}
+
+
+@pytest.mark.parametrize("method", dg.METHODS)
+def test_fit_homographies_sync_count_does_not_depend_on_the_data(method):
+    """Easy and hard problems, one or many, few rows or many, padded or not: the same count of
+    host syncs (the search's rounds are set by max_iters, not by the hardest problem)."""
+    from homography_cases import make_problems
+
+    def count(P, K, outliers, padded):
+        src, dst, _, _ = make_problems(P, K, outliers=outliers, seed=3)
+        mask = torch.rand(P, K, generator=torch.Generator().manual_seed(4)) < 0.9 if padded else None
+        return sum(_count(lambda: dg.fit_homographies(src.float(), dst.float(), mask, method=method, seed=0)).values())
+
+    counts = {(P, K, out, padded): count(P, K, out, padded)
+              for P, K, out, padded in ((1, 300, 0.2, False), (1, 300, 0.8, False), (24, 300, 0.5, False),
+                                        (24, 300, 0.5, True), (1, 3000, 0.5, False))}
+    assert len(set(counts.values())) == 1, counts

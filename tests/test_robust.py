@@ -238,3 +238,38 @@ def test_pretest_keeps_quality_and_chunk_independence(method, monkeypatch):
     rf, pf = recall_precision(full.inliers, truth)
     assert ra >= rf - 0.01 and pa >= pf - 0.01, (ra, pa, rf, pf)
     assert ra >= 0.97 and pa >= 0.99
+
+
+def _mixed_problems():
+    """Easy, hard, padded and tiny problems in one batch ``(6, 300)`` (several size blocks)."""
+    K = 300
+    parts = [make_problems(1, K, outliers=out, seed=30 + i)[:2] for i, out in enumerate((0.2, 0.85, 0.5, 0.6, 0.3, 0.4))]
+    src = torch.cat([p[0] for p in parts]).float()
+    dst = torch.cat([p[1] for p in parts]).float()
+    mask = torch.ones(6, K, dtype=torch.bool)
+    mask[2] = torch.rand(K, generator=torch.Generator().manual_seed(5)) < 0.6  # padded, scattered
+    mask[3, 170:] = False  # padded, a prefix
+    mask[4, 6:] = False  # tiny
+    mask[5, 3:] = False  # too few rows
+    return src, dst, mask
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_search_rounds_equal_one_hypothesis_at_a_time(method, monkeypatch):
+    """The search's planned rounds (groups of problems evaluated past their stop, the stop
+    emulated on the device) give bit-identical results to a search that evaluates one hypothesis
+    per round for every problem that has not stopped (a sequential loop), and to slices of a
+    few hypotheses."""
+    from depthguided_torch.core import robust
+
+    src, dst, mask = _mixed_problems()
+    kw = dict(method=method, seed=4, max_iters=300)
+    planned = dg.fit_homographies(src, dst, mask, **kw)
+    sliced = dg.fit_homographies(src, dst, mask, chunk_budget=3 * 300, **kw)
+    monkeypatch.setattr(robust, "_round_caps", lambda method, lmeds_iters, max_iters: list(range(1, max_iters + 1)))
+    monkeypatch.setattr(robust, "_MIN_GROUP", 1)
+    sequential = dg.fit_homographies(src, dst, mask, **kw)
+    assert sequential.num_iterations[1] > 64  # the hard problem needs several rounds
+    for other in (sliced, sequential):
+        for name in ("H", "inliers", "weights", "num_inliers", "success", "num_iterations"):
+            assert torch.equal(getattr(planned, name), getattr(other, name)), name

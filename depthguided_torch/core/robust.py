@@ -19,22 +19,33 @@ How it works
    maximum in hypothesis order) has at least half of those rows as inliers, only hypotheses with
    at least half its pre-test inliers are scored on every row, in one tensor op for the chunk
    (below that, a 32-row count is too noisy to reject on: every hypothesis is scored). The per-problem adaptive stopping rule for
-   ``confidence`` is evaluated hypothesis by hypothesis inside the chunk (a cumulative maximum),
-   so the result equals that of a sequential RANSAC loop. Finished problems leave the block.
+   ``confidence`` is evaluated hypothesis by hypothesis (a cumulative maximum; on equal scores
+   the earlier hypothesis and its inlier count), so the result equals that of a sequential
+   RANSAC loop, whatever the chunking. The search runs in a fixed number of rounds for the
+   settings (64 hypotheses, then up to 4x more per round, up to ``max_iters``): at the start of
+   a round one read of every problem's iteration bound plans it on the host (the problems that
+   have not stopped, grouped by how many more hypotheses they need, in power-of-2 classes);
+   inside a round the stop is emulated on the device (a problem ignores its hypotheses after its
+   stop) and one read sizes the scored tensors after the pre-test of all its slices.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
    ``(P, 9, K) @ (P, K, 4)`` product of per-row terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
    reweighted least squares for MAGSAC++; a problem that a further step cannot change (its
-   inlier set did not change, or its step was not kept) takes no more steps.
+   inlier set did not change, or its step was not kept) takes no more steps (the steps run,
+   on no problems, once none is left: a fixed number of host reads).
    The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
 
 Fits whose inputs need no gradient run in ``torch.inference_mode`` (less per-op overhead, the
 same arithmetic) and return normal tensors. The search's error terms of a chunk are three batched
 products on the row-feature windows each residual uses.
 
-The only host synchronisations are one for planning the blocks, three per chunk (which problems
-are still active, how many hypotheses passed the pre-test, how many more the slowest problem
-needs) and one per refinement step, none per hypothesis.
+Host synchronisations (none per hypothesis, problem or row): one for checking the input and
+one for planning the blocks; per block, one for the first round's pre-test and two per later
+round (the plan, the pre-test), with a number of rounds set by ``max_iters`` alone (four for
+2000, one for LMedS; none for the pre-test below 128 rows); one before each refinement step
+that only the problems it can still change take (RANSAC and LMedS: one, MAGSAC++: three),
+whether or not any are left. So the count is the same for one problem or many, a thousand rows or twenty thousand;
+it grows only with the number of size blocks of a ragged batch (each is fitted on its own).
 """
 
 from __future__ import annotations
@@ -338,11 +349,20 @@ def _magsac_loss_table(device) -> torch.Tensor:
 
     In fixed point (int32): an integer sum is exact in any order, so it can use the vectorised
     ``sum`` (a float sum would need a running sum, ten times slower, to be independent of
-    padding) and it is the same on every device."""
-    x = torch.linspace(0.0, _K2_HALF, _LOSS_TABLE_SIZE, dtype=torch.float64)
-    table = magsac_loss(2.0 * x, torch.tensor(1.0, dtype=torch.float64))
-    table = torch.cat([table, torch.tensor([0.5 * _LOWER_K], dtype=torch.float64)])
-    return torch.round(table * 2.0**_LOSS_FIXED_BITS).to(device=device, dtype=torch.int32)
+    padding) and it is the same on every device. Built once per device (one transfer, not one
+    per fit)."""
+    got = _LOSS_TABLES.get(device)
+    if got is None:
+        with torch.inference_mode(False):
+            x = torch.linspace(0.0, _K2_HALF, _LOSS_TABLE_SIZE, dtype=torch.float64)
+            table = magsac_loss(2.0 * x, torch.tensor(1.0, dtype=torch.float64))
+            table = torch.cat([table, torch.tensor([0.5 * _LOWER_K], dtype=torch.float64)])
+            table = torch.round(table * 2.0**_LOSS_FIXED_BITS).to(torch.int32)
+            got = _LOSS_TABLES[device] = torch.empty_like(table, device=device).copy_(table)
+    return got
+
+
+_LOSS_TABLES = {}
 
 
 def _row_features(planar):
@@ -408,123 +428,296 @@ def _magsac_table_loss(num, den, rows, sigma, table):
     return loss.sum(-1, dtype=torch.int32 if fits_int32 else torch.int64).to(torch.float64)
 
 
-def _search_block(src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters, all_real):
+class _Block:
+    """A block's constants for the search: coordinates as row features, thresholds and the
+    settings; ``pick(x, ids)`` selects the problems ``ids`` (None: all, no gather)."""
+
+    def __init__(self, src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters,
+                 all_real):
+        Pb, Kb, _ = src.shape
+        device = src.device
+        self.Pb, self.Kb, self.n, self.method, self.sigma, self.seed = Pb, Kb, n, method, sigma, seed
+        self.confidence, self.max_iters, self.chunk_budget, self.lmeds_iters = confidence, max_iters, chunk_budget, lmeds_iters
+        self.score_dtype = torch.float64 if method == "magsac++" else src.dtype  # see _magsac_table_loss
+        self.pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
+        self.planar = torch.cat([src, dst], dim=-1).transpose(1, 2).contiguous()  # (Pb, 4, Kb): x, y, x', y'
+        self.feats = _row_features(self.planar)  # (Pb, 9, Kb), once per block
+        if self.pretest:
+            sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
+            self.feats_sub = self.feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
+            self.few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
+        self.rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
+        self.thr = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
+        self.table = _magsac_loss_table(device) if method == "magsac++" else None
+
+    @staticmethod
+    def pick(x, ids):
+        return x if ids is None or x is None else x[ids]
+
+    def slice_size(self, problems: int) -> int:
+        """Hypotheses per slice of ``problems`` problems: the memory bound ``chunk_budget``."""
+        return max(1, min(self.chunk_budget // max(problems * self.Kb, 1), _MAX_CHUNK))
+
+
+class _SearchState:
+    """Per-problem state of the search ``(Pb, ...)``: the best hypothesis so far (score, inlier
+    count, sample, or the ``L`` best), the pre-test's running maximum, and the emulated
+    sequential stop: whether the problem stopped, after how many hypotheses, and the iteration
+    bound at the last hypothesis it evaluated."""
+
+    def __init__(self, block: _Block):
+        Pb, device, L = block.Pb, block.n.device, _LO_CANDIDATES
+        self.best_score = torch.full((Pb,), -float("inf"), dtype=block.score_dtype, device=device)
+        self.best_count = torch.zeros(Pb, dtype=torch.long, device=device)
+        self.best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
+        self.top_score = torch.full((Pb, L), -float("inf"), dtype=block.score_dtype, device=device)
+        self.top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
+        self.top_idx = torch.full((Pb, L, 4), -1, dtype=torch.long, device=device)
+        self.drawn = torch.zeros(Pb, dtype=torch.long, device=device)
+        self.stopped = torch.zeros(Pb, dtype=torch.bool, device=device)
+        self.need = torch.zeros(Pb, dtype=torch.long, device=device)
+
+    def put(self, name, ids, value):
+        """Replace the rows ``ids`` (None: all) of the state ``name`` by ``value``."""
+        if ids is None:
+            setattr(self, name, value)
+        else:
+            getattr(self, name)[ids] = value
+
+
+def _search_block(src, dst, n, **settings):
     """Best minimal sample of every problem in a block (normalised, compacted coordinates;
     ``all_real``: every problem has ``Kb`` rows, no padding).
 
     Returns the sample indices of the ``_LO_CANDIDATES`` best hypotheses ``(Pb, L, 4)`` (best
     first, ties to the earlier hypothesis; -1 where none was good) and hypotheses drawn.
+
+    The search runs in rounds whose number depends only on the settings (:func:`_round_caps`),
+    each with two host reads (:func:`_search_round` and the plan), whatever the number of
+    problems, rows or hypotheses: round ``r`` takes every problem that has not stopped up to its
+    iteration bound (read at the start of the round), at most ``caps[r]`` hypotheses, in groups
+    of problems that need about as many (:func:`_plan_round`). The sequential stop is emulated
+    on the device (:func:`_emulate_stop`): hypotheses after a problem's stop are evaluated but
+    ignored. RANSAC's bound never grows (the best's inlier count never drops) and LMedS's is
+    fixed; MAGSAC++'s can grow (a model of lower loss may have fewer inliers), so its last round
+    runs to ``max_iters`` (where every problem stops).
     """
-    Pb, Kb, _ = src.shape
-    device = src.device
-    score_dtype = torch.float64 if method == "magsac++" else src.dtype  # see _magsac_table_loss
-    best_score = torch.full((Pb,), -float("inf"), dtype=score_dtype, device=device)
-    best_count = torch.zeros(Pb, dtype=torch.long, device=device)
-    pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
-    best_pc = torch.zeros(Pb, dtype=torch.int32, device=device)
-    planar = torch.cat([src, dst], dim=-1).transpose(1, 2).contiguous()  # (Pb, 4, Kb): x, y, x', y'
-    feats = _row_features(planar)  # (Pb, 9, Kb), once per block
-    if pretest:
-        sub = (torch.arange(_PRETEST_ROWS, device=device) * n[:, None]) // _PRETEST_ROWS  # (Pb, m) real rows
-        feats_sub = feats.gather(2, sub[:, None, :].expand(-1, 9, -1))
-        few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
-    rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
-    thr_all = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
-    L = _LO_CANDIDATES
-    top_score = torch.full((Pb, L), -float("inf"), dtype=score_dtype, device=device)
-    top_g = torch.full((Pb, L), -1, dtype=torch.long, device=device)
-    top_idx = torch.full((Pb, L, 4), -1, dtype=torch.long, device=device)
-    drawn = torch.zeros(Pb, dtype=torch.long, device=device)
-    active = torch.ones(Pb, dtype=torch.bool, device=device)
-    table = _magsac_loss_table(device) if method == "magsac++" else None
-    done = 0
-    chunk = lmeds_iters if method == "lmeds" else _FIRST_CHUNK
-    while True:
-        act = torch.nonzero(active)[:, 0]
-        if act.numel() == 0 or done >= max_iters:
-            break
-        Pa = act.numel()
-        # while every problem of the block is active (the first chunks; a single problem's only
-        # one), per-problem state is used and replaced whole: no gathers and scatters (per-op
-        # overhead dominates small fits)
-        everyone = Pa == Pb
-        take = (lambda x: x) if everyone else (lambda x: x[act])
+    block = _Block(src, dst, n, **settings)
+    state = _SearchState(block)
+    caps = _round_caps(block.method, block.lmeds_iters, block.max_iters)
+    _search_round(block, state, [(None, 0, caps[0])])
+    next_first = [caps[0]] * block.Pb  # host copy: hypotheses evaluated so far per problem
+    for cap in caps[1:]:
+        needs = torch.where(state.stopped, 0, state.need).tolist()  # one host sync per round
+        # MAGSAC++'s last round runs to max_iters: its bound may still grow
+        groups = _plan_round(needs, next_first, cap, block.method == "magsac++" and cap == block.max_iters, block.Kb)
+        _search_round(block, state, _groups_on_device(groups, block.Pb, n.device))
+        for ids, first, count in groups:
+            for p in ids:
+                next_first[p] = first + count
+    top_score = state.best_score[:, None] if _LO_CANDIDATES == 1 else state.top_score
+    top_idx = torch.where(torch.isfinite(top_score)[..., None], state.top_idx, -1)
+    return top_idx, state.drawn
 
-        def put(state, value):
-            if everyone:
-                return value
-            state[act] = value
-            return state
 
-        C = max(1, min(chunk, chunk_budget // max(Pa * Kb, 1), max_iters - done, _MAX_CHUNK))
-        na = take(n)
-        idx = _sample_indices(seed, na, done, C)  # (Pa, C, 4)
-        Hc, good = solve_minimal_planar(_planar_samples(take(planar), idx))
-        Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=device))
-        thr = take(thr_all)
-        if pretest:
-            # pre-test on a fixed subset of rows: only hypotheses with at least half the subset
-            # inliers of the best so far (a running maximum in hypothesis order, so chunking does
-            # not matter) are scored on all rows; problems with few rows score every hypothesis
-            pn, pd = _error_terms(Hc, take(feats_sub), den_scale=thr)
-            pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), -1)
-            run_pc = torch.cummax(torch.cat([take(best_pc)[:, None], pc], dim=1), dim=1).values[:, 1:]
-            # the subset decides only once the best so far has a clear majority of it: with few
-            # inliers (SUIRD's hardest pairs: 11 %) a subset count is too noisy to reject on
-            keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | take(few_rows))
-            best_pc = put(best_pc, run_pc[:, -1])
-            S = int(keep.sum(1).max())  # one host sync per chunk
-        else:
-            keep, S = good, C
-        if S * 4 > C * 3:  # few rejected: score the whole chunk
-            at, Hs = None, Hc
-        else:
-            at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
-            Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
-        # RANSAC compares num <= den directly: the threshold scales den inside the product
-        num, den = _error_terms(Hs, take(feats), den_scale=thr if method == "ransac" else None)
-        score, count = _score_chunk(method, num, den, None if all_real else take(rows_all), take(sigma), na, table)
-        if at is not None:
-            score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=device).scatter(1, at, score)
-            count = torch.zeros((Pa, C), dtype=count.dtype, device=device).scatter(1, at, count)
-        score = torch.where(keep, score, -float("inf"))
-        count = torch.where(keep, count, 0)
-        # sequential semantics: running best (previous chunks included) after every hypothesis
-        prev, prev_count = take(best_score), take(best_count)
-        run_vals, run_arg = torch.cummax(torch.cat([prev[:, None], score], dim=1), dim=1)
-        run_count = torch.cat([prev_count[:, None], count], dim=1).gather(1, run_arg)[:, 1:]
-        offsets = torch.arange(C, device=device)
-        if method == "lmeds":
-            need = torch.full_like(run_count, lmeds_iters)
-        else:
-            need = _iteration_bound(run_count, na[:, None], confidence, max_iters)
-        stop_here = (offsets + (done + 1))[None, :] >= need
-        finished = stop_here.any(1)
-        stop_at = torch.where(finished, stop_here.long().argmax(1), C - 1)
-        masked = torch.where(offsets[None, :] <= stop_at[:, None], score, -float("inf"))
-        j = masked.argmax(1)
-        cand = masked.gather(1, j[:, None])[:, 0]
-        better = cand > prev
-        best_score = put(best_score, torch.where(better, cand, prev))
-        best_count = put(best_count, torch.where(better, count.gather(1, j[:, None])[:, 0], prev_count))
-        if L == 1:  # the best so far, just found: no merge needed (top_score is best_score)
-            best_idx = idx.gather(1, j[:, None, None].expand(-1, 1, 4))
-            top_idx = put(top_idx, torch.where(better[:, None, None], best_idx, take(top_idx)))
-        else:
-            _merge_top(top_score, top_g, top_idx, act, masked, offsets + done, idx)
-        drawn = put(drawn, stop_at + (done + 1))
-        active = put(active, ~finished)
-        done += C
-        # next chunk: what the slowest active problem still needs (unfinished ones need more
-        # than ``done``), at most doubling the work so far
-        remaining = int((need.gather(1, stop_at[:, None])[:, 0] - done).masked_fill_(finished, 0).max())
-        if remaining == 0:  # every problem finished (unfinished ones need more than ``done``)
-            break
-        chunk = max(1, min(remaining, done))
-    if L == 1:
-        top_score = best_score[:, None]
-    top_idx = torch.where(torch.isfinite(top_score)[..., None], top_idx, -1)
-    return top_idx, drawn
+#: smallest group of a round, in hypotheses (smaller classes are merged: fewer, larger ops)
+_MIN_GROUP = 16
+#: each round goes up to this many times the hypotheses of the previous one (at most)
+_ROUND_GROWTH = 4
+#: the classes of a round's groups: ``_MIN_GROUP`` times powers of this
+_CLASS_GROWTH = 2
+
+
+def _round_caps(method: str, lmeds_iters: int, max_iters: int) -> List[int]:
+    """Hypotheses per problem at most after each round: ``_FIRST_CHUNK`` (LMedS: all it draws),
+    growing ``_ROUND_GROWTH``-fold up to ``max_iters``. A fixed list for the settings, so that
+    the number of rounds (and of host reads) does not depend on the data; it bounds what a
+    problem evaluates past its stop to ``_ROUND_GROWTH`` times what it drew."""
+    if method == "lmeds":  # its bound is fixed: one round
+        return [min(lmeds_iters, max_iters)]
+    caps = [min(_FIRST_CHUNK, max_iters)]
+    while caps[-1] < max_iters:
+        caps.append(min(caps[-1] * _ROUND_GROWTH, max_iters))
+    return caps
+
+
+def _plan_round(needs: List[int], next_first: List[int], cap: int, to_cap: bool, rows: int):
+    """Groups ``(problem ids, first hypothesis, count)`` of the problems still searching (``need``
+    > 0; a problem that has not stopped needs more than it evaluated) up to their bound, at most
+    ``cap`` (``to_cap``: up to ``cap``), by the hypotheses they still need in power-of-2 classes
+    (at least ``_MIN_GROUP``, at most to ``cap``). Plain Python on the host (a few entries per
+    problem, no tensor ops)."""
+    classes = {}
+    for p, (need, first) in enumerate(zip(needs, next_first)):
+        if need <= 0 or first >= cap:
+            continue
+        todo = cap - first if to_cap else min(need, cap) - first
+        count = _MIN_GROUP
+        while count < todo:
+            count *= _CLASS_GROWTH
+        count = min(cap - first, count)
+        classes.setdefault((first, count), []).append(p)
+    return _merge_small_groups([(ids, first, count) for (first, count), ids in sorted(classes.items())], rows)
+
+
+#: a group whose problems would evaluate fewer extra scored elements than this in the next larger
+#: group of the same first hypothesis joins it (its own ops would cost more than the extra work)
+_GROUP_OVERHEAD = 2**17
+
+
+def _merge_small_groups(groups, rows: int):
+    """Merge each group (sorted by first hypothesis, then count) into the next one of the same
+    first hypothesis while its problems would score fewer than ``_GROUP_OVERHEAD`` extra
+    elements there (fewer, larger ops; results do not change)."""
+    merged = []
+    for ids, first, count in groups:
+        while merged and merged[-1][1] == first and len(merged[-1][0]) * (count - merged[-1][2]) * rows < _GROUP_OVERHEAD:
+            ids = merged.pop()[0] + ids
+        merged.append((ids, first, count))
+    return merged
+
+
+def _groups_on_device(groups, Pb: int, device):
+    """The groups of :func:`_plan_round` with their problem ids on the device: one copy of all
+    of them (a fixed number of transfers per round), sliced; None for a group of every problem."""
+    if len(groups) == 1 and len(groups[0][0]) == Pb:
+        return [(None, groups[0][1], groups[0][2])]
+    every = torch.tensor([p for ids, _, _ in groups for p in ids], dtype=torch.long, device=device)
+    out, start = [], 0
+    for ids, first, count in groups:
+        out.append((every[start:start + len(ids)], first, count))
+        start += len(ids)
+    return out
+
+
+def _search_round(block: _Block, state: _SearchState, groups) -> None:
+    """Evaluate hypotheses ``first .. first + count - 1`` of the problems ``ids`` (None: all) of
+    every group, in slices of at most ``chunk_budget`` scored elements, updating ``state``.
+
+    Two passes, so that the round reads the host exactly once (none without the pre-test),
+    whatever the number of groups and slices: the pre-test of every slice (which hypotheses are
+    scored on all rows), one read of the largest number kept per slice (the size of the scored
+    tensors), then the scoring and the emulated stop slice by slice in hypothesis order."""
+    slices = []
+    for ids, first, count in groups:
+        Pa = block.Pb if ids is None else len(ids)
+        step = block.slice_size(Pa)
+        slices += [(ids, start, min(step, first + count - start)) for start in range(first, first + count, step)]
+    if block.pretest:
+        # draws and models are kept for the scoring pass while they fit the memory bound
+        budget = [block.chunk_budget]
+        drawn = [_pretest_slice(block, state, ids, start, C, budget) for ids, start, C in slices]
+        kept = [most for *_, most in drawn] or [torch.zeros((), dtype=torch.long, device=block.n.device)]
+        sizes = torch.stack(kept).tolist()  # one host sync (also for an empty round: a fixed count)
+    else:
+        drawn, sizes = [None] * len(slices), [C for _, _, C in slices]
+    for (ids, start, C), pre, S in zip(slices, drawn, sizes):
+        _score_slice(block, state, ids, start, C, pre, S)
+
+
+def _draw(block: _Block, ids, first: int, count: int):
+    """Samples ``(Pa, C, 4)``, their models ``(Pa, C, 3, 3)`` (identity where degenerate) and
+    which are good, for hypotheses ``first .. first + count - 1`` of the problems ``ids``."""
+    idx = _sample_indices(block.seed, block.pick(block.n, ids), first, count)
+    Hc, good = solve_minimal_planar(_planar_samples(block.pick(block.planar, ids), idx))
+    Hc = torch.where(good[..., None, None], Hc, torch.eye(3, dtype=Hc.dtype, device=Hc.device))
+    return idx, Hc, good
+
+
+def _pretest_slice(block: _Block, state: _SearchState, ids, first: int, C: int, budget: List[int]):
+    """The pre-test of a slice: on a fixed subset of rows, only hypotheses with at least half
+    the subset inliers of the best so far (a running maximum in hypothesis order, so slicing
+    does not matter) are scored on all rows; problems with few rows score every hypothesis.
+    Returns the draws (None where they would not fit ``budget``: redrawn when scored), which
+    hypotheses are kept and the largest number kept by a problem (a device scalar)."""
+    idx, Hc, good = _draw(block, ids, first, C)
+    pn, pd = _error_terms(Hc, block.pick(block.feats_sub, ids), den_scale=block.pick(block.thr, ids))
+    pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), -1)
+    run_pc = torch.cummax(torch.cat([block.pick(state.best_pc, ids)[:, None], pc], dim=1), dim=1).values[:, 1:]
+    # the subset decides only once the best so far has a clear majority of it: with few
+    # inliers (SUIRD's hardest pairs: 11 %) a subset count is too noisy to reject on
+    keep = good & ((2 * pc >= run_pc) | (run_pc < _PRETEST_ROWS // 2) | block.pick(block.few_rows, ids))
+    state.put("best_pc", ids, run_pc[:, -1])
+    budget[0] -= idx.shape[0] * C * 13  # samples and models: 13 numbers per hypothesis
+    draws = (idx, Hc, good) if budget[0] >= 0 else None
+    return draws, keep, keep.sum(1).max()
+
+
+def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pre, S: int) -> None:
+    """Score hypotheses ``first .. first + C - 1`` of the problems ``ids`` (``pre``: the slice's
+    pre-test, ``S`` the most hypotheses a problem kept) and update the best so far, emulating
+    the sequential stop (:func:`_emulate_stop`)."""
+    if pre is None:
+        idx, Hc, good = _draw(block, ids, first, C)
+        keep = good
+    else:
+        draws, keep, _ = pre
+        idx, Hc, good = draws if draws is not None else _draw(block, ids, first, C)
+    Pa = idx.shape[0]
+    if S * 4 > C * 3:  # few rejected: score the whole slice
+        at, Hs = None, Hc
+    else:
+        at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
+        Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
+    # RANSAC compares num <= den directly: the threshold scales den inside the product
+    thr = block.pick(block.thr, ids)
+    num, den = _error_terms(Hs, block.pick(block.feats, ids), den_scale=thr if block.method == "ransac" else None)
+    score, count = _score_chunk(block.method, num, den, block.pick(block.rows_all, ids), block.pick(block.sigma, ids),
+                                block.pick(block.n, ids), block.table)
+    if at is not None:
+        score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=score.device).scatter(1, at, score)
+        count = torch.zeros((Pa, C), dtype=count.dtype, device=count.device).scatter(1, at, count)
+    score = torch.where(keep, score, -float("inf"))
+    count = torch.where(keep, count, 0)
+    _emulate_stop(block, state, ids, first, idx, score, count)
+
+
+def _running_best_index(values: torch.Tensor) -> torch.Tensor:
+    """Index ``(Pa, 1 + C)`` of the first entry that attains the running maximum of each row
+    (``torch.cummax`` gives the last one on ties): the index of the last strict rise."""
+    run = torch.cummax(values, dim=1).values
+    rise = values[:, 1:] > run[:, :-1]
+    at = torch.arange(1, values.shape[1], device=values.device)
+    last_rise = torch.cummax(torch.where(rise, at, 0), dim=1).values
+    return torch.cat([torch.zeros_like(last_rise[:, :1]), last_rise], dim=1)
+
+
+def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, score, count) -> None:
+    """The sequential RANSAC loop over hypotheses ``first .. first + C - 1`` of the problems
+    ``ids``, from their state: after every hypothesis the running best (earlier hypothesis on
+    ties, its inlier count) and the iteration bound; a problem stops at the first hypothesis
+    that reaches its bound. Problems that stopped before ignore the slice, and each ignores the
+    hypotheses after its stop. Independent of slicing: the same as one hypothesis at a time."""
+    Pa, C = score.shape
+    device = score.device
+    pick = lambda x: block.pick(x, ids)
+    prev, prev_count, stopped = pick(state.best_score), pick(state.best_count), pick(state.stopped)
+    score = torch.where(stopped[:, None], -float("inf"), score)
+    run_arg = _running_best_index(torch.cat([prev[:, None], score], dim=1))
+    run_count = torch.cat([prev_count[:, None], count], dim=1).gather(1, run_arg)[:, 1:]
+    offsets = torch.arange(C, device=device)
+    if block.method == "lmeds":
+        need = torch.full_like(run_count, block.lmeds_iters)
+    else:
+        need = _iteration_bound(run_count, pick(block.n)[:, None], block.confidence, block.max_iters)
+    stop_here = (offsets + (first + 1))[None, :] >= need
+    finished = stop_here.any(1)
+    stop_at = torch.where(finished, stop_here.long().argmax(1), C - 1)
+    masked = torch.where(offsets[None, :] <= stop_at[:, None], score, -float("inf"))
+    j = masked.argmax(1)
+    cand = masked.gather(1, j[:, None])[:, 0]
+    better = cand > prev
+    state.put("best_score", ids, torch.where(better, cand, prev))
+    state.put("best_count", ids, torch.where(better, count.gather(1, j[:, None])[:, 0], prev_count))
+    if _LO_CANDIDATES == 1:  # the best so far, just found: no merge needed (top_score is best_score)
+        best_idx = idx.gather(1, j[:, None, None].expand(-1, 1, 4))
+        state.put("top_idx", ids, torch.where(better[:, None, None], best_idx, pick(state.top_idx)))
+    else:
+        _merge_top(state.top_score, state.top_g, state.top_idx, slice(None) if ids is None else ids, masked,
+                   offsets + first, idx)
+    state.put("drawn", ids, torch.where(stopped, pick(state.drawn), stop_at + (first + 1)))
+    state.put("need", ids, need.gather(1, stop_at[:, None])[:, 0])
+    state.put("stopped", ids, stopped | finished)
 
 
 def _planar_samples(planar, idx):
@@ -583,7 +776,8 @@ def fit_homographies(
             The same inputs and seed give the same masks on the same device, whatever else is in
             the batch.
         chunk_budget: maximum elements of the ``(problems, hypotheses, rows)`` score tensor per
-            step, which bounds peak memory (about ``20 * chunk_budget`` bytes in float32).
+            step, which bounds peak memory (about ``20 * chunk_budget`` bytes in float32, plus at
+            most about ``6 * chunk_budget`` bytes of samples kept between a round's two passes).
 
     Returns:
         :class:`HomographyFit` on the input's device; fp16/bf16 input is computed in fp32.
@@ -601,8 +795,10 @@ def fit_homographies(
     return _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget)
 
 
-def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget) -> HomographyFit:
-    """:func:`fit_homographies` on validated arguments (``mask`` a tensor, ``seed`` an int)."""
+def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget, groups=None) -> HomographyFit:
+    """:func:`fit_homographies` on validated arguments (``mask`` a tensor, ``seed`` an int);
+    ``groups``: the blocks of :func:`_plan_blocks` if known (a group of :func:`_fit_in_groups`
+    is one block: not planned again, which would cost a host sync)."""
     dtype = src.dtype if src.dtype == torch.float64 else torch.float32
     P, K, _ = src.shape
     device = src.device
@@ -610,7 +806,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     n = mask.sum(-1)
     if P == 0 or K < 4:
         return _failed(P, K, dtype, device)
-    groups = _plan_blocks(n, chunk_budget)
+    groups = _plan_blocks(n, chunk_budget) if groups is None else groups
     if not (len(groups) == 1 and len(groups[0][0]) == P and groups[0][1] == K):
         # problems of very different sizes (a filter batch pads every cluster to the largest) or
         # more rows than chunk_budget / 32: fit groups of similar size on compacted, trimmed rows,
@@ -712,10 +908,11 @@ def _fit_in_groups(src, dst, mask, groups, dtype, kw) -> HomographyFit:
     weights = torch.zeros(P, K, dtype=dtype, device=device)
     success = torch.zeros(P, dtype=torch.bool, device=device)
     drawn = torch.zeros(P, dtype=torch.long, device=device)
-    for ids, width, _ in groups:
+    for ids, width, full in groups:
         rows = order[ids, :width]
         at = (ids[:, None].expand_as(rows), rows)
-        part = _fit(src[at], dst[at], mask[at], **kw)
+        one_block = [(torch.arange(len(ids), device=device), width, full)]
+        part = _fit(src[at], dst[at], mask[at], **kw, groups=one_block)
         H = H.index_put((ids,), part.H)
         weights = weights.index_put(at, part.weights)
         inliers[at] = part.inliers
@@ -843,7 +1040,7 @@ def _m_map(S):
     key = (S.device, S.dtype)
     if key not in _M_MAP_CACHE:
         with torch.inference_mode(False):  # a normal tensor: also used by differentiable fits
-            _M_MAP_CACHE[key] = _M_MAP.to(device=S.device, dtype=S.dtype)
+            _M_MAP_CACHE[key] = torch.empty_like(_M_MAP, device=S.device, dtype=S.dtype).copy_(_M_MAP)
     return _M_MAP_CACHE[key]
 
 
@@ -912,13 +1109,14 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
     if the number of inliers at the threshold does not drop. Returns ``Hn`` and its squared errors.
 
     A re-fit at the threshold on the set it was fitted on changes nothing, so after a step at
-    the threshold only the problems whose inlier set changed take the next one (all done: stop;
-    one host sync per step)."""
+    the threshold only the problems whose inlier set changed take the next one (one host sync
+    before each step at the threshold but the first, whatever the data)."""
     t2 = thr2[:, None]
     inl = system.real(err2 <= t2)
     cnt = inl.sum(-1)
     live = None  # the problems whose next step can change something (None: all)
-    for factor in tuple(schedule) + (1.0,) * _REFINE_ITERS:
+    factors = tuple(schedule) + (1.0,) * _REFINE_ITERS
+    for step, factor in enumerate(factors):
         sub, pick = _live_view(system, live)
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
         fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
@@ -932,12 +1130,10 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
         err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
         inl = _put_live(inl, live, inl_next)
         cnt = _put_live(cnt, live, torch.where(better, cnt2, cnt_now))
-        if factor == 1.0:
+        if factor == 1.0 and step + 1 < len(factors):
             # the next re-fit at the threshold would be on the set just fitted (or just
             # rejected) for the problems whose inlier set did not change: nothing would change
             live = _still_live(live, (inl_next != fit_on).any(-1))
-            if live is not None and live.numel() == 0:
-                break
     return Hn, err2
 
 
@@ -955,7 +1151,8 @@ def _put_live(full, live, part):
 
 def _still_live(live, again):
     """The problems of ``live`` for which ``again`` (over ``live``) is True; None while that is
-    still all of them (one host sync)."""
+    still all of them (one host sync, also once none are left: the later steps then run on
+    empty tensors, so that the number of syncs does not depend on the data)."""
     ids = torch.nonzero(again)[:, 0]
     if ids.numel() == again.shape[0]:
         return live
@@ -965,7 +1162,7 @@ def _still_live(live, again):
 def _sigma_consensus(system, Hn, err2, found, threshold):
     """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
     A problem whose step was not kept would take the same step again: only the others go on
-    (none left: stop; one host sync per step). ``err2``: squared errors of ``Hn``; returns
+    (one host sync before every step but the first, whatever the data). ``err2``: squared errors of ``Hn``; returns
     ``Hn``, ``sigma^2``, the loss and the errors."""
     sigma = _const(threshold, err2.shape[0], err2.dtype, err2.device)[:, None]
     zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
@@ -976,7 +1173,7 @@ def _sigma_consensus(system, Hn, err2, found, threshold):
 
     loss = total_loss(system, err2.detach(), sigma)
     live = None
-    for _ in range(_IRLS_ITERS):
+    for step in range(_IRLS_ITERS):
         sub, pick = _live_view(system, live)
         e2, sig = pick(err2), pick(sigma)
         w = magsac_weight(e2, sig)
@@ -989,7 +1186,6 @@ def _sigma_consensus(system, Hn, err2, found, threshold):
         Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
         err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
         loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
-        live = _still_live(live, better)
-        if live is not None and live.numel() == 0:
-            break
+        if step + 1 < _IRLS_ITERS:
+            live = _still_live(live, better)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

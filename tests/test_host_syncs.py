@@ -150,10 +150,12 @@ def test_fit_homographies_syncs_do_not_scale_with_batch_or_rows(engine_counts, m
 # yet: the fundamental-matrix search reads the host once per chunk, and the kNN grid plans one
 # group per size class and retries the queries whose neighbours may lie outside their block.
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 13: syncs are bounded (see above) but not yet constant in B and N")
 def test_epipolar_local_syncs_are_constant(epipolar_local_counts):
+    """The same host syncs for one pair of 1k matches, 64 such pairs and one of 20k: the two
+    robust searches run in rounds fixed by their settings, the kNN reads the host a fixed number
+    of times (DBSCAN, the one documented CPU hop, does not run in epipolar_local)."""
     base = epipolar_local_counts[(1, 1000)]
-    assert all(c == base for c in epipolar_local_counts.values())
+    assert all(c == base for c in epipolar_local_counts.values()), {k: sum(c.values()) for k, c in epipolar_local_counts.items()}
 
 
 @pytest.mark.slow

@@ -284,7 +284,8 @@ def test_preemptive_scoring_drops_all_but_the_best_of_a_chunk():
 
 def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     """The global homography of epipolar_local runs at most ``plane_iters`` hypotheses (it
-    serves the planar test); ``max_iters`` still bounds the fundamental matrix's search."""
+    serves the planar test; default: ``max_iters``); ``max_iters`` still bounds the fundamental
+    matrix's search."""
     from depthguided_torch.core import epipolar, filter as filt
 
     seen = {}
@@ -293,7 +294,7 @@ def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     monkeypatch.setattr(epipolar, "fit_fundamentals", lambda *a, **k: (seen.setdefault("F", k["max_iters"]), real_f(*a, **k))[1])
     p = stereo_pair(300, seed=5)
     dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=1500)
-    assert seen == {"H": 1000, "F": 1500}
+    assert seen == {"H": 1500, "F": 1500}  # default: no cap
     for max_iters, plane_iters, H in ((300, 200, 200), (300, 1000, 300)):
         seen.clear()
         dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0,

@@ -69,7 +69,7 @@ default_conf = {
     "seed_shared": 2,  # shared neighbours that make a seed
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
-    "plane_iters": 1000,  # hypotheses at most of the global homography: its planar test needs a dominant plane (inlier ratio 0.3 or more: 850 hypotheses at confidence 0.999); more only polish a plane that decides nothing (non-planar scenes ran all max_iters)
+    "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
@@ -146,7 +146,8 @@ def _check_conf(conf: dict) -> dict:
         check_positive("eps", conf["eps"])
     check_positive("min_samples", conf["min_samples"], integer=True)
     check_positive("max_iters", conf["max_iters"], integer=True)
-    check_positive("plane_iters", conf["plane_iters"], integer=True)
+    if conf["plane_iters"] is not None:
+        check_positive("plane_iters", conf["plane_iters"], integer=True)
     check_positive("min_cluster_size", conf["min_cluster_size"], integer=True)
     check_positive("chunk_budget", conf["chunk_budget"], integer=True)
     for key in ("f_threshold", "local_tolerance"):
@@ -396,9 +397,9 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        on all matches and on the seeds (all matches where a pair has fewer than 16 seeds); the
        seeded model wins where it has 10 % more inliers among all matches. Seeds rescue pairs
        with few inliers (SUIRD's hardest pair: 11 % inliers), all matches keep the pairs whose
-       seeds miss a plane. The homography's search stops after ``plane_iters`` hypotheses: it
-       serves the planar test and adds a dominant plane's inliers, and a dominant plane is
-       found within it (850 hypotheses for an inlier ratio of 0.3).
+       seeds miss a plane. ``plane_iters`` can stop the homography's search early: it serves
+       the planar test and adds a dominant plane's inliers, and a dominant plane is found in
+       fewer hypotheses (850 for an inlier ratio of 0.3 at confidence 0.999).
     2. Epipolar gate: candidates are the matches within the gate (Sampson distance) of the
        fundamental matrix, plus the inliers of the global homography. The gate is
        ``f_threshold``, widened per pair to ``noise_sigmas`` times the keypoint noise estimated
@@ -456,7 +457,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
     fit_masks = torch.cat([mask, seeds], 0)
-    glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": min(conf["max_iters"], conf["plane_iters"])})
+    plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
+    glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters})
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]

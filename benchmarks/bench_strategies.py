@@ -9,7 +9,9 @@ Cases, each timed in the same run as OpenCV's ``cv2.findFundamentalMat(..., USAC
 - ``stereo-1k/5k/20k``: a random rigid 3D scene (slanted background and box-shaped foreground
   objects) seen by two cameras, per-point depth of both views, 30 % outliers (matched to another
   scene point), 0.5 px noise;
-- ``ragged-32``: 32 such pairs of 100-2000 matches, in one padded call vs one call per pair.
+- ``ragged-32``: 32 such pairs of 100-2000 matches, in one padded call vs one call per pair;
+- ``batch-BxN`` (``--batch B``, ``--batch-matches N``; off by default, the GPU check runs
+  64x2000, issue 13's GPU goal of 1 ms per pair): B pairs of N matches in one call vs one each.
 
 Times are medians over ``--repeats`` (interleaved: every repeat runs every contender once);
 ratios are ours / OpenCV (and one call / one call each for the ragged batch). Recall and
@@ -129,8 +131,9 @@ def single_case(name, pair, device, repeats, use_maps=False):
     return rows
 
 
-def ragged_case(pairs, device, repeats):
+def ragged_case(pairs, device, repeats, name=None):
     B = len(pairs)
+    name = name or f"ragged-{B}"
     N = max(len(p["kpts0"]) for p in pairs)
     k0, k1 = torch.zeros(B, N, 2), torch.zeros(B, N, 2)
     d0, d1 = torch.zeros(B, N), torch.zeros(B, N)
@@ -158,7 +161,7 @@ def ragged_case(pairs, device, repeats):
         for mode in (("one call", "each") if c != "cv2-f-magsac" else ("each",)):
             key = f"{c} {mode}"
             r, p = _rp(outs[key], truth)
-            row = {"case": f"ragged-{B}", "matches": total, "pairs": B, "method": c, "mode": mode, "ms": ms[key],
+            row = {"case": name, "matches": total, "pairs": B, "method": c, "mode": mode, "ms": ms[key],
                    "ms_per_pair": ms[key] / B, "ratio_to_cv2": ms[key] / ms["cv2-f-magsac each"], "recall": r, "precision": p}
             if mode == "one call":
                 row["one_call_over_each"] = ms[key] / ms[f"{c} each"]
@@ -174,6 +177,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: library defaults)")
     ap.add_argument("--sizes", default="1000,5000,20000")
     ap.add_argument("--ragged", type=int, default=32, help="pairs in the ragged batch (0: skip)")
+    ap.add_argument("--batch", type=int, default=0, help="pairs of --batch-matches matches in one call (0: skip)")
+    ap.add_argument("--batch-matches", type=int, default=2000)
     ap.add_argument("--no-motorcycle", action="store_true")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_strategies.json"))
     args = ap.parse_args(argv)
@@ -213,6 +218,10 @@ def main(argv=None):
         rng = np.random.default_rng(7)
         sizes = rng.integers(100, 2001, args.ragged)
         show(ragged_case([stereo_pair(int(n), seed=100 + i) for i, n in enumerate(sizes)], device, max(1, args.repeats // 2)))
+    if args.batch:
+        n = args.batch_matches
+        show(ragged_case([stereo_pair(n, seed=300 + i) for i in range(args.batch)], device, max(1, args.repeats // 2),
+                         name=f"batch-{args.batch}x{n}"))
 
     meta = {
         "torch": torch.__version__, "opencv": cv2.__version__, "numpy": np.__version__, "device": str(device),

@@ -29,6 +29,8 @@ step "GPU tests" 120 python -m pytest -q -m gpu -p no:cacheprovider
 step "host syncs" 60 python -m pytest -q tests/test_host_syncs.py -p no:cacheprovider
 step "engine" 100 python benchmarks/bench_engine.py --device cuda --repeats 5 --kornia-max 64 --out "$DEST/bench_engine_cuda.json"
 step "strategies" 150 python benchmarks/bench_strategies.py --device cuda --repeats 5 --out "$DEST/bench_strategies_cuda.json"
+# issue 13's GPU goal: epipolar_local on 64 pairs x 2k matches in one call, at most 1 ms per pair
+step "batch 64x2000" 120 python benchmarks/bench_strategies.py --device cuda --repeats 3 --no-motorcycle --sizes "" --ragged 0 --batch 64 --batch-matches 2000 --out "$DEST/bench_batch64_cuda.json"
 step "pipeline" 60 python benchmarks/bench_pipeline.py --device cuda --repeats 2 --out "$DEST/bench_pipeline_cuda.json"
 # issue 14's GPU goal: verify_colmap_database on the device against pycolmap.verify_matches (CPU)
 step "verify" 150 python benchmarks/bench_verify.py --quick --device cuda --out "$DEST/bench_verify_cuda.json"

@@ -196,7 +196,7 @@ def _knn_tree(points, valid, k, queries, budget):
     """
     from scipy.spatial import cKDTree
 
-    B, N, D = points.shape
+    B = points.shape[0]
     out, big, _ = _knn_few(points, valid, k, queries)
     pb, pi = torch.nonzero(big[:, None] & valid, as_tuple=True)  # the tree's points
     qb, qi = torch.nonzero(big[:, None] & queries, as_tuple=True)

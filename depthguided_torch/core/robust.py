@@ -64,7 +64,6 @@ from .geometry import (
     project,
     row_sum,
     solve_minimal_planar,
-    transfer_error_terms,
 )
 from .check import InvalidInputError, check_choice, check_positive, check_same_device, describe
 

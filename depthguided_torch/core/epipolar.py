@@ -277,12 +277,12 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
         best, j = count.max(1)
         best_F = torch.where((best > -1)[:, None, None], Fc[everyone, j].double(), best_F)  # -1: no finite model yet
         done = C
-        # the chunks a problem may still need: its bound only shrinks as its best model
-        # improves; one host read plans round 2
-        need = torch.where(bound_of(best, n) > done, torch.ceil((bound_of(best, n) - done) / chunk), torch.zeros_like(n, dtype=torch.float64))
-        for ids, nch in _plan_round(need.long().tolist(), device) if done < max_iters else []:
-            Ci = min(nch * chunk, max_iters - done)
-            Fc, count = score(ids, done, Ci)
+        # round 2: the chunks a problem may still need (its bound only shrinks as its best
+        # model improves), planned from one host read
+        need = torch.ceil((bound_of(best, n) - done).clamp_min(0) / chunk).long()
+        groups = _plan_round(need.tolist(), device) if done < max_iters else []
+        for ids, chunks in groups:
+            Fc, count = score(ids, done, min(chunks * chunk, max_iters - done))
             best[ids], best_F[ids] = _sequential_winner(Fc, count, best[ids], best_F[ids], n[ids], done, chunk, bound_of)
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows

@@ -6,12 +6,16 @@ import functools
 import numpy as np
 import pytest
 import torch
+from scenes import two_plane_scene
 
 import depthguided_torch as dg
-from depthguided_torch.core.consistency import _sq_dist, knn_indices, local_affine_residuals, neighbour_consensus
+from depthguided_torch.core.consistency import (
+    _sq_dist,
+    knn_indices,
+    local_affine_residuals,
+    neighbour_consensus,
+)
 from depthguided_torch.core.epipolar import fit_fundamentals
-
-from scenes import two_plane_scene
 
 
 def reference_knn(points, valid, k):
@@ -286,7 +290,8 @@ def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     """The global homography of epipolar_local runs at most ``plane_iters`` hypotheses (it
     serves the planar test; default: ``max_iters``); ``max_iters`` still bounds the fundamental
     matrix's search."""
-    from depthguided_torch.core import epipolar, filter as filt
+    from depthguided_torch.core import epipolar
+    from depthguided_torch.core import filter as filt
 
     seen = {}
     real_h, real_f = filt.fit_homographies, epipolar.fit_fundamentals
@@ -308,7 +313,7 @@ def test_sequential_winner_equals_a_chunk_by_chunk_search():
     stops each problem after the first chunk where its iteration bound is reached."""
     import math
 
-    from depthguided_torch.core import epipolar
+    from depthguided_torch.core import epipolar, robust
 
     g = torch.Generator().manual_seed(0)
     G, chunk, done, max_iters, conf = 40, 8, 8, 70, 0.999
@@ -318,7 +323,7 @@ def test_sequential_winner_equals_a_chunk_by_chunk_search():
     best = torch.randint(-1, 30, (G,), generator=g)
     Fc = torch.randn(G, C, 3, 3, generator=g, dtype=torch.float64)
     best_F = torch.randn(G, 3, 3, generator=g, dtype=torch.float64)
-    bound_of = lambda b, m: epipolar._iteration_bound_8(b, m, conf, max_iters)
+    bound_of = lambda b, m: robust._iteration_bound(b, m, conf, max_iters, sample_size=8)
     got_best, got_F = epipolar._sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of)
     for p in range(G):  # the reference: one chunk at a time
         b, F, d = int(best[p]), best_F[p], done

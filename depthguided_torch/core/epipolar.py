@@ -20,15 +20,14 @@ the quantity OpenCV's ``findFundamentalMat`` thresholds.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional, Union
 
 import torch
 
-from .geometry import apply_transform, normalization_transform
-from .robust import _resolve_seed, _sample_indices
 from .check import InvalidInputError, check_positive, describe
+from .geometry import apply_transform, normalization_transform
+from .robust import _iteration_bound, _resolve_seed, _sample_indices
 
 __all__ = ["FundamentalFit", "fit_fundamentals", "sampson_distance_sq"]
 
@@ -205,16 +204,6 @@ def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, t
     return parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
 
 
-def _iteration_bound_8(best: torch.Tensor, n: torch.Tensor, confidence: float, max_iters: int) -> torch.Tensor:
-    """Hypotheses needed (float, in ``[1, max_iters]``) at ``best`` inliers of ``n`` rows: the
-    bound for 8-point samples, ``w^8`` instead of ``w^4``."""
-    w = best.clamp_min(0).double() / n.double()
-    p_good = w**8
-    bound = torch.where(p_good > 1e-16, torch.ceil(math.log1p(-confidence) / torch.log1p(-p_good.clamp(max=1 - 1e-16))),
-                        torch.full_like(w, float(max_iters)))
-    return bound.clamp(1, max_iters)
-
-
 def _plan_round(need, device):
     """Round 2's groups ``(ids, chunks)`` from every problem's chunks still needed (a host list):
     problems in power-of-2 classes of need, each group running its largest need (so no problem
@@ -268,7 +257,7 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     best_F = torch.zeros(P, 3, 3, dtype=torch.float64, device=device)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
     score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
-    bound_of = lambda best_, n_: _iteration_bound_8(best_, n_, confidence, max_iters)
+    bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
     with torch.no_grad():
         # round 1: the first chunk of every problem (a block's problems all have 8 rows or more)
         everyone = torch.arange(P, device=device)

@@ -306,10 +306,11 @@ def _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_bu
 
 
 # ----------------------------------------------------------------------------- the search
-def _iteration_bound(count: torch.Tensor, n: torch.Tensor, confidence: float, max_iters: int) -> torch.Tensor:
-    """Hypotheses needed so that an all-inlier sample was drawn with ``confidence``."""
+def _iteration_bound(count: torch.Tensor, n: torch.Tensor, confidence: float, max_iters: int, sample_size: int = 4) -> torch.Tensor:
+    """Hypotheses needed so that an all-inlier sample of ``sample_size`` rows (4 for a
+    homography, 8 for the 8-point fundamental matrix) was drawn with ``confidence``."""
     w = (count.double() / n.double().clamp_min(1)).clamp(0.0, 1.0)
-    p_good = w**4
+    p_good = w**sample_size
     log_fail = math.log1p(-confidence)
     denom = torch.log1p(-p_good.clamp(max=1.0 - 1e-16))
     bound = torch.where(p_good > 1e-16, torch.ceil(log_fail / denom), float(max_iters))

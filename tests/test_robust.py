@@ -273,3 +273,37 @@ def test_search_rounds_equal_one_hypothesis_at_a_time(method, monkeypatch):
     for other in (sliced, sequential):
         for name in ("H", "inliers", "weights", "num_inliers", "success", "num_iterations"):
             assert torch.equal(getattr(planned, name), getattr(other, name)), name
+
+
+def test_min_inlier_ratio_bounds_the_search_and_keeps_dominant_models():
+    """``min_inlier_ratio`` (COLMAP's): the stop counts the best model's inliers as at least this
+    share of the rows, so a problem draws at most the hypotheses that find a model of that ratio
+    with ``confidence``. 0 is the default (the same result); a model with more inliers than the
+    floor is found as before; a per-problem tensor applies per problem."""
+    import math
+
+    src, dst, _, _ = make_problems(3, 300, outliers=0.85, seed=11)  # 15 % inliers: the search runs long
+    s, d = src.float(), dst.float()
+    base = dg.fit_homographies(s, d, method="ransac", seed=0)
+    same = dg.fit_homographies(s, d, method="ransac", seed=0, min_inlier_ratio=0.0)
+    assert torch.equal(base.inliers, same.inliers) and torch.equal(base.num_iterations, same.num_iterations)
+    assert (base.num_iterations > 500).all()
+    bound = math.ceil(math.log(1 - 0.999) / math.log(1 - 0.5**4))  # hypotheses for a ratio of 0.5
+    capped = dg.fit_homographies(s, d, method="ransac", seed=0, min_inlier_ratio=0.5)
+    assert (capped.num_iterations <= bound).all() and (capped.num_iterations < base.num_iterations).all()
+    per = dg.fit_homographies(s, d, method="ransac", seed=0, min_inlier_ratio=torch.tensor([0.0, 0.5, 0.0]))
+    assert torch.equal(per.num_iterations[[0, 2]], base.num_iterations[[0, 2]]) and per.num_iterations[1] <= bound
+    assert torch.equal(per.inliers[[0, 2]], base.inliers[[0, 2]])
+    # a dominant model (60 % inliers) is found with the floor as without it
+    src, dst, _, _ = make_problems(4, 300, outliers=0.4, seed=12)
+    for method in ("ransac", "magsac++"):
+        a = dg.fit_homographies(src.float(), dst.float(), method=method, seed=0)
+        b = dg.fit_homographies(src.float(), dst.float(), method=method, seed=0, min_inlier_ratio=0.3)
+        assert torch.equal(a.inliers, b.inliers)
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.5, float("nan"), True, "0.5", torch.zeros(2), torch.zeros(3, 1)])
+def test_min_inlier_ratio_bad_values_name_it(value):
+    src, dst, _, _ = make_problems(3, 50, seed=1)
+    with pytest.raises(dg.InvalidInputError, match="min_inlier_ratio"):
+        dg.fit_homographies(src.float(), dst.float(), min_inlier_ratio=value)

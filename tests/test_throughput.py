@@ -355,3 +355,43 @@ def test_fundamental_search_syncs_do_not_depend_on_problems_or_rows():
 
     counts = {(P, N): syncs(P, N) for P, N in ((1, 1000), (48, 1000), (1, 8000))}
     assert len(set(counts.values())) == 1, counts
+
+
+def _volume_pair(n, seed=0, noise=0.5, outliers=0.3):
+    """Points scattered in depth (no dominant plane) seen by two cameras; outliers uniform."""
+    rng = np.random.default_rng(seed)
+    W, H, f = 800, 600, 700.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    u, v, z = rng.uniform(0, W, n), rng.uniform(0, H, n), rng.uniform(8, 40, n)
+    X = np.linalg.inv(K) @ np.stack([u, v, np.ones(n)]) * z
+    X1 = X + np.array([-2.0, 0.2, 0.3])[:, None]
+    p = K @ X1
+    k0 = np.stack([u, v], 1) + rng.normal(0, noise, (n, 2))
+    k1 = np.stack([p[0] / p[2], p[1] / p[2]], 1) + rng.normal(0, noise, (n, 2))
+    bad = rng.random(n) < outliers
+    k1[bad] = np.stack([rng.uniform(0, W, bad.sum()), rng.uniform(0, H, bad.sum())], 1)
+    return torch.tensor(k0, dtype=torch.float32), torch.tensor(k1, dtype=torch.float32)
+
+
+def test_plane_share_bounds_the_homography_search_where_no_plane_dominates(monkeypatch):
+    """epipolar_local fits F first; the global homography's search then needs to find only a
+    plane explaining ``plane_share`` of F's inliers (a per-problem ``min_inlier_ratio``), so in
+    a scene without a dominant plane it stops long before ``max_iters``; ``plane_share=0``
+    searches up to ``max_iters`` as before. The kept matches of this scene do not change."""
+    import math
+
+    from depthguided_torch.core import filter as filt
+
+    seen = []
+    real_h = filt.fit_homographies
+    monkeypatch.setattr(filt, "fit_homographies", lambda *a, **k: seen.append((k.get("min_inlier_ratio"), real_h(*a, **k))) or seen[-1][1])
+    k0, k1 = _volume_pair(600, seed=2)
+    full = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, plane_share=0.0)
+    ratio0, fit0 = seen.pop()
+    assert torch.equal(ratio0, torch.zeros_like(ratio0)) and (fit0.num_iterations == 2000).all()
+    out = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0)
+    ratio, fit = seen.pop()
+    assert ratio.shape == (2,) and ((ratio > 0.2) & (ratio <= 0.5)).all()  # half of F's inlier share (about 0.7)
+    bound = torch.tensor([math.ceil(math.log(1e-3) / math.log(1 - r**4)) for r in ratio.tolist()])
+    assert (fit.num_iterations <= bound).all() and (fit.num_iterations < 1000).all()
+    assert torch.equal(out.inliers, full.inliers)

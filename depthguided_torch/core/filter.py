@@ -70,6 +70,7 @@ default_conf = {
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
+    "plane_share": 0.5,  # the global homography's search stops once a plane explaining this share of the fundamental matrix's inliers would have been found (with confidence); a plane explaining less makes no pair planar (planar_ratio, COLMAP's 0.8 for PLANAR); 0 = search up to plane_iters
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
@@ -146,6 +147,8 @@ def _check_conf(conf: dict) -> dict:
         check_positive("eps", conf["eps"])
     check_positive("min_samples", conf["min_samples"], integer=True)
     check_positive("max_iters", conf["max_iters"], integer=True)
+    if isinstance(conf["plane_share"], bool) or not isinstance(conf["plane_share"], (int, float)) or not 0.0 <= conf["plane_share"] <= 1.0:
+        raise InvalidInputError(f"plane_share must be a number in [0, 1], got {conf['plane_share']!r}")
     if conf["plane_iters"] is not None:
         check_positive("plane_iters", conf["plane_iters"], integer=True)
     check_positive("min_cluster_size", conf["min_cluster_size"], integer=True)
@@ -397,9 +400,12 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        on all matches and on the seeds (all matches where a pair has fewer than 16 seeds); the
        seeded model wins where it has 10 % more inliers among all matches. Seeds rescue pairs
        with few inliers (SUIRD's hardest pair: 11 % inliers), all matches keep the pairs whose
-       seeds miss a plane. ``plane_iters`` can stop the homography's search early: it serves
-       the planar test and adds a dominant plane's inliers, and a dominant plane is found in
-       fewer hypotheses (850 for an inlier ratio of 0.3 at confidence 0.999).
+       seeds miss a plane. The fundamental matrix is fitted first: the homography serves the
+       planar test and adds a dominant plane's inliers, so its search stops once it would have
+       found (with ``confidence``) a plane explaining ``plane_share`` of the fundamental
+       matrix's inliers (``fit_homographies(min_inlier_ratio=...)``, COLMAP's
+       ``min_inlier_ratio`` per pair); a scene without a dominant plane no longer runs all
+       ``max_iters`` hypotheses. ``plane_iters`` caps the search too.
     2. Epipolar gate: candidates are the matches within the gate (Sampson distance) of the
        fundamental matrix, plus the inliers of the global homography. The gate is
        ``f_threshold``, widened per pair to ``noise_sigmas`` times the keypoint noise estimated
@@ -457,18 +463,23 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
     fit_masks = torch.cat([mask, seeds], 0)
+    epi2 = fit_fundamentals(k0x2, k1x2, fit_masks, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
+    f_err2 = sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double())
+    f_ok2 = real2 & epi2.success[:, None]
+    f_in2 = (f_err2 <= f_thr * f_thr) & f_ok2
+    seeded_f = _best_of_two(f_in2, B)[:, None]  # the two fits compete at the fixed gate
+    f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
+    f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
     plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
-    glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters})
+    # the homography's search needs to find only a plane that explains plane_share of the
+    # fundamental matrix's inliers among its rows (COLMAP's min_inlier_ratio, per problem)
+    fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
+    plane_floor = conf["plane_share"] * (f_in2 & fit_masks).sum(-1).to(torch.float64) / fit_n
+    glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters}, min_inlier_ratio=plane_floor)
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
-    epi2 = fit_fundamentals(k0x2, k1x2, fit_masks, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
-    f_err2 = sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double())
-    f_ok2 = real2 & epi2.success[:, None]
-    seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
-    f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
-    f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
     sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
     gate, sigma = _noise_adaptive_gate(f_err, f_ok, f_thr, thr, sigmas)  # (B, 1) px
     # the local tolerance follows the noise too: a true match misses its neighbours' prediction

@@ -433,10 +433,11 @@ class _Block:
     settings; ``pick(x, ids)`` selects the problems ``ids`` (None: all, no gather)."""
 
     def __init__(self, src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters,
-                 all_real):
+                 all_real, count_floor):
         Pb, Kb, _ = src.shape
         device = src.device
         self.Pb, self.Kb, self.n, self.method, self.sigma, self.seed = Pb, Kb, n, method, sigma, seed
+        self.count_floor = count_floor  # (Pb,) the inlier count the stop assumes at least (min_inlier_ratio)
         self.confidence, self.max_iters, self.chunk_budget, self.lmeds_iters = confidence, max_iters, chunk_budget, lmeds_iters
         self.score_dtype = torch.float64 if method == "magsac++" else src.dtype  # see _magsac_table_loss
         self.pretest = method != "lmeds" and Kb >= 4 * _PRETEST_ROWS
@@ -699,7 +700,8 @@ def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, scor
     if block.method == "lmeds":
         need = torch.full_like(run_count, block.lmeds_iters)
     else:
-        need = _iteration_bound(run_count, pick(block.n)[:, None], block.confidence, block.max_iters)
+        need = _iteration_bound(torch.maximum(run_count, pick(block.count_floor)[:, None]), pick(block.n)[:, None],
+                                block.confidence, block.max_iters)
     stop_here = (offsets + (first + 1))[None, :] >= need
     finished = stop_here.any(1)
     stop_at = torch.where(finished, stop_here.long().argmax(1), C - 1)
@@ -755,6 +757,7 @@ def fit_homographies(
     max_iters: int = 2000,
     seed: Union[None, int, torch.Generator] = None,
     chunk_budget: int = 2**23,
+    min_inlier_ratio: Union[float, torch.Tensor] = 0.0,
 ) -> HomographyFit:
     """Fit a robust homography ``dst ~ H @ src`` to each of ``P`` problems at once.
 
@@ -778,24 +781,49 @@ def fit_homographies(
         chunk_budget: maximum elements of the ``(problems, hypotheses, rows)`` score tensor per
             step, which bounds peak memory (about ``20 * chunk_budget`` bytes in float32, plus at
             most about ``6 * chunk_budget`` bytes of samples kept between a round's two passes).
+        min_inlier_ratio: a float or ``(P,)`` tensor in [0, 1]: the smallest inlier ratio a
+            problem's search must be able to find (COLMAP's ``RANSACOptions.min_inlier_ratio``).
+            The adaptive stop counts the best model's inliers as at least this share of the
+            real rows, so a problem draws at most the hypotheses that find a model of this
+            ratio with ``confidence``; a model with fewer inliers is still returned when found.
+            0 (the default): no bound beyond ``max_iters``. LMedS ignores it.
 
     Returns:
         :class:`HomographyFit` on the input's device; fp16/bf16 input is computed in fp32.
     """
     mask = _validate(src, dst, mask, method, threshold, confidence, max_iters, chunk_budget)
+    min_inlier_ratio = _check_ratio(min_inlier_ratio, src.shape[0], src.device)
     max_iters = min(max_iters, 2**62)  # int64 counters; more hypotheses than this are never drawn
     seed = _resolve_seed(seed)
     if not torch.is_inference_mode_enabled() and not (torch.is_grad_enabled() and (src.requires_grad or dst.requires_grad)):
         # nothing to differentiate: inference mode (less per-op overhead; the same arithmetic),
         # the results cloned into normal tensors
         with torch.inference_mode():
-            fit = _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget)
+            fit = _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget, min_inlier_ratio)
         return HomographyFit(*(t.clone() for t in (fit.H, fit.inliers, fit.weights, fit.num_inliers, fit.success,
                                                    fit.num_iterations)))
-    return _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget)
+    return _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget, min_inlier_ratio)
 
 
-def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget, groups=None) -> HomographyFit:
+def _check_ratio(ratio, P: int, device) -> torch.Tensor:
+    """``min_inlier_ratio`` as a ``(P,)`` float64 tensor on ``device``; bad values name it."""
+    if isinstance(ratio, torch.Tensor):
+        if ratio.ndim > 1 or (ratio.ndim == 1 and ratio.shape[0] != P) or ratio.is_complex() or ratio.dtype == torch.bool:
+            raise InvalidInputError(f"min_inlier_ratio must be a number or a real tensor of shape ({P},), got {describe(ratio)}")
+        if ratio.device != device:
+            raise InvalidInputError(f"min_inlier_ratio must be on {device} like src, got {ratio.device}")
+        out = ratio.to(torch.float64).expand(P)
+    elif isinstance(ratio, (int, float)) and not isinstance(ratio, bool):
+        out = torch.full((P,), float(ratio), dtype=torch.float64, device=device)
+    else:
+        raise InvalidInputError(f"min_inlier_ratio must be a number in [0, 1] or a (P,) tensor, got {ratio!r}")
+    if not isinstance(ratio, torch.Tensor) and not 0.0 <= float(ratio) <= 1.0:
+        raise InvalidInputError(f"min_inlier_ratio must be in [0, 1], got {ratio!r}")
+    return out.clamp(0.0, 1.0)  # a tensor is clamped (no host sync to check it)
+
+
+def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget, min_inlier_ratio,
+         groups=None) -> HomographyFit:
     """:func:`fit_homographies` on validated arguments (``mask`` a tensor, ``seed`` an int);
     ``groups``: the blocks of :func:`_plan_blocks` if known (a group of :func:`_fit_in_groups`
     is one block: not planned again, which would cost a host sync)."""
@@ -813,7 +841,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
         # so that the refinement's (P, K) float64 tensors are bounded by chunk_budget too
         kw = dict(method=method, threshold=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                   chunk_budget=chunk_budget)
-        return _fit_in_groups(src, dst, mask, groups, dtype, kw)
+        return _fit_in_groups(src, dst, mask, groups, dtype, kw, min_inlier_ratio)
     (ids, width, full), = groups  # all problems, all rows
     if not full:  # padding values are ignored
         src = torch.where(mask[..., None], src, torch.zeros((), dtype=dtype, device=device))
@@ -828,14 +856,16 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     L = _LO_CANDIDATES
     search = dict(method=method, seed=seed, confidence=confidence, max_iters=max_iters, chunk_budget=chunk_budget,
                   lmeds_iters=lmeds_iters, all_real=full)
+    count_floor = torch.ceil(min_inlier_ratio * n.double()).long()  # the stop's inlier count at least
     with torch.no_grad():
         if full:  # no padding: the rows and (sorted stably by size) the problems are in order
-            cand_rows, drawn = _search_block(src_n.detach(), dst_n.detach(), n, thr2=thr2_n, sigma=sigma_n, **search)
+            cand_rows, drawn = _search_block(src_n.detach(), dst_n.detach(), n, thr2=thr2_n, sigma=sigma_n, count_floor=count_floor,
+                                             **search)
         else:
             rows = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[ids, :width]  # real rows first
             bs = src_n.detach()[ids[:, None], rows]
             bd = dst_n.detach()[ids[:, None], rows]
-            idx, it = _search_block(bs, bd, n[ids], thr2=thr2_n[ids], sigma=sigma_n[ids], **search)
+            idx, it = _search_block(bs, bd, n[ids], thr2=thr2_n[ids], sigma=sigma_n[ids], count_floor=count_floor[ids], **search)
             picked = rows.gather(1, idx.clamp_min(0).reshape(len(ids), -1)).reshape(len(ids), L, 4)
             cand_rows = torch.full((P, L, 4), -1, dtype=torch.long, device=device)
             cand_rows[ids] = torch.where(idx >= 0, picked, torch.full_like(picked, -1))
@@ -896,7 +926,7 @@ def _const(value: float, n: int, dtype: torch.dtype, device) -> torch.Tensor:
     return torch.tensor(float(value), dtype=torch.float64, device=device).to(dtype).expand(n).clone()
 
 
-def _fit_in_groups(src, dst, mask, groups, dtype, kw) -> HomographyFit:
+def _fit_in_groups(src, dst, mask, groups, dtype, kw, min_inlier_ratio) -> HomographyFit:
     """:func:`fit_homographies` on each group ``(ids, width)`` of problems, on their real rows
     (compacted in order, trimmed to ``width``), scattered back; problems in no group (fewer than
     4 rows) fail. Equal to one call's result: a problem's draws depend only on its own rows."""
@@ -912,7 +942,7 @@ def _fit_in_groups(src, dst, mask, groups, dtype, kw) -> HomographyFit:
         rows = order[ids, :width]
         at = (ids[:, None].expand_as(rows), rows)
         one_block = [(torch.arange(len(ids), device=device), width, full)]
-        part = _fit(src[at], dst[at], mask[at], **kw, groups=one_block)
+        part = _fit(src[at], dst[at], mask[at], **kw, min_inlier_ratio=min_inlier_ratio[ids], groups=one_block)
         H = H.index_put((ids,), part.H)
         weights = weights.index_put(at, part.weights)
         inliers[at] = part.inliers

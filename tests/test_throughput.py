@@ -83,6 +83,9 @@ def test_grid_knn_equals_brute_force(kind, D):
         assert torch.equal(knn_indices(pts, valid, k, method="brute"), ref)
         assert torch.equal(knn_indices(pts, valid, k, method="grid"), ref)
         assert torch.equal(knn_indices(pts, valid, k, method="tree"), ref)
+        # a small budget sends the tree's undecided queries (ties beyond its proposals) to the
+        # grid search instead of brute force
+        assert torch.equal(knn_indices(pts, valid, k, method="tree", budget=256), ref)
 
 
 @pytest.mark.parametrize("method", ["tree", "grid", "brute"])

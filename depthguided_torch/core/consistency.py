@@ -190,7 +190,8 @@ def _knn_tree(points, valid, k, queries, budget):
     their distances are recomputed exactly (:func:`_sq_dist`, in the input's dtype) and the
     first ``k`` taken in (distance, index) order. That is the exact answer wherever the farthest
     proposal lies beyond the ``k``-th distance (so no point left out can tie or beat it); the
-    few other queries (many equal distances: lattices, duplicates) get the grid search.
+    few other queries (many equal distances: lattices, duplicates) get brute force over their
+    problem (the grid search where that exceeds ``budget``).
     Problems with at most ``k`` valid points are solved as in the grid search.
     ``O(N log N)`` work, ``O(N k)`` memory, a fixed number of host reads.
     """
@@ -222,25 +223,31 @@ def _knn_tree(points, valid, k, queries, budget):
     d2 = _sq_dist(_take(points, qb, qi)[:, None, :].detach(), _take(points, qb, row).detach())
     d2 = d2.masked_fill(~own, float("inf"))
     # the proposals come in (nearly) ascending order: one stable sort; where equal distances
-    # meet among the first k + 1, their order by index comes from _select_k
+    # meet among the first k + 1, a sort on (run of equal distances, index) orders them
     val, pos = torch.sort(d2, dim=1, stable=True)
-    val = val[:, : k + 1] if want > k else val
     idx = row.gather(1, pos[:, :k])
-    tie = (val[:, 1:] == val[:, :-1]).any(1)
+    head = val[:, : k + 1] if want > k else val
+    tie = (head[:, 1:] == head[:, :-1]).any(1)
     # exact unless a point beyond the proposals could tie with or beat the k-th distance
     # (margins: the rounding of the exact distances in their dtype, and of the tree's shift)
     kth = val[:, k - 1].to(torch.float64).sqrt()
     rel = 16.0 * torch.finfo(points.dtype).eps
     exact = (dist[:, -1] > kth * (1.0 + rel) + 1e-13 * (B + 1) * shift) | (want == P)
     ties = torch.nonzero(tie & exact).flatten()
-    if ties.numel():
-        idx[ties] = _select_k(d2[ties], torch.where(own[ties], row[ties], torch.full_like(row[ties], _BIG)), k)[0]
+    if ties.numel():  # equal distances in index order: one sort on (run of equal distances, index)
+        v = val[ties]
+        run = torch.cumsum(torch.cat([torch.zeros_like(v[:, :1], dtype=torch.long), (v[:, 1:] != v[:, :-1]).long()], 1), 1)
+        key = torch.where(own[ties], row[ties], torch.full_like(row[ties], _BIG)).gather(1, pos[ties])
+        idx[ties] = torch.sort((run << 41) + key.clamp(max=2**40), dim=1).values[:, :k] & (2**41 - 1)
     out[qb, qi] = idx
     redo = torch.nonzero(~exact).flatten()
-    if redo.numel():  # the grid search, exact at any number of ties
-        again = torch.zeros_like(queries).index_put_((qb[redo], qi[redo]), torch.ones_like(redo, dtype=torch.bool))
-        grid = _knn_grid(points, valid, k, again, budget)
-        out[qb[redo], qi[redo]] = grid[qb[redo], qi[redo]]
+    if redo.numel():  # exact at any number of ties: brute force over their problems, or the grid
+        rb, ri = qb[redo], qi[redo]
+        if redo.numel() * points.shape[1] <= budget:
+            out[rb, ri] = _knn_brute(points, valid, k, rb, ri, budget)
+        else:
+            again = torch.zeros_like(queries).index_put_((rb, ri), torch.ones_like(redo, dtype=torch.bool))
+            out[rb, ri] = _knn_grid(points, valid, k, again, budget)[rb, ri]
     return out
 
 

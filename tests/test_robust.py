@@ -294,6 +294,10 @@ def test_min_inlier_ratio_bounds_the_search_and_keeps_dominant_models():
     per = dg.fit_homographies(s, d, method="ransac", seed=0, min_inlier_ratio=torch.tensor([0.0, 0.5, 0.0]))
     assert torch.equal(per.num_iterations[[0, 2]], base.num_iterations[[0, 2]]) and per.num_iterations[1] <= bound
     assert torch.equal(per.inliers[[0, 2]], base.inliers[[0, 2]])
+    # a tensor is clamped to [0, 1] on the device (NaN counts as 0): no host sync to check it
+    odd = dg.fit_homographies(s, d, method="ransac", seed=0, min_inlier_ratio=torch.tensor([float("nan"), 7.0, -1.0]))
+    assert odd.num_iterations[0] == base.num_iterations[0] and odd.num_iterations[1] == 1
+    assert odd.num_iterations[2] == base.num_iterations[2]
     # a dominant model (60 % inliers) is found with the floor as without it
     src, dst, _, _ = make_problems(4, 300, outliers=0.4, seed=12)
     for method in ("ransac", "magsac++"):

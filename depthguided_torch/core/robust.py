@@ -819,7 +819,7 @@ def _check_ratio(ratio, P: int, device) -> torch.Tensor:
         raise InvalidInputError(f"min_inlier_ratio must be a number in [0, 1] or a (P,) tensor, got {ratio!r}")
     if not isinstance(ratio, torch.Tensor) and not 0.0 <= float(ratio) <= 1.0:
         raise InvalidInputError(f"min_inlier_ratio must be in [0, 1], got {ratio!r}")
-    return out.clamp(0.0, 1.0)  # a tensor is clamped (no host sync to check it)
+    return torch.nan_to_num(out, nan=0.0).clamp(0.0, 1.0)  # a tensor is clamped, NaN is 0 (no host sync to check it)
 
 
 def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_budget, min_inlier_ratio,

@@ -1,12 +1,13 @@
 """The speed-ups of issue 13 compute the same numbers as the straightforward forms they replace:
-the 8-point sampler's skip of taken rows, the tie order of the kNN selection, and the
+the 8-point sampler's skip of taken rows, the tie order of the kNN selection, the kNN's
+axis-by-axis distances, the local fits' medians and merged normal equations, and the
 cache-sized slices of the fundamental-matrix scoring and of the local fits."""
 
 import torch
 
 import depthguided_torch.core.consistency as consistency
 import depthguided_torch.core.epipolar as epipolar
-from depthguided_torch.core.consistency import _BIG, _select_k, local_affine_residuals
+from depthguided_torch.core.consistency import _BIG, _affine_fit, _kept_median, _lower_median, _select_k, _sq_dist, _sq_dist_rows, local_affine_residuals
 from depthguided_torch.core.robust import _M32, _hash32, _hash32_int, _sample_indices, _sampler_constants
 
 
@@ -121,3 +122,48 @@ def test_planar_minimal_solver_equals_solve_minimal():
         Hp, goodp = solve_minimal_planar(torch.stack([s, d]).movedim((1, 2), (-2, -1)).contiguous())
         assert torch.equal(H, Hp) and torch.equal(good, goodp)
         assert not good[0, 0] and not good[1, 0] and good.float().mean() > 0.3
+
+
+def test_sq_dist_rows_equals_sq_dist_of_gathered_rows():
+    g = torch.Generator().manual_seed(3)
+    for D in (2, 3):
+        points = torch.rand(3, 50, D, generator=g, dtype=torch.float64) * 1000
+        qb = torch.randint(0, 3, (40,), generator=g)
+        qi = torch.randint(0, 50, (40,), generator=g)
+        rows = torch.randint(0, 50, (40, 7), generator=g)
+        ref = _sq_dist(points[qb, qi][:, None, :], points[qb[:, None], rows])
+        assert torch.equal(_sq_dist_rows(points, qb, qi, rows), ref)
+
+
+def test_lower_median_equals_median():
+    g = torch.Generator().manual_seed(4)
+    for k in (1, 2, 5, 12):
+        v = torch.rand(200, k, generator=g, dtype=torch.float64).round(decimals=1)  # ties
+        v[torch.rand(200, k, generator=g) < 0.3] = float("inf")
+        v[:3, 0] = float("nan")
+        ref = v.median(-1).values
+        out = _lower_median(v)
+        assert torch.equal(torch.isnan(out), torch.isnan(ref))
+        assert torch.equal(out[~torch.isnan(ref)], ref[~torch.isnan(ref)])
+
+
+def test_merged_normal_equations_equal_the_two_products():
+    """One product ``A^T W [A | y]`` gives the same fit as ``A^T W A`` and ``A^T W y`` apart."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(300, 12, 3, generator=g, dtype=torch.float64) * 20
+    y = torch.randn(300, 12, 2, generator=g, dtype=torch.float64) * 20
+    w = (torch.rand(300, 12, generator=g) > 0.2).double()
+    A = torch.cat([x, torch.ones_like(x[..., :1])], -1)
+    Aw = (A * w[..., None]).transpose(-1, -2)
+    M = Aw @ A + torch.diag(torch.tensor([1.0, 1.0, 1.0, 1e-9], dtype=torch.float64))
+    assert torch.equal(_affine_fit(A, torch.cat([A, y], -1), w), torch.linalg.solve(M, Aw @ y))
+
+
+def test_kept_median_equals_nanmedian():
+    g = torch.Generator().manual_seed(6)
+    res = torch.rand(300, 12, generator=g, dtype=torch.float64).round(decimals=1)  # ties
+    res[:5] = float("inf")  # kept infinite residuals (nan_to_num makes them finite, as before)
+    w = (torch.rand(300, 12, generator=g) > 0.5).double()
+    w[5:10] = 0.0  # nothing kept: 0
+    ref = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0)
+    assert torch.equal(_kept_median(res, w), ref)

@@ -60,6 +60,22 @@ def _sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _sq_dist_rows(points: torch.Tensor, qb: torch.Tensor, qi: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``_sq_dist(points[qb, qi][:, None], points[qb[:, None], rows])``, ``(Q, W)``, for ``points``
+    ``(B, N, D)``, queries ``(qb, qi)`` ``(Q,)`` and candidate rows ``(Q, W)`` of their problem:
+    the same sums in the same order (bit-identical), computed axis by axis from contiguous
+    coordinate columns (2x faster on the CPU than gathering ``(Q, W, D)`` rows)."""
+    B, N, D = points.shape
+    flat = points.reshape(B * N, D)
+    lq, lin = qb * N + qi, (qb[:, None] * N + rows).reshape(-1)
+    out = None
+    for j in range(D):
+        c = flat[:, j].contiguous()
+        d = c.index_select(0, lq)[:, None] - c.index_select(0, lin).view(rows.shape)
+        out = d * d if out is None else out + d * d
+    return out
+
+
 def _take(t: torch.Tensor, b: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
     """``t[b, i]`` for ``t`` of shape ``(B, N, ...)`` and broadcastable long index tensors ``b``,
     ``i``: the same values as advanced indexing through one flat ``index_select`` (2-3x faster
@@ -219,7 +235,7 @@ def _knn_tree(points, valid, k, queries, budget):
     n_valid = valid.sum(1)
     if bool((n_valid[big] < want).any()):  # a problem this small also sees other problems' points
         own &= pb.index_select(0, ind.reshape(-1)).view_as(ind) == qb[:, None]
-    d2 = _sq_dist(_take(points, qb, qi)[:, None, :].detach(), _take(points, qb, row).detach())
+    d2 = _sq_dist_rows(points.detach(), qb, qi, row)
     d2 = d2.masked_fill(~own, float("inf"))
     # the proposals come in (nearly) ascending order: one stable sort; where equal distances
     # meet among the first k + 1, their order by index comes from _select_k
@@ -447,18 +463,37 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     return shared
 
 
-def _affine_fit(x0: torch.Tensor, x1: torch.Tensor, w: torch.Tensor, ridge: float = 1.0) -> torch.Tensor:
-    """Weighted least-squares affine maps ``(..., D + 1, 2)`` (slopes, then intercept) from
-    ``(..., k, D)`` regressors, with a ridge penalty on the slopes only: a direction the
-    neighbours do not span (all at one depth, all on a line) gets a slope near 0 instead of an
-    arbitrary one, so predictions near the regressors' origin stay well determined."""
-    A = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)  # (..., k, D + 1)
-    Aw = A * w[..., None]
-    D = A.shape[-1]
-    penalty = torch.full((D,), float(ridge), dtype=A.dtype, device=A.device)
+def _affine_fit(A: torch.Tensor, AY: torch.Tensor, w: torch.Tensor, ridge: float = 1.0) -> torch.Tensor:
+    """Weighted least-squares affine maps ``(..., n, 2)`` (slopes, then intercept) from the
+    design ``A = [x, 1]`` ``(..., k, n)`` and ``AY = [A, y]`` ``(..., k, n + 2)``, with a ridge
+    penalty on the slopes only: a direction the neighbours do not span (all at one depth, all on
+    a line) gets a slope near 0 instead of an arbitrary one, so predictions near the regressors'
+    origin stay well determined. One batched product gives the normal matrix and the right-hand
+    side together (the same numbers as two products)."""
+    n = A.shape[-1]
+    normal = (A * w[..., None]).transpose(-1, -2) @ AY  # [A^T W A | A^T W y]
+    penalty = torch.full((n,), float(ridge), dtype=A.dtype, device=A.device)
     penalty[-1] = 1e-9
-    M = Aw.transpose(-1, -2) @ A + torch.diag(penalty)
-    return torch.linalg.solve(M, Aw.transpose(-1, -2) @ x1)
+    return torch.linalg.solve(normal[..., :n] + torch.diag(penalty), normal[..., n:])
+
+
+def _lower_median(v: torch.Tensor) -> torch.Tensor:
+    """``v.median(-1).values`` for ``k >= 1`` values a row: the lower median (NaN where the row
+    has one), the same value read from one sort (faster on the CPU than ``median`` for short
+    rows)."""
+    srt = v.sort(-1).values  # NaN sorts last
+    return torch.where(torch.isnan(srt[..., -1]), srt[..., -1], srt[..., (v.shape[-1] - 1) // 2])
+
+
+def _kept_median(res: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``nan_to_num(where(w > 0, res, nan).nanmedian(-1).values, 0)`` of ``(Q, k)`` residuals:
+    the lower median of the kept ones (0 where none is kept), the same value read from one sort
+    (``nanmedian`` is slow on the CPU for short rows)."""
+    kept = w > 0
+    cnt = kept.sum(-1, keepdim=True)
+    srt = torch.where(kept, res, torch.full_like(res, float("inf"))).sort(-1).values
+    med = srt.gather(1, ((cnt - 1) // 2).clamp_min(0))[:, 0]
+    return torch.nan_to_num(torch.where(cnt[:, 0] > 0, med, torch.full_like(med, float("nan"))), 0.0)
 
 
 #: (query, neighbour) rows per slice of the local fits at most on the CPU (cache-sized
@@ -473,12 +508,13 @@ def _local_fit(n0: torch.Tensor, n1: torch.Tensor, nvalid: torch.Tensor, x1_q: t
     minus ``x1_q``, the neighbours' residuals and weights of the refit."""
     kk = n0.shape[1]
     A = torch.cat([n0, torch.ones_like(n0[..., :1])], -1)
+    AY = torch.cat([A, n1], -1)
     w = nvalid
     for _ in range(2):  # fit, then refit on the better half of the neighbours
-        T = _affine_fit(n0, n1, w)
+        T = _affine_fit(A, AY, w)
         res = (A @ T - n1).norm(dim=-1)
         res_valid = torch.where(w > 0, res, torch.full_like(res, float("inf")))
-        med = res_valid.median(-1, keepdim=True).values if kk else res_valid[..., :1]
+        med = _lower_median(res_valid)[..., None] if kk else res_valid[..., :1]
         w = nvalid * (res <= 2.0 * med + 1e-9).double()
     return T[..., -1, :] - x1_q, res, w
 
@@ -532,12 +568,11 @@ def local_affine_residuals(
         # regressors relative to the query match: its prediction is the fitted intercept
         f_q, x1_q = _take(feats, qb, qi), _take(x1, qb, qi)
         n1 = gather(x1)
-        radius = (gather(feats) - f_q[:, None, :]).norm(dim=-1).median(-1).values if kk else f_q.new_zeros(len(qb))
+        radius = _lower_median((gather(feats) - f_q[:, None, :]).norm(dim=-1)) if kk else f_q.new_zeros(len(qb))
         nvalid = _take(candidates, qb, nq).double()
         diff, res, w = _local_fit(gather(reg) - _take(reg, qb, qi)[:, None, :], n1, nvalid, x1_q)
         err_q = diff.norm(dim=-1)
-        spread_q = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0) if kk \
-            else err_q.new_zeros(len(qb))
+        spread_q = _kept_median(res, w) if kk else err_q.new_zeros(len(qb))
         out = [err_q, spread_q, w.sum(-1) >= 4, radius, diff.square().sum(-1)]
         if compare_plain:
             out.append(_local_fit(gather(x0) - _take(x0, qb, qi)[:, None, :], n1, nvalid, x1_q)[0].norm(dim=-1))

@@ -236,7 +236,7 @@ def _knn_tree(points, valid, k, queries, budget):
     if bool((n_valid[big] < want).any()):  # a problem this small also sees other problems' points
         own &= pb.index_select(0, ind.reshape(-1)).view_as(ind) == qb[:, None]
     d2 = _sq_dist_rows(points.detach(), qb, qi, row)
-    d2 = d2.masked_fill(~own, float("inf"))
+    d2 = d2.masked_fill_(~own, float("inf"))  # d2 is this function's own temporary
     # the proposals come in (nearly) ascending order: one stable sort; where equal distances
     # meet among the first k + 1, their order by index comes from _select_k
     val, pos = torch.sort(d2, dim=1, stable=True)
@@ -251,7 +251,7 @@ def _knn_tree(points, valid, k, queries, budget):
     ties = torch.nonzero(tie & exact).flatten()
     if ties.numel():
         idx[ties] = _select_k(d2[ties], torch.where(own[ties], row[ties], torch.full_like(row[ties], _BIG)), k)[0]
-    out[qb, qi] = idx
+    out.view(-1, out.shape[-1]).index_copy_(0, qb * out.shape[1] + qi, idx)  # out[qb, qi] = idx, one flat copy
     redo = torch.nonzero(~exact).flatten()
     if redo.numel():  # the grid search, exact at any number of ties
         again = torch.zeros_like(queries).index_put_((qb[redo], qi[redo]), torch.ones_like(redo, dtype=torch.bool))

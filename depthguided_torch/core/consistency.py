@@ -64,7 +64,7 @@ def _sq_dist_rows(points: torch.Tensor, qb: torch.Tensor, qi: torch.Tensor, rows
     """``_sq_dist(points[qb, qi][:, None], points[qb[:, None], rows])``, ``(Q, W)``, for ``points``
     ``(B, N, D)``, queries ``(qb, qi)`` ``(Q,)`` and candidate rows ``(Q, W)`` of their problem:
     the same sums in the same order (bit-identical), computed axis by axis from contiguous
-    coordinate columns (2x faster on the CPU than gathering ``(Q, W, D)`` rows)."""
+    coordinate columns (1.5-2x faster on the CPU than gathering ``(Q, W, D)`` rows)."""
     B, N, D = points.shape
     flat = points.reshape(B * N, D)
     lq, lin = qb * N + qi, (qb[:, None] * N + rows).reshape(-1)

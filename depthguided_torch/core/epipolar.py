@@ -57,17 +57,42 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
 
 
 def _eight_point(x0: torch.Tensor, x1: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """(Weighted) 8-point solve on normalised points ``(..., M, 2)`` -> rank-2 ``F (..., 3, 3)``."""
+    """(Weighted) 8-point solve on normalised points ``(..., M, 2)`` -> rank-2 ``F (..., 3, 3)``.
+
+    Minimal samples (``M == 8``, no weights) take the null vector of the ``8 x 9`` system from a
+    complete QR of its transpose (Householder on the system itself: better conditioned than the
+    eigenvectors of ``A^T A`` and about 5x faster in batched LAPACK); larger systems the smallest
+    eigenvector of ``A^T W A``. Rank 2 is enforced in closed form (:func:`_rank2`).
+    """
     u0, v0 = x0[..., 0], x0[..., 1]
     u1, v1 = x1[..., 0], x1[..., 1]
-    A = torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1)
-    Aw = A if w is None else A * w[..., None]
-    M = Aw.transpose(-1, -2) @ A
-    _, vecs = torch.linalg.eigh(M.double())
-    F = vecs[..., 0].reshape(*M.shape[:-2], 3, 3)
-    U, S, Vh = torch.linalg.svd(F)
-    S = torch.stack([S[..., 0], S[..., 1], torch.zeros_like(S[..., 2])], -1)
-    return (U * S[..., None, :]) @ Vh
+    A = torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1).double()
+    if w is None and A.shape[-2] == 8:
+        f = torch.linalg.qr(A.transpose(-1, -2), mode="complete").Q[..., 8]
+    else:
+        Aw = A if w is None else A * w[..., None].double()
+        f = torch.linalg.eigh(Aw.transpose(-1, -2) @ A).eigenvectors[..., 0]
+    return _rank2(f.reshape(*A.shape[:-2], 3, 3))
+
+
+def _rank2(F: torch.Tensor) -> torch.Tensor:
+    """The nearest rank-2 matrix (Frobenius) of ``F (..., 3, 3)``: ``F (I - v v^T)`` with ``v``
+    the smallest right singular vector, i.e. the smallest eigenvector of ``G = F^T F``, in closed
+    form (no batched 3x3 SVD: LAPACK on tiny matrices is slow per matrix). The eigenvalue comes
+    from the trigonometric solution of ``G``'s characteristic cubic, the eigenvector from the
+    largest cross product of two rows of ``G - lambda I``. Degenerate ``F`` (equal singular
+    values, zero) gives a finite result (``v = 0`` where no direction stands out: ``F`` unchanged)."""
+    G = F.transpose(-1, -2) @ F
+    q = (G[..., 0, 0] + G[..., 1, 1] + G[..., 2, 2]) / 3
+    H = G - q[..., None, None] * torch.eye(3, dtype=G.dtype, device=G.device)
+    p = (H.square().sum((-1, -2)) / 6).sqrt()
+    r = (torch.linalg.det(H / p.clamp_min(torch.finfo(G.dtype).tiny)[..., None, None]) / 2).clamp(-1, 1)
+    lam = q + 2 * p * torch.cos(torch.acos(r) / 3 + 2 * torch.pi / 3)  # the smallest of the three
+    H = G - lam[..., None, None] * torch.eye(3, dtype=G.dtype, device=G.device)
+    c = torch.linalg.cross(H[..., [0, 0, 1], :], H[..., [1, 2, 2], :])  # (..., 3 pairs, 3)
+    c = c.gather(-2, c.square().sum(-1).argmax(-1)[..., None, None].expand(*c.shape[:-2], 1, 3))[..., 0, :]
+    v = c / c.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
+    return F - (F @ v[..., None]) * v[..., None, :]
 
 
 def fit_fundamentals(

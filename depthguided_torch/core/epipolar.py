@@ -44,9 +44,13 @@ class FundamentalFit:
 
 def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """Squared Sampson distance; F ``(P, 3, 3)`` or ``(P, C, 3, 3)``, points ``(P, K, 2)`` ->
-    ``(P, K)`` or ``(P, C, K)``."""
+    ``(P, K)`` or ``(P, C, K)``.
+
+    Many models per problem (``C`` hypotheses) are scored by one matrix product (see
+    :func:`_sampson_many`); one model per problem element-wise.
+    """
     if F.ndim == 4:
-        x0, x1 = x0[:, None], x1[:, None]
+        return _sampson_many(F, x0, x1)
     h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
     h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
     Fx0 = h0 @ F.transpose(-1, -2)  # rows: F @ x0
@@ -54,6 +58,37 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
     num = x1[..., 0] * Fx0[..., 0] + x1[..., 1] * Fx0[..., 1] + Fx0[..., 2]  # (h1 * Fx0).sum(-1), the same sums
     den = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
     return num * num / den.clamp_min(1e-30)
+
+
+#: :func:`_sampson_many`'s weights: for each of the 5 linear forms (rows), which entry of the
+#: flattened ``F`` (9: zero) multiplies each of the 15 point features ``[h0, h1, h1 (x) h0]``
+_SAMPSON_FORMS = (
+    [0, 1, 2] + [9] * 12,  # (F h0)_0
+    [3, 4, 5] + [9] * 12,  # (F h0)_1
+    [9] * 3 + [0, 3, 6] + [9] * 9,  # (F^T h1)_0
+    [9] * 3 + [1, 4, 7] + [9] * 9,  # (F^T h1)_1
+    [9] * 6 + list(range(9)),  # h1^T F h0 = sum_ij F_ij h1_i h0_j
+)
+
+
+def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    """:func:`sampson_distance_sq` of ``F (P, C, 3, 3)``: the Sampson numerator and the four
+    gradient terms are linear in the 15 features ``[h0, h1, h1 (x) h0]`` of a match, so all
+    ``5 C`` forms come from one ``(5C, 15) @ (15, K)`` product per problem (a GEMM, instead of
+    ``C`` tiny ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries)."""
+    P, C = F.shape[:2]
+    K = x0.shape[1]
+    ones = torch.ones_like(x0[..., :1])
+    h0, h1 = torch.cat([x0, ones], -1), torch.cat([x1, ones], -1)
+    X = torch.cat([h0, h1, (h1[..., :, None] * h0[..., None, :]).flatten(-2)], -1)  # (P, K, 15)
+    forms = torch.tensor(_SAMPSON_FORMS, device=F.device)
+    W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1)[..., forms]  # (P, C, 5, 15)
+    Y = (W.transpose(1, 2).reshape(P, 5 * C, 15) @ X.transpose(-1, -2)).view(P, 5, C, K)
+    den = Y[:, 0] * Y[:, 0]
+    for i in (1, 2, 3):
+        den.addcmul_(Y[:, i], Y[:, i])
+    num = Y[:, 4]
+    return num * num / den.clamp_min_(1e-30)
 
 
 def _eight_point(x0: torch.Tensor, x1: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:

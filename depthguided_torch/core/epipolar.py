@@ -111,23 +111,23 @@ def _eight_point(x0: torch.Tensor, x1: torch.Tensor, w: Optional[torch.Tensor] =
 
 
 def _rank2(F: torch.Tensor) -> torch.Tensor:
-    """The nearest rank-2 matrix (Frobenius) of ``F (..., 3, 3)``: ``F (I - v v^T)`` with ``v``
-    the smallest right singular vector, i.e. the smallest eigenvector of ``G = F^T F``, in closed
-    form (no batched 3x3 SVD: LAPACK on tiny matrices is slow per matrix). The eigenvalue comes
-    from the trigonometric solution of ``G``'s characteristic cubic, the eigenvector from the
-    largest cross product of two rows of ``G - lambda I``. Degenerate ``F`` (equal singular
-    values, zero) gives a finite result (``v = 0`` where no direction stands out: ``F`` unchanged)."""
+    """The nearest rank-2 matrix (Frobenius) of ``F (..., 3, 3)``, in closed form (no batched 3x3
+    SVD: LAPACK on tiny matrices is slow per matrix): ``F (I - v v^T)`` with ``v`` the smallest
+    right singular vector of ``F``, the eigenvector of ``G = F^T F`` for its smallest eigenvalue
+    ``lambda`` (the trigonometric root of ``G``'s characteristic cubic). ``v v^T`` is the
+    adjugate of the rank-2 ``G - lambda I`` over its trace. Where the two smallest singular values
+    are equal (no direction stands out) the adjugate vanishes and ``F`` is returned unchanged:
+    finite either way."""
+    tiny = torch.finfo(F.dtype).tiny
+    eye = torch.eye(3, dtype=F.dtype, device=F.device)
     G = F.transpose(-1, -2) @ F
-    q = (G[..., 0, 0] + G[..., 1, 1] + G[..., 2, 2]) / 3
-    H = G - q[..., None, None] * torch.eye(3, dtype=G.dtype, device=G.device)
-    p = (H.square().sum((-1, -2)) / 6).sqrt()
-    r = (torch.linalg.det(H / p.clamp_min(torch.finfo(G.dtype).tiny)[..., None, None]) / 2).clamp(-1, 1)
-    lam = q + 2 * p * torch.cos(torch.acos(r) / 3 + 2 * torch.pi / 3)  # the smallest of the three
-    H = G - lam[..., None, None] * torch.eye(3, dtype=G.dtype, device=G.device)
-    c = torch.linalg.cross(H[..., [0, 0, 1], :], H[..., [1, 2, 2], :])  # (..., 3 pairs, 3)
-    c = c.gather(-2, c.square().sum(-1).argmax(-1)[..., None, None].expand(*c.shape[:-2], 1, 3))[..., 0, :]
-    v = c / c.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(G.dtype).tiny)
-    return F - (F @ v[..., None]) * v[..., None, :]
+    q = G.diagonal(0, -2, -1).mean(-1)
+    H = G - q[..., None, None] * eye  # eigenvalues lambda_i - q
+    p = torch.linalg.matrix_norm(H) / 6**0.5
+    r = (torch.linalg.det(H) / (2 * p**3).clamp_min(tiny)).clamp(-1, 1)
+    H = H - (2 * p * torch.cos(torch.acos(r) / 3 + 2 * torch.pi / 3))[..., None, None] * eye  # G - lambda I
+    adj = torch.linalg.cross(H.roll(-1, -2), H.roll(-2, -2))  # rows h1 x h2, h2 x h0, h0 x h1 (symmetric H)
+    return F - (F @ adj) / adj.diagonal(0, -2, -1).sum(-1).clamp_min(tiny)[..., None, None]
 
 
 def fit_fundamentals(

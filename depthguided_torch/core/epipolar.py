@@ -71,6 +71,17 @@ _SAMPSON_FORMS = (
 )
 
 
+_FORMS_ON = {}
+
+
+def _sampson_forms(device) -> torch.Tensor:
+    """:data:`_SAMPSON_FORMS` as a long tensor on ``device`` (cached)."""
+    if device not in _FORMS_ON:
+        with torch.inference_mode(False):
+            _FORMS_ON[device] = torch.tensor(_SAMPSON_FORMS, device=device)
+    return _FORMS_ON[device]
+
+
 def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """:func:`sampson_distance_sq` of ``F (P, C, 3, 3)``: the Sampson numerator and the four
     gradient terms are linear in the 15 features ``[h0, h1, h1 (x) h0]`` of a match, so all
@@ -81,7 +92,7 @@ def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.
     ones = torch.ones_like(x0[..., :1])
     h0, h1 = torch.cat([x0, ones], -1), torch.cat([x1, ones], -1)
     X = torch.cat([h0, h1, (h1[..., :, None] * h0[..., None, :]).flatten(-2)], -1)  # (P, K, 15)
-    forms = torch.tensor(_SAMPSON_FORMS, device=F.device)
+    forms = _sampson_forms(F.device)
     W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1)[..., forms]  # (P, C, 5, 15)
     Y = (W.transpose(1, 2).reshape(P, 5 * C, 15) @ X.transpose(-1, -2)).view(P, 5, C, K)
     den = Y[:, 0] * Y[:, 0]
@@ -91,17 +102,21 @@ def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.
     return num * num / den.clamp_min_(1e-30)
 
 
-def _eight_point(x0: torch.Tensor, x1: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """(Weighted) 8-point solve on normalised points ``(..., M, 2)`` -> rank-2 ``F (..., 3, 3)``.
+def _design(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    """The 8-point system ``A (..., M, 9)`` (float64) of normalised points ``(..., M, 2)``: ``A f = 0``."""
+    u0, v0 = x0[..., 0], x0[..., 1]
+    u1, v1 = x1[..., 0], x1[..., 1]
+    return torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1).double()
+
+
+def _eight_point(A: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(Weighted) 8-point solve of the system ``A (..., M, 9)`` (:func:`_design`) -> rank-2 ``F (..., 3, 3)``.
 
     Minimal samples (``M == 8``, no weights) take the null vector of the ``8 x 9`` system from a
     complete QR of its transpose (Householder on the system itself: better conditioned than the
     eigenvectors of ``A^T A`` and about 5x faster in batched LAPACK); larger systems the smallest
     eigenvector of ``A^T W A``. Rank 2 is enforced in closed form (:func:`_rank2`).
     """
-    u0, v0 = x0[..., 0], x0[..., 1]
-    u1, v1 = x1[..., 0], x1[..., 1]
-    A = torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1).double()
     if w is None and A.shape[-2] == 8:
         f = torch.linalg.qr(A.transpose(-1, -2), mode="complete").Q[..., 8]
     else:
@@ -225,7 +240,7 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     def g(pts):
         return pts[act].gather(1, idx.reshape(A, -1, 1).expand(-1, -1, 2)).reshape(A, C, 8, 2)
 
-    Fc = _eight_point(g(sc), g(dc)).to(dtype)
+    Fc = _eight_point(_design(g(sc), g(dc))).to(dtype)
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
     finite = torch.isfinite(Fc).all(-1).all(-1)
@@ -340,12 +355,14 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
     err = sampson_distance_sq(pix(Fn), src, dst)
     msac = lambda e2: torch.where(mask, e2.clamp(max=thr2[:, None]), torch.zeros_like(e2)).sum(-1)
+    A, cost = _design(s, d), msac(err)
     for _ in range(3):
-        F2 = _eight_point(s, d, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
+        F2 = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
         err2 = sampson_distance_sq(pix(F2), src, dst)
-        ok = (best >= 8) & (msac(err2) <= msac(err)) & torch.isfinite(F2).all(-1).all(-1)
+        cost2 = msac(err2)
+        ok = (best >= 8) & (cost2 <= cost) & torch.isfinite(F2).flatten(-2).all(-1)
         Fn = torch.where(ok[:, None, None], F2, Fn)
-        err = torch.where(ok[:, None], err2, err)
+        err, cost = torch.where(ok[:, None], err2, err), torch.where(ok, cost2, cost)
     inl = (err <= thr2[:, None]) & mask
     F = pix(Fn)
     success = (best >= 8) & (inl.sum(-1) >= 8)

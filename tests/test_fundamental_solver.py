@@ -1,0 +1,83 @@
+"""The fundamental-matrix kernels: QR 8-point solve, closed-form rank 2, GEMM Sampson scoring."""
+
+import torch
+
+from depthguided_torch.core.epipolar import _design, _eight_point, _rank2, sampson_distance_sq
+
+
+def _svd_rank2(F):
+    U, S, Vh = torch.linalg.svd(F)
+    return (U * torch.cat([S[..., :2], torch.zeros_like(S[..., 2:])], -1)[..., None, :]) @ Vh
+
+
+def _unit(F):
+    F = F / F.flatten(-2).norm(dim=-1)[..., None, None]
+    return F * torch.sign(F.flatten(-2).gather(-1, F.flatten(-2).abs().argmax(-1, keepdim=True)))[..., None]
+
+
+def _exact_samples(N, M=8, seed=0):
+    """``N`` random rank-2 ``F`` and ``M`` exact correspondences of each (``x1^T F x0 = 0``)."""
+    g = torch.Generator().manual_seed(seed)
+    F = _svd_rank2(torch.randn(N, 3, 3, generator=g, dtype=torch.float64))
+    x0 = torch.randn(N, M, 2, generator=g, dtype=torch.float64)
+    line = torch.cat([x0, torch.ones_like(x0[..., :1])], -1) @ F.transpose(-1, -2)  # F x0 in image 1
+    u = torch.randn(N, M, generator=g, dtype=torch.float64)
+    x1 = torch.stack([u, -(line[..., 0] * u + line[..., 2]) / line[..., 1]], -1)
+    return F, x0, x1
+
+
+def test_eight_point_recovers_a_known_fundamental_matrix_exactly():
+    F, x0, x1 = _exact_samples(500)
+    got = _eight_point(_design(x0, x1))
+    assert torch.allclose(_unit(got), _unit(F), atol=1e-7)
+    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
+    h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
+    residual = ((h1 @ _unit(got)) * h0).sum(-1)  # x1^T F x0 on its own 8 points
+    assert residual.abs().max() < 1e-7
+    assert torch.linalg.svdvals(got)[:, 2].max() < 1e-9  # rank 2
+
+
+def test_weighted_eight_point_on_many_rows_recovers_f():
+    F, x0, x1 = _exact_samples(4, M=50, seed=1)
+    w = torch.ones(4, 50, dtype=torch.float64)
+    assert torch.allclose(_unit(_eight_point(_design(x0, x1), w)), _unit(F), atol=1e-7)
+
+
+def test_closed_form_rank2_equals_the_svd_truncation():
+    g = torch.Generator().manual_seed(2)
+    F = torch.randn(2000, 3, 3, generator=g, dtype=torch.float64)
+    near = _svd_rank2(F) + 1e-7 * torch.randn(2000, 3, 3, generator=g, dtype=torch.float64)
+    for M in (F, near, 1e-6 * F):
+        assert torch.allclose(_rank2(M), _svd_rank2(M), atol=1e-9 * M.abs().max().item())
+
+
+def test_degenerate_samples_stay_finite():
+    # repeated points, collinear points, all-zero input: no NaN/inf in the models
+    x = torch.zeros(3, 8, 2, dtype=torch.float64)
+    x[1] = torch.tensor([1.0, 2.0], dtype=torch.float64)
+    x[2, :, 0] = torch.arange(8, dtype=torch.float64)
+    F = _eight_point(_design(x, x.flip(1)))
+    assert torch.isfinite(F).all()
+    assert torch.isfinite(_rank2(torch.zeros(2, 3, 3))).all() and torch.isfinite(_rank2(torch.eye(3)[None])).all()
+
+
+def test_many_models_sampson_equals_one_model_at_a_time():
+    g = torch.Generator().manual_seed(3)
+    F = torch.randn(2, 5, 3, 3, generator=g, dtype=torch.float64)
+    x0 = 500 * torch.rand(2, 40, 2, generator=g, dtype=torch.float64)
+    x1 = x0 + torch.randn(2, 40, 2, generator=g, dtype=torch.float64)
+    many = sampson_distance_sq(F, x0, x1)
+    one = torch.stack([sampson_distance_sq(F[:, c], x0, x1) for c in range(5)], 1)
+    assert many.shape == (2, 5, 40) and torch.allclose(many, one, rtol=1e-9, atol=1e-12)
+
+
+def test_fit_on_degenerate_input_is_well_formed():
+    from depthguided_torch.core.epipolar import fit_fundamentals
+
+    same = torch.full((1, 30, 2), 7.0)  # every match the same point: no epipolar geometry
+    line = torch.stack([torch.arange(30.0), torch.zeros(30)], -1)[None]  # collinear
+    for k0, k1 in ((same, same), (line, line + 3.0)):
+        fit = fit_fundamentals(k0, k1, threshold=1.5, seed=0)
+        assert torch.isfinite(fit.F).all() and fit.inliers.shape == (1, 30)
+        assert fit.num_inliers.item() == int(fit.inliers.sum())
+        assert fit.success.item() or not fit.inliers.any()

@@ -7,9 +7,12 @@ hash of ``(seed, real rows, hypothesis index)``, hypotheses are scored in chunks
 evaluated per problem after every chunk, and the winner is refined by 8-point fits on its
 inliers, each kept where it lowers the truncated squared Sampson error (MSAC score) of all rows.
 
-The search runs in two rounds whatever the batch: the first chunk of every problem, then one
-host read of the chunks each problem may still need (its iteration bound only shrinks as its
-best model improves) and, per group of similar need, all those chunks at once, with the
+The search runs in two rounds whatever the batch: the first chunk of every problem and one
+8-point refit of its winner on its inliers (local optimisation: the refit replaces the winner
+where it has more inliers, so the iteration bound starts from a count that the noise of a
+minimal sample does not deflate), then one host read of the chunks each problem may still
+need (its iteration bound only shrinks as its best model improves) and, per group of similar
+need, all those chunks at once, with the
 chunk-by-chunk stopping emulated on the device (:func:`_sequential_winner`): the same models as
 a chunk-by-chunk loop, with a host-sync count that does not grow with the batch, the rows or the
 inlier ratio (one for the block plan, one per block for round 2's plan).
@@ -333,14 +336,24 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
     score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
     bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
+    everyone = torch.arange(P, device=device)
+    pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
+    A = _design(s, d)  # the 8-point system of all rows (local optimisation, refit)
     with torch.no_grad():
         # round 1: the first chunk of every problem (a block's problems all have 8 rows or more)
-        everyone = torch.arange(P, device=device)
         C = min(chunk, max_iters)
         Fc, count = score(everyone, 0, C)
         best, j = count.max(1)
         best_F = torch.where((best > -1)[:, None, None], Fc[everyone, j].double(), best_F)  # -1: no finite model yet
         done = C
+        # local optimisation of round 1's winner: one 8-point refit on its inliers; where that
+        # has more inliers it becomes the model to beat, and round 2's bound comes from its count
+        # (a minimal sample's model undercounts: the noise of its 8 rows tilts it)
+        err = sampson_distance_sq(pix(best_F.to(dtype)), src, dst)
+        F_lo = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
+        lo = ((sampson_distance_sq(pix(F_lo), src, dst) <= thr2[:, None]) & mask).sum(-1)
+        better = (best >= 8) & (lo > best) & torch.isfinite(F_lo).flatten(-2).all(-1)
+        best, best_F = torch.where(better, lo, best), torch.where(better[:, None, None], F_lo.double(), best_F)
         # round 2: the chunks a problem may still need (its bound only shrinks as its best
         # model improves), planned from one host read
         need = torch.ceil((bound_of(best, n) - done).clamp_min(0) / chunk).long()
@@ -351,11 +364,9 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows
     Fn = best_F.to(dtype)
-    everyone = torch.arange(P, device=device)
-    pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
     err = sampson_distance_sq(pix(Fn), src, dst)
     msac = lambda e2: torch.where(mask, e2.clamp(max=thr2[:, None]), torch.zeros_like(e2)).sum(-1)
-    A, cost = _design(s, d), msac(err)
+    cost = msac(err)
     for _ in range(3):
         F2 = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
         err2 = sampson_distance_sq(pix(F2), src, dst)

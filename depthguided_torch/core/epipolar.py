@@ -7,9 +7,12 @@ hash of ``(seed, real rows, hypothesis index)``, hypotheses are scored in chunks
 evaluated per problem after every chunk, and the winner is refined by 8-point fits on its
 inliers, each kept where it lowers the truncated squared Sampson error (MSAC score) of all rows.
 
-The search runs in two rounds whatever the batch: the first chunk of every problem, then one
-host read of the chunks each problem may still need (its iteration bound only shrinks as its
-best model improves) and, per group of similar need, all those chunks at once, with the
+The search runs in two rounds whatever the batch: the first chunk of every problem and one
+8-point refit of its winner on its inliers (local optimisation: the refit replaces the winner
+where it has more inliers, so the iteration bound starts from a count that the noise of a
+minimal sample does not deflate), then one host read of the chunks each problem may still
+need (its iteration bound only shrinks as its best model improves) and, per group of similar
+need, all those chunks at once, with the
 chunk-by-chunk stopping emulated on the device (:func:`_sequential_winner`): the same models as
 a chunk-by-chunk loop, with a host-sync count that does not grow with the batch, the rows or the
 inlier ratio (one for the block plan, one per block for round 2's plan).
@@ -44,9 +47,13 @@ class FundamentalFit:
 
 def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """Squared Sampson distance; F ``(P, 3, 3)`` or ``(P, C, 3, 3)``, points ``(P, K, 2)`` ->
-    ``(P, K)`` or ``(P, C, K)``."""
+    ``(P, K)`` or ``(P, C, K)``.
+
+    Many models per problem (``C`` hypotheses) are scored by one matrix product (see
+    :func:`_sampson_many`); one model per problem element-wise.
+    """
     if F.ndim == 4:
-        x0, x1 = x0[:, None], x1[:, None]
+        return _sampson_many(F, x0, x1)
     h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
     h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
     Fx0 = h0 @ F.transpose(-1, -2)  # rows: F @ x0
@@ -56,18 +63,89 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
     return num * num / den.clamp_min(1e-30)
 
 
-def _eight_point(x0: torch.Tensor, x1: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """(Weighted) 8-point solve on normalised points ``(..., M, 2)`` -> rank-2 ``F (..., 3, 3)``."""
+#: :func:`_sampson_many`'s weights: for each of the 5 linear forms (rows), which entry of the
+#: flattened ``F`` (9: zero) multiplies each of the 15 point features ``[h0, h1, h1 (x) h0]``
+_SAMPSON_FORMS = (
+    [0, 1, 2] + [9] * 12,  # (F h0)_0
+    [3, 4, 5] + [9] * 12,  # (F h0)_1
+    [9] * 3 + [0, 3, 6] + [9] * 9,  # (F^T h1)_0
+    [9] * 3 + [1, 4, 7] + [9] * 9,  # (F^T h1)_1
+    [9] * 6 + list(range(9)),  # h1^T F h0 = sum_ij F_ij h1_i h0_j
+)
+
+
+_FORMS_ON = {}
+
+
+def _sampson_forms(device) -> torch.Tensor:
+    """:data:`_SAMPSON_FORMS` as a long tensor on ``device`` (cached)."""
+    if device not in _FORMS_ON:
+        with torch.inference_mode(False):
+            _FORMS_ON[device] = torch.tensor(_SAMPSON_FORMS, device=device)
+    return _FORMS_ON[device]
+
+
+def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    """:func:`sampson_distance_sq` of ``F (P, C, 3, 3)``: the Sampson numerator and the four
+    gradient terms are linear in the 15 features ``[h0, h1, h1 (x) h0]`` of a match, so all
+    ``5 C`` forms come from one ``(5C, 15) @ (15, K)`` product per problem (a GEMM, instead of
+    ``C`` tiny ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries)."""
+    P, C = F.shape[:2]
+    K = x0.shape[1]
+    ones = torch.ones_like(x0[..., :1])
+    h0, h1 = torch.cat([x0, ones], -1), torch.cat([x1, ones], -1)
+    X = torch.cat([h0, h1, (h1[..., :, None] * h0[..., None, :]).flatten(-2)], -1)  # (P, K, 15)
+    forms = _sampson_forms(F.device)
+    W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1)[..., forms]  # (P, C, 5, 15)
+    Y = (W.transpose(1, 2).reshape(P, 5 * C, 15) @ X.transpose(-1, -2)).view(P, 5, C, K)
+    den = Y[:, 0] * Y[:, 0]
+    for i in (1, 2, 3):
+        den.addcmul_(Y[:, i], Y[:, i])
+    num = Y[:, 4]
+    return num * num / den.clamp_min_(1e-30)
+
+
+def _design(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    """The 8-point system ``A (..., M, 9)`` (float64) of normalised points ``(..., M, 2)``: ``A f = 0``."""
     u0, v0 = x0[..., 0], x0[..., 1]
     u1, v1 = x1[..., 0], x1[..., 1]
-    A = torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1)
-    Aw = A if w is None else A * w[..., None]
-    M = Aw.transpose(-1, -2) @ A
-    _, vecs = torch.linalg.eigh(M.double())
-    F = vecs[..., 0].reshape(*M.shape[:-2], 3, 3)
-    U, S, Vh = torch.linalg.svd(F)
-    S = torch.stack([S[..., 0], S[..., 1], torch.zeros_like(S[..., 2])], -1)
-    return (U * S[..., None, :]) @ Vh
+    return torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1).double()
+
+
+def _eight_point(A: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(Weighted) 8-point solve of the system ``A (..., M, 9)`` (:func:`_design`) -> rank-2 ``F (..., 3, 3)``.
+
+    Minimal samples (``M == 8``, no weights) take the null vector of the ``8 x 9`` system from a
+    complete QR of its transpose (Householder on the system itself: better conditioned than the
+    eigenvectors of ``A^T A`` and about 5x faster in batched LAPACK); larger systems the smallest
+    eigenvector of ``A^T W A``. Rank 2 is enforced in closed form (:func:`_rank2`).
+    """
+    if w is None and A.shape[-2] == 8:
+        f = torch.linalg.qr(A.transpose(-1, -2), mode="complete").Q[..., 8]
+    else:
+        Aw = A if w is None else A * w[..., None].double()
+        f = torch.linalg.eigh(Aw.transpose(-1, -2) @ A).eigenvectors[..., 0]
+    return _rank2(f.reshape(*A.shape[:-2], 3, 3))
+
+
+def _rank2(F: torch.Tensor) -> torch.Tensor:
+    """The nearest rank-2 matrix (Frobenius) of ``F (..., 3, 3)``, in closed form (no batched 3x3
+    SVD: LAPACK on tiny matrices is slow per matrix): ``F (I - v v^T)`` with ``v`` the smallest
+    right singular vector of ``F``, the eigenvector of ``G = F^T F`` for its smallest eigenvalue
+    ``lambda`` (the trigonometric root of ``G``'s characteristic cubic). ``v v^T`` is the
+    adjugate of the rank-2 ``G - lambda I`` over its trace. Where the two smallest singular values
+    are equal (no direction stands out) the adjugate vanishes and ``F`` is returned unchanged:
+    finite either way."""
+    tiny = torch.finfo(F.dtype).tiny
+    eye = torch.eye(3, dtype=F.dtype, device=F.device)
+    G = F.transpose(-1, -2) @ F
+    q = G.diagonal(0, -2, -1).mean(-1)
+    H = G - q[..., None, None] * eye  # eigenvalues lambda_i - q
+    p = torch.linalg.matrix_norm(H) / 6**0.5
+    r = (torch.linalg.det(H) / (2 * p**3).clamp_min(tiny)).clamp(-1, 1)
+    H = H - (2 * p * torch.cos(torch.acos(r) / 3 + 2 * torch.pi / 3))[..., None, None] * eye  # G - lambda I
+    adj = torch.linalg.cross(H.roll(-1, -2), H.roll(-2, -2))  # rows h1 x h2, h2 x h0, h0 x h1 (symmetric H)
+    return F - (F @ adj) / adj.diagonal(0, -2, -1).sum(-1).clamp_min(tiny)[..., None, None]
 
 
 def fit_fundamentals(
@@ -165,7 +243,7 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     def g(pts):
         return pts[act].gather(1, idx.reshape(A, -1, 1).expand(-1, -1, 2)).reshape(A, C, 8, 2)
 
-    Fc = _eight_point(g(sc), g(dc)).to(dtype)
+    Fc = _eight_point(_design(g(sc), g(dc))).to(dtype)
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
     finite = torch.isfinite(Fc).all(-1).all(-1)
@@ -258,14 +336,24 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
     score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
     bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
+    everyone = torch.arange(P, device=device)
+    pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
+    A = _design(s, d)  # the 8-point system of all rows (local optimisation, refit)
     with torch.no_grad():
         # round 1: the first chunk of every problem (a block's problems all have 8 rows or more)
-        everyone = torch.arange(P, device=device)
         C = min(chunk, max_iters)
         Fc, count = score(everyone, 0, C)
         best, j = count.max(1)
         best_F = torch.where((best > -1)[:, None, None], Fc[everyone, j].double(), best_F)  # -1: no finite model yet
         done = C
+        # local optimisation of round 1's winner: one 8-point refit on its inliers; where that
+        # has more inliers it becomes the model to beat, and round 2's bound comes from its count
+        # (a minimal sample's model undercounts: the noise of its 8 rows tilts it)
+        err = sampson_distance_sq(pix(best_F.to(dtype)), src, dst)
+        F_lo = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
+        lo = ((sampson_distance_sq(pix(F_lo), src, dst) <= thr2[:, None]) & mask).sum(-1)
+        better = (best >= 8) & (lo > best) & torch.isfinite(F_lo).flatten(-2).all(-1)
+        best, best_F = torch.where(better, lo, best), torch.where(better[:, None, None], F_lo.double(), best_F)
         # round 2: the chunks a problem may still need (its bound only shrinks as its best
         # model improves), planned from one host read
         need = torch.ceil((bound_of(best, n) - done).clamp_min(0) / chunk).long()
@@ -276,16 +364,16 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows
     Fn = best_F.to(dtype)
-    everyone = torch.arange(P, device=device)
-    pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
     err = sampson_distance_sq(pix(Fn), src, dst)
     msac = lambda e2: torch.where(mask, e2.clamp(max=thr2[:, None]), torch.zeros_like(e2)).sum(-1)
+    cost = msac(err)
     for _ in range(3):
-        F2 = _eight_point(s, d, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
+        F2 = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
         err2 = sampson_distance_sq(pix(F2), src, dst)
-        ok = (best >= 8) & (msac(err2) <= msac(err)) & torch.isfinite(F2).all(-1).all(-1)
+        cost2 = msac(err2)
+        ok = (best >= 8) & (cost2 <= cost) & torch.isfinite(F2).flatten(-2).all(-1)
         Fn = torch.where(ok[:, None, None], F2, Fn)
-        err = torch.where(ok[:, None], err2, err)
+        err, cost = torch.where(ok[:, None], err2, err), torch.where(ok, cost2, cost)
     inl = (err <= thr2[:, None]) & mask
     F = pix(Fn)
     success = (best >= 8) & (inl.sum(-1) >= 8)

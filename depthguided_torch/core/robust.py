@@ -87,6 +87,8 @@ _PRETEST_ROWS = 32
 _LO_CANDIDATES = 1
 #: local optimisation: re-fit on the inliers at these multiples of the threshold, then at 1x
 _LO_SCHEDULE = (3.0, 1.5)
+#: the checkpoints' re-fits (:func:`_lo_checkpoint`), at these multiples of the threshold
+_LO_CHECK_SCHEDULE = (2.0,)
 
 
 @dataclass
@@ -448,6 +450,7 @@ class _Block:
             self.few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
         self.rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
         self.thr = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
+        self.src, self.dst, self.thr2, self.all_real = src, dst, thr2, all_real  # for _lo_checkpoint
         self.table = _magsac_loss_table(device) if method == "magsac++" else None
 
     @staticmethod
@@ -498,19 +501,26 @@ def _search_block(src, dst, n, **settings):
     iteration bound (read at the start of the round), at most ``caps[r]`` hypotheses, in groups
     of problems that need about as many (:func:`_plan_round`). The sequential stop is emulated
     on the device (:func:`_emulate_stop`): hypotheses after a problem's stop are evaluated but
-    ignored. RANSAC's bound never grows (the best's inlier count never drops) and LMedS's is
-    fixed; MAGSAC++'s can grow (a model of lower loss may have fewer inliers), so its last round
-    runs to ``max_iters`` (where every problem stops).
+    ignored. The bound never grows (it follows the largest inlier count so far; LMedS's is
+    fixed), so a problem that has not stopped after a round has evaluated all its hypotheses up
+    to the round's cap. At the checkpoints (:func:`_checkpoints`, fixed hypothesis indices) the
+    best so far of those problems is locally optimised and its inlier count lowers the bound
+    (:func:`_lo_checkpoint`): the count of a minimal model underestimates the inlier ratio.
     """
     block = _Block(src, dst, n, **settings)
     state = _SearchState(block)
     caps = _round_caps(block.method, block.lmeds_iters, block.max_iters)
+    checkpoints = _checkpoints(block.method, block.max_iters)
     _search_round(block, state, [(None, 0, caps[0])])
     next_first = [caps[0]] * block.Pb  # host copy: hypotheses evaluated so far per problem
-    for cap in caps[1:]:
+    for done, cap in zip(caps, caps[1:]):
         needs = torch.where(state.stopped, 0, state.need).tolist()  # one host sync per round
-        # MAGSAC++'s last round runs to max_iters: its bound may still grow
-        groups = _plan_round(needs, next_first, cap, block.method == "magsac++" and cap == block.max_iters, block.Kb)
+        if done in checkpoints:  # only the problems still searching; one more host sync
+            live = [p for p, need in enumerate(needs) if need > 0]
+            if live:
+                _lo_checkpoint(block, state, torch.tensor(live, dtype=torch.long, device=n.device), done)
+            needs = torch.where(state.stopped, 0, state.need).tolist()
+        groups = _plan_round(needs, next_first, cap, block.Kb)
         _search_round(block, state, _groups_on_device(groups, block.Pb, n.device))
         for ids, first, count in groups:
             for p in ids:
@@ -535,23 +545,61 @@ def _round_caps(method: str, lmeds_iters: int, max_iters: int) -> List[int]:
     problem evaluates past its stop to ``_ROUND_GROWTH`` times what it drew."""
     if method == "lmeds":  # its bound is fixed: one round
         return [min(lmeds_iters, max_iters)]
+    return _geometric_caps(max_iters)
+
+
+def _geometric_caps(max_iters: int) -> List[int]:
+    """``_FIRST_CHUNK``, then ``_ROUND_GROWTH`` times more each, up to ``max_iters``."""
     caps = [min(_FIRST_CHUNK, max_iters)]
     while caps[-1] < max_iters:
         caps.append(min(caps[-1] * _ROUND_GROWTH, max_iters))
     return caps
 
 
-def _plan_round(needs: List[int], next_first: List[int], cap: int, to_cap: bool, rows: int):
+def _checkpoints(method: str, max_iters: int) -> frozenset:
+    """Hypothesis counts after which the search locally optimises the best so far to lower the
+    iteration bound (:func:`_lo_checkpoint`): the ends of the rounds but the last. A function
+    of the settings only (not of the rounds a search is cut into), so that results do not
+    depend on the rounds; none for LMedS (a fixed number of hypotheses)."""
+    return frozenset() if method == "lmeds" else frozenset(_geometric_caps(max_iters)[:-1])
+
+
+def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: int) -> None:
+    """Lower the iteration bound of the problems ``ids`` that have not stopped (all of them have
+    evaluated ``done`` hypotheses) with the inlier count of their best minimal model re-fitted
+    once (DLT, float64) on its inliers, as LO-RANSAC updates its stop with the locally optimised
+    model: a minimal model's count underestimates the inlier ratio (its noise), so without
+    this the search draws about twice the hypotheses the confidence needs. The bound is that of
+    the largest count, the re-fit's or any hypothesis's; a problem whose bound is now reached
+    stops here. No host reads; the best hypothesis is unchanged."""
+    n = block.n[ids]
+    mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
+    system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real)
+    rows4 = state.top_idx[ids, 0]
+    Hn, found = system.minimal(rows4, torch.isfinite(state.best_score[ids]) & (rows4[:, 0] >= 0))
+    thr2 = block.thr2[ids, None]
+    err2, best = system.err2(Hn), state.best_count[ids]
+    for factor in _LO_CHECK_SCHEDULE:
+        H2, ok = system.dlt(system.real(err2 <= (factor * factor) * thr2))
+        err2 = system.err2(H2)
+        count = system.real(err2 <= thr2).sum(-1)
+        best = torch.maximum(best, torch.where(ok & found, count, 0))
+    need = _iteration_bound(best, n, block.confidence, block.max_iters)
+    state.best_count[ids], state.need[ids] = best, need
+    state.stopped[ids] = need <= done
+
+
+def _plan_round(needs: List[int], next_first: List[int], cap: int, rows: int):
     """Groups ``(problem ids, first hypothesis, count)`` of the problems still searching (``need``
     > 0; a problem that has not stopped needs more than it evaluated) up to their bound, at most
-    ``cap`` (``to_cap``: up to ``cap``), by the hypotheses they still need in power-of-2 classes
+    ``cap``, by the hypotheses they still need in power-of-2 classes
     (at least ``_MIN_GROUP``, at most to ``cap``). Plain Python on the host (a few entries per
     problem, no tensor ops)."""
     classes = {}
     for p, (need, first) in enumerate(zip(needs, next_first)):
         if need <= 0 or first >= cap:
             continue
-        todo = cap - first if to_cap else min(need, cap) - first
+        todo = min(need, cap) - first
         count = _MIN_GROUP
         while count < todo:
             count *= _CLASS_GROWTH
@@ -672,29 +720,20 @@ def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pr
     _emulate_stop(block, state, ids, first, idx, score, count)
 
 
-def _running_best_index(values: torch.Tensor) -> torch.Tensor:
-    """Index ``(Pa, 1 + C)`` of the first entry that attains the running maximum of each row
-    (``torch.cummax`` gives the last one on ties): the index of the last strict rise."""
-    run = torch.cummax(values, dim=1).values
-    rise = values[:, 1:] > run[:, :-1]
-    at = torch.arange(1, values.shape[1], device=values.device)
-    last_rise = torch.cummax(torch.where(rise, at, 0), dim=1).values
-    return torch.cat([torch.zeros_like(last_rise[:, :1]), last_rise], dim=1)
-
-
 def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, score, count) -> None:
     """The sequential RANSAC loop over hypotheses ``first .. first + C - 1`` of the problems
     ``ids``, from their state: after every hypothesis the running best (earlier hypothesis on
-    ties, its inlier count) and the iteration bound; a problem stops at the first hypothesis
-    that reaches its bound. Problems that stopped before ignore the slice, and each ignores the
+    ties) and the iteration bound of the largest inlier count so far (of any hypothesis, or of
+    a local optimisation at a checkpoint: :func:`_lo_checkpoint`; for RANSAC the best's count,
+    for MAGSAC++ a bound that never grows); a problem stops at the first hypothesis that
+    reaches its bound. Problems that stopped before ignore the slice, and each ignores the
     hypotheses after its stop. Independent of slicing: the same as one hypothesis at a time."""
     Pa, C = score.shape
     device = score.device
     pick = lambda x: block.pick(x, ids)
     prev, prev_count, stopped = pick(state.best_score), pick(state.best_count), pick(state.stopped)
     score = torch.where(stopped[:, None], -float("inf"), score)
-    run_arg = _running_best_index(torch.cat([prev[:, None], score], dim=1))
-    run_count = torch.cat([prev_count[:, None], count], dim=1).gather(1, run_arg)[:, 1:]
+    run_count = torch.cummax(torch.cat([prev_count[:, None], count], dim=1), dim=1).values[:, 1:]
     offsets = torch.arange(C, device=device)
     if block.method == "lmeds":
         need = torch.full_like(run_count, block.lmeds_iters)
@@ -708,7 +747,7 @@ def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, scor
     cand = masked.gather(1, j[:, None])[:, 0]
     better = cand > prev
     state.put("best_score", ids, torch.where(better, cand, prev))
-    state.put("best_count", ids, torch.where(better, count.gather(1, j[:, None])[:, 0], prev_count))
+    state.put("best_count", ids, torch.where(stopped, prev_count, run_count.gather(1, stop_at[:, None])[:, 0]))
     if _LO_CANDIDATES == 1:  # the best so far, just found: no merge needed (top_score is best_score)
         best_idx = idx.gather(1, j[:, None, None].expand(-1, 1, 4))
         state.put("top_idx", ids, torch.where(better[:, None, None], best_idx, pick(state.top_idx)))

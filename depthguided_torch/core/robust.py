@@ -580,8 +580,8 @@ def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: 
     thr2 = block.thr2[ids, None]
     err2, best = system.err2(Hn), state.best_count[ids]
     for factor in _LO_CHECK_SCHEDULE:
-        H2, ok = system.dlt(system.real(err2 <= (factor * factor) * thr2))
-        err2 = system.err2(H2)
+        Hn, ok = system.dlt(system.real(err2 <= (factor * factor) * thr2), Hn)
+        err2 = system.err2(Hn)
         count = system.real(err2 <= thr2).sum(-1)
         best = torch.maximum(best, torch.where(ok & found, count, 0))
     need = _iteration_bound(best, n, block.confidence, block.max_iters)
@@ -1012,19 +1012,20 @@ class _System:
         """``rows & mask`` (bool ``(P, K)``), skipped without padding."""
         return rows & self.mask if self.padded else rows
 
-    def dlt(self, w):
-        """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
+    def dlt(self, w, start):
+        """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``: the
+        unit eigenvector of the normal matrix's smallest eigenvalue, by inverse iteration from
+        the normalised model ``start (P, 3, 3)`` (the model being refined: close to it)."""
         P = w.shape[0]
         # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
         # product with precomputed (P, 36, K) terms)
         S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 36)
         M = (S @ _m_map(S)).view(P, 9, 9)
-        # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
+        # coordinates whose squares overflow float64 give 0 * inf = nan
         finite = torch.isfinite(M).all(dim=(-1, -2))
         M = torch.where(finite[:, None, None], M, _eye9(M))
-        _, vecs = torch.linalg.eigh(M)  # of a finite symmetric matrix: finite (or it raises)
-        Hn = vecs[..., 0].reshape(P, 3, 3)
-        ok = ((w if w.dtype == torch.bool else w > 0).sum(-1) >= 4) & finite
+        Hn = _smallest_eigenvector(M, start.reshape(P, 9)).reshape(P, 3, 3)
+        ok = ((w if w.dtype == torch.bool else w > 0).sum(-1) >= 4) & finite & torch.isfinite(Hn).all(dim=(-1, -2))
         return Hn, ok
 
     def err2(self, Hn):
@@ -1044,6 +1045,30 @@ class _System:
     def pixel(self, Hn):
         """``Td^-1 @ Hn @ Ts`` in pixel units (``H[2, 2] = 1`` where possible)."""
         return _denormalize(Hn, self.Ts, self.cd, self.sd)
+
+
+#: inverse iterations of :func:`_smallest_eigenvector`
+_INVERSE_ITERS = 3
+#: its shift, relative to the trace: keeps the factorisation of a singular (exact-data) normal
+#: matrix definite, while a step still shrinks the other directions by ``lambda_2 / shift``
+_INVERSE_SHIFT = 1e-10
+
+
+def _smallest_eigenvector(M: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    """Unit eigenvector ``(P, 9)`` of the smallest eigenvalue of symmetric positive
+    semi-definite ``M (P, 9, 9)``, by ``_INVERSE_ITERS`` steps of inverse iteration from
+    ``start (P, 9)`` on one Cholesky factor of ``M + shift I``: each step shrinks the error by
+    ``lambda_1 / lambda_2``, tiny for a DLT normal matrix near its model (the noise over the
+    coordinates' extent), so a few steps from the model being refined converge. A tenth of
+    the time of ``torch.linalg.eigh``, which computes all nine; differentiable. Non-finite
+    where the factorisation fails."""
+    shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
+    L, _ = torch.linalg.cholesky_ex(M + shift[:, None, None] * _eye9(M))
+    x = start[..., None]
+    for _ in range(_INVERSE_ITERS):
+        x = torch.cholesky_solve(x, L)
+        x = x / torch.linalg.vector_norm(x, dim=1, keepdim=True)
+    return x[..., 0]
 
 
 def _m_map_cpu() -> torch.Tensor:
@@ -1159,7 +1184,7 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
         sub, pick = _live_view(system, live)
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
         fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
-        H2, ok = sub.dlt(fit_on)
+        H2, ok = sub.dlt(fit_on, pick(Hn))
         err2_new = sub.err2(H2)
         inl2 = sub.real(err2_new <= pick(t2))
         cnt2 = inl2.sum(-1)
@@ -1198,33 +1223,49 @@ def _still_live(live, again):
     return ids if live is None else live[ids]
 
 
+def _magsac_terms(system, err2, sigma):
+    """The summed MAGSAC++ loss ``(P,)`` of squared errors ``err2 (P, K)`` (real rows; the
+    errors detached: it only decides which steps are kept) and their weights ``(P, K)`` (0 on
+    padding): :func:`magsac_loss` and :func:`magsac_weight` sharing one ``sqrt``, ``exp`` and
+    ``erfc`` (the same weights; the loss uses ``erf = 1 - erfc``)."""
+    s2 = sigma * sigma
+    x = (err2 / (2.0 * sigma * sigma)).clamp_min(1e-12)  # as magsac_weight: the same weights
+    inside = x < _K2_HALF
+    x = torch.where(inside, x, torch.full_like(x, _K2_HALF))  # no slow paths beyond
+    r = x.sqrt()
+    re = r * torch.exp(-x)
+    erfc = torch.erfc(r)
+    upper = re + _SQRT_PI_2 * erfc  # Gamma(3/2, x)
+    weight = torch.where(inside, ((upper - _UPPER_K) / _WEIGHT_MAX).clamp(0.0, 1.0), torch.zeros_like(x))
+    with torch.no_grad():
+        lower = 1.5 * (_SQRT_PI_2 * (1.0 - erfc) - re) - x * re  # gamma(5/2, x)
+        loss = torch.where(inside, s2 / 2.0 * lower + err2 / 4.0 * (upper - _UPPER_K), s2 / 2.0 * _LOWER_K)
+        if system.padded:
+            loss = torch.where(system.mask, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
+        loss = row_sum(loss)
+    return loss, (weight * system.mask if system.padded else weight)
+
+
 def _sigma_consensus(system, Hn, err2, found, threshold):
     """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
     A problem whose step was not kept would take the same step again: only the others go on
     (one host sync before every step but the first, whatever the data). ``err2``: squared errors of ``Hn``; returns
     ``Hn``, ``sigma^2``, the loss and the errors."""
     sigma = _const(threshold, err2.shape[0], err2.dtype, err2.device)[:, None]
-    zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
-
-    def total_loss(sub, e2, sig):
-        loss = magsac_loss(e2, sig)
-        return row_sum(torch.where(sub.mask, loss, zero) if sub.padded else loss)
-
-    loss = total_loss(system, err2.detach(), sigma)
+    loss, w = _magsac_terms(system, err2, sigma)
     live = None
     for step in range(_IRLS_ITERS):
         sub, pick = _live_view(system, live)
         e2, sig = pick(err2), pick(sigma)
-        w = magsac_weight(e2, sig)
-        w = w * sub.mask if sub.padded else w
-        H2, ok = sub.dlt(w)
+        H2, ok = sub.dlt(pick(w), pick(Hn))
         err2_new = sub.err2(H2)
-        loss2 = total_loss(sub, err2_new.detach(), sig)
+        loss2, w2 = _magsac_terms(sub, err2_new, sig)
         loss_now = pick(loss)
         better = ok & pick(found) & (loss2 < loss_now)
         Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
         err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
         loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
+        w = _put_live(w, live, torch.where(better[:, None], w2, pick(w)))
         if step + 1 < _IRLS_ITERS:
             live = _still_live(live, better)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

@@ -77,6 +77,9 @@ MAGSAC_SIGMA_QUANTILE = 3.64
 _SQRT_PI_2 = math.sqrt(math.pi) / 2.0
 _REFINE_ITERS = 2
 _IRLS_ITERS = 3
+#: MAGSAC++ re-fits at the threshold before sigma-consensus (none: its IRLS at sigma = threshold
+#: does their work; the same quality on the benchmarks and the dump check)
+_MAGSAC_REFINE_ITERS = 0
 _FIRST_CHUNK = 64  # a performance knob only: results do not depend on chunking
 _MAX_CHUNK = 1024
 #: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
@@ -1119,7 +1122,7 @@ def _refine(method, system, Hn, found, threshold, n, need_quality=False):
     f64 = err2.dtype
     if method == "magsac++":
         t2 = _const(threshold, P, f64, err2.device).square()
-        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
+        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE, repeats=_MAGSAC_REFINE_ITERS)
         Hn, thr2, loss, err2 = _sigma_consensus(system, Hn, err2, found, threshold)
         return Hn, thr2, (-loss if need_quality else None), err2
     if method == "lmeds":
@@ -1167,7 +1170,7 @@ def _lmeds_threshold_sq(err2, mask, n):
     return torch.where(torch.isfinite(sigma), sigma, torch.zeros_like(sigma)) ** 2
 
 
-def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
+def _refit_inliers(system, Hn, err2, found, thr2, schedule=(), repeats=None):
     """Local optimisation: re-fit on the inliers at each multiple of the threshold in
     ``schedule``, then up to ``_REFINE_ITERS`` times at the threshold itself, keeping a step only
     if the number of inliers at the threshold does not drop. Returns ``Hn`` and its squared errors.
@@ -1179,7 +1182,7 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
     inl = system.real(err2 <= t2)
     cnt = inl.sum(-1)
     live = None  # the problems whose next step can change something (None: all)
-    factors = tuple(schedule) + (1.0,) * _REFINE_ITERS
+    factors = tuple(schedule) + (1.0,) * (_REFINE_ITERS if repeats is None else repeats)
     for step, factor in enumerate(factors):
         sub, pick = _live_view(system, live)
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)

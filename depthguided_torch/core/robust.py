@@ -391,11 +391,13 @@ def _error_terms(H, feats, den_scale=None):
     return eu.square_().addcmul_(ev, ev), w.square_()
 
 
-def _score_chunk(method, num, den, rows, sigma, n, table):
+def _score_chunk(method, num, den, rows, n, table):
     """Scores (higher is better) and inlier counts ``(Pa, C)`` of a chunk of hypotheses.
 
     ``rows`` ``(Pa, 1, K)`` marks real rows (None: all real). For RANSAC ``den`` already holds
-    the squared threshold (inliers: ``num <= den``); MAGSAC++ counts rows within ``sigma``.
+    the squared threshold (inliers: ``num <= den``); for MAGSAC++ ``den`` is scaled so that
+    ``num / den`` is the loss table's position (:func:`_magsac_table_loss`; inliers: rows
+    within sigma).
     """
     if method == "lmeds":
         e = num / den.clamp_min(1e-24)
@@ -405,25 +407,36 @@ def _score_chunk(method, num, den, rows, sigma, n, table):
         k = torch.minimum((n // 2).clamp_min(4), n - 1)
         med = torch.sort(e, dim=-1).values.gather(-1, k[:, None, None].expand(-1, e.shape[1], 1))[..., 0]
         return -med, torch.zeros_like(med, dtype=torch.long)
-    inl = torch.le(num, den) if method == "ransac" else torch.le(num, den * (sigma * sigma)[:, None, None])
+    if method == "ransac":
+        inl = torch.le(num, den)
+    else:
+        # table positions, in place (the chunk's score tensors are the largest buffers of the
+        # search: every fresh one costs page faults and memory traffic); 0 * inf (sigma_n^2
+        # underflows: threshold far below the coordinates' resolution) -> outlier
+        pos = num.div_(den.clamp_min_(1e-24)).nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(max=_LOSS_TABLE_SIZE)
+        inl = torch.le(pos, _SIGMA_POSITION)
     if rows is not None:
         inl.logical_and_(rows)
     count = inl.sum(-1, dtype=torch.int32).long()
     if method == "ransac":
         return count.to(num.dtype), count
-    return -_magsac_table_loss(num, den, rows, sigma, table), count
+    return -_magsac_table_loss(pos, rows, table), count
 
 
-def _magsac_table_loss(num, den, rows, sigma, table):
-    """Summed MAGSAC++ loss ``(Pa, C)`` (float64, in table units) of squared errors
-    ``num / den`` by table look-up.
+#: table position of an error of sigma (``x = 1 / 2``)
+_SIGMA_POSITION = 0.5 * (_LOSS_TABLE_SIZE - 1) / _K2_HALF
 
-    ``num`` and ``den`` are consumed (overwritten in place): the chunk's score tensors are the
-    largest buffers of the search, and every fresh one costs page faults and memory traffic."""
-    scale = (_LOSS_TABLE_SIZE - 1) / _K2_HALF / (2.0 * sigma * sigma)
-    pos = num.mul_(scale[:, None, None]).div_(den.clamp_min_(1e-24))
-    # 0 * inf (sigma_n^2 underflows: threshold far below the coordinates' resolution) -> outlier
-    pos = pos.nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(0, _LOSS_TABLE_SIZE)
+
+def _magsac_den_scale(sigma: torch.Tensor) -> torch.Tensor:
+    """Per-problem scale of the transfer error's ``w`` such that ``num / den`` is the loss
+    table's position ``err^2 / (2 sigma^2) * (size - 1) / (k^2 / 2)`` (one multiply fewer per
+    scored element than scaling ``num``)."""
+    return sigma * math.sqrt(2.0 * _K2_HALF / (_LOSS_TABLE_SIZE - 1))
+
+
+def _magsac_table_loss(pos, rows, table):
+    """Summed MAGSAC++ loss ``(Pa, C)`` (float64, in table units) at table positions ``pos``
+    (in ``[0, size]``) by look-up."""
     index = pos.to(torch.int32)  # truncation, as .long() (which is ten times slower)
     loss = torch.index_select(table, 0, index.view(-1)).view_as(index)
     if rows is not None:
@@ -453,6 +466,8 @@ class _Block:
             self.few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
         self.rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
         self.thr = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
+        # the scale of the scored error terms' denominator (see _score_chunk)
+        self.den_scale = self.thr if method == "ransac" else _magsac_den_scale(sigma) if method == "magsac++" else None
         self.src, self.dst, self.thr2, self.all_real = src, dst, thr2, all_real  # for _lo_checkpoint
         self.table = _magsac_loss_table(device) if method == "magsac++" else None
 
@@ -577,7 +592,7 @@ def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: 
     stops here. No host reads; the best hypothesis is unchanged."""
     n = block.n[ids]
     mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
-    system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real)
+    system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)
     rows4 = state.top_idx[ids, 0]
     Hn, found = system.minimal(rows4, torch.isfinite(state.best_score[ids]) & (rows4[:, 0] >= 0))
     thr2 = block.thr2[ids, None]
@@ -710,11 +725,11 @@ def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pr
     else:
         at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
         Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
-    # RANSAC compares num <= den directly: the threshold scales den inside the product
-    thr = block.pick(block.thr, ids)
-    num, den = _error_terms(Hs, block.pick(block.feats, ids), den_scale=thr if block.method == "ransac" else None)
-    score, count = _score_chunk(block.method, num, den, block.pick(block.rows_all, ids), block.pick(block.sigma, ids),
-                                block.pick(block.n, ids), block.table)
+    # RANSAC compares num <= den directly (the threshold scales den inside the product), MAGSAC++
+    # looks num / den up in its loss table (den scaled to table positions)
+    num, den = _error_terms(Hs, block.pick(block.feats, ids), den_scale=block.pick(block.den_scale, ids))
+    score, count = _score_chunk(block.method, num, den, block.pick(block.rows_all, ids), block.pick(block.n, ids),
+                                block.table)
     if at is not None:
         score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=score.device).scatter(1, at, score)
         count = torch.zeros((Pa, C), dtype=count.dtype, device=count.device).scatter(1, at, count)
@@ -983,18 +998,23 @@ class _System:
     residuals are evaluated in normalised coordinates (returned in pixel units). Differentiable
     w.r.t. ``src`` and ``dst``."""
 
-    def __init__(self, src, dst, mask, padded=True):
+    def __init__(self, src, dst, mask, padded=True, normalise=True):
         f64 = torch.float64
         P = src.shape[0]
         self.mask = mask
         self.padded = padded  # False: every row is real (``mask`` all True)
-        # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
-        weights = mask.to(f64) if padded else None
-        both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
-        self.s, self.d = both[:P], both[P:]
-        self.cd, self.sd = centre[P:], scale[P:]
-        self.Ts = _similarity(centre[:P], scale[:P])
-        self.inv_sd = (1.0 / self.sd)[:, None, None]
+        if normalise:
+            # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
+            weights = mask.to(f64) if padded else None
+            both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
+            self.s, self.d = both[:P], both[P:]
+            self.cd, self.sd = centre[P:], scale[P:]
+            self.Ts = _similarity(centre[:P], scale[:P])
+            self.inv_sd = (1.0 / self.sd)[:, None, None]
+        else:  # coordinates normalised already (the search's): errors in their units, no pixel()
+            self.s, self.d = src.to(f64), dst.to(f64)
+            self.cd = self.sd = self.Ts = None
+            self.inv_sd = torch.ones((), dtype=f64, device=src.device)
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
         xy = x * y

@@ -662,8 +662,9 @@ def _search_round(block: _Block, state: _SearchState, groups) -> None:
 
     Two passes, so that the round reads the host exactly once (none without the pre-test),
     whatever the number of groups and slices: the pre-test of every slice (which hypotheses are
-    scored on all rows), one read of the largest number kept per slice (the size of the scored
-    tensors), then the scoring and the emulated stop slice by slice in hypothesis order."""
+    scored on all rows), one read of the number kept by every problem of every slice (the sizes
+    of the scored tensors: :func:`_score_tiers`), then the scoring and the emulated stop slice
+    by slice in hypothesis order."""
     slices = []
     for ids, first, count in groups:
         Pa = block.Pb if ids is None else len(ids)
@@ -673,12 +674,40 @@ def _search_round(block: _Block, state: _SearchState, groups) -> None:
         # draws and models are kept for the scoring pass while they fit the memory bound
         budget = [block.chunk_budget]
         drawn = [_pretest_slice(block, state, ids, start, C, budget) for ids, start, C in slices]
-        kept = [most for *_, most in drawn] or [torch.zeros((), dtype=torch.long, device=block.n.device)]
-        sizes = torch.stack(kept).tolist()  # one host sync (also for an empty round: a fixed count)
+        kept = [per_problem for *_, per_problem in drawn] or [torch.zeros(0, dtype=torch.long, device=block.n.device)]
+        counts = torch.cat(kept).tolist()  # one host sync (also for an empty round: a fixed count)
     else:
-        drawn, sizes = [None] * len(slices), [C for _, _, C in slices]
-    for (ids, start, C), pre, S in zip(slices, drawn, sizes):
-        _score_slice(block, state, ids, start, C, pre, S)
+        drawn, counts = [None] * len(slices), []
+    for (ids, start, C), pre in zip(slices, drawn):
+        if pre is None:
+            _score_slice(block, state, ids, start, C, None, C)
+            continue
+        Pa = pre[1].shape[0]
+        mine, counts = counts[:Pa], counts[Pa:]
+        for part, S in _score_tiers(mine, block.Kb):
+            if part is None:  # every problem of the slice
+                _score_slice(block, state, ids, start, C, pre, S)
+                continue
+            at = torch.tensor(part, dtype=torch.long, device=block.n.device)
+            draws, keep, _ = pre
+            draws = None if draws is None else tuple(t[at] for t in draws)
+            _score_slice(block, state, at if ids is None else ids[at], start, C, (draws, keep[at], None), S)
+
+
+def _score_tiers(counts: List[int], rows: int):
+    """The problems of a slice in at most two tiers ``(positions or None for all, S)``, each
+    scored on the most hypotheses one of its problems kept (``S``): the problems that kept few
+    are not padded to the largest count when that saves more than ``_GROUP_OVERHEAD`` scored
+    elements (a tier's own ops cost about that). Plain Python on the host; results do not
+    depend on the tiers (problems are independent)."""
+    if not counts:
+        return []
+    order = sorted(range(len(counts)), key=counts.__getitem__)
+    most = counts[order[-1]]
+    saved, split = max(((most - counts[order[i - 1]]) * i, i) for i in range(1, len(counts) + 1))
+    if saved * rows < _GROUP_OVERHEAD or split == len(counts):
+        return [(None, most)]
+    return [(sorted(order[:split]), counts[order[split - 1]]), (sorted(order[split:]), most)]
 
 
 def _draw(block: _Block, ids, first: int, count: int):
@@ -695,7 +724,7 @@ def _pretest_slice(block: _Block, state: _SearchState, ids, first: int, C: int, 
     the subset inliers of the best so far (a running maximum in hypothesis order, so slicing
     does not matter) are scored on all rows; problems with few rows score every hypothesis.
     Returns the draws (None where they would not fit ``budget``: redrawn when scored), which
-    hypotheses are kept and the largest number kept by a problem (a device scalar)."""
+    hypotheses are kept and the number kept by each problem (on the device)."""
     idx, Hc, good = _draw(block, ids, first, C)
     pn, pd = _error_terms(Hc, block.pick(block.feats_sub, ids), den_scale=block.pick(block.thr, ids))
     pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), -1)
@@ -706,7 +735,7 @@ def _pretest_slice(block: _Block, state: _SearchState, ids, first: int, C: int, 
     state.put("best_pc", ids, run_pc[:, -1])
     budget[0] -= idx.shape[0] * C * 13  # samples and models: 13 numbers per hypothesis
     draws = (idx, Hc, good) if budget[0] >= 0 else None
-    return draws, keep, keep.sum(1).max()
+    return draws, keep, keep.sum(1)
 
 
 def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pre, S: int) -> None:

@@ -1032,6 +1032,7 @@ class _System:
         P = src.shape[0]
         self.mask = mask
         self.padded = padded  # False: every row is real (``mask`` all True)
+        self.real_weight = mask.to(torch.float64) if padded else None  # (a product is faster than a where)
         if normalise:
             # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
             weights = mask.to(f64) if padded else None
@@ -1039,13 +1040,14 @@ class _System:
             self.s, self.d = both[:P], both[P:]
             self.cd, self.sd = centre[P:], scale[P:]
             self.Ts = _similarity(centre[:P], scale[:P])
-            self.inv_sd = (1.0 / self.sd)[:, None, None]
+            self.inv_sd = (1.0 / self.sd)[:, None]
         else:  # coordinates normalised already (the search's): errors in their units, no pixel()
             self.s, self.d = src.to(f64), dst.to(f64)
             self.cd = self.sd = self.Ts = None
-            self.inv_sd = torch.ones((), dtype=f64, device=src.device)
+            self.inv_sd = torch.ones((P, 1), dtype=f64, device=src.device)
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
+        self.planar = torch.stack([x, y, u, v])  # (4, P, K) for err2
         xy = x * y
         one = torch.ones_like(x)
         self.qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
@@ -1055,8 +1057,10 @@ class _System:
     def subset(self, ids):
         """The view of problems ``ids`` only (for refinement steps that only some need)."""
         sub = object.__new__(_System)
-        for name in ("mask", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult"):
-            setattr(sub, name, getattr(self, name)[ids])
+        for name in ("mask", "real_weight", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult"):
+            value = getattr(self, name)
+            setattr(sub, name, None if value is None else value[ids])
+        sub.planar = self.planar[:, ids]
         sub.padded = self.padded
         return sub
 
@@ -1082,8 +1086,18 @@ class _System:
 
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
-        diff = (project(Hn, self.s) - self.d) * self.inv_sd
-        return diff[..., 0].square() + diff[..., 1].square()  # (a sum over the last dim is slower)
+        # project() on planar (P, K) coordinates (contiguous rows: a third of the time of its
+        # (P, K, 2) @ (P, 2, 3) product) with a sign-keeping guard |w| >= 1e-12 (a torch.where
+        # on a bool mask costs more than the rest on CPU)
+        h = Hn.reshape(-1, 9, 1)
+        x, y = self.planar[0], self.planar[1]
+        u = torch.addcmul(h[:, 2], h[:, 0], x).addcmul_(h[:, 1], y)
+        v = torch.addcmul(h[:, 5], h[:, 3], x).addcmul_(h[:, 4], y)
+        w = torch.addcmul(h[:, 8], h[:, 6], x).addcmul_(h[:, 7], y)
+        w = torch.copysign(w.abs().clamp_min(1e-12), w)
+        ex = (u / w - self.planar[2]) * self.inv_sd
+        ey = (v / w - self.planar[3]) * self.inv_sd
+        return torch.addcmul(ex.square(), ey, ey)
 
     def minimal(self, rows4, found):
         """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
@@ -1279,23 +1293,22 @@ def _magsac_terms(system, err2, sigma):
     """The summed MAGSAC++ loss ``(P,)`` of squared errors ``err2 (P, K)`` (real rows; the
     errors detached: it only decides which steps are kept) and their weights ``(P, K)`` (0 on
     padding): :func:`magsac_loss` and :func:`magsac_weight` sharing one ``sqrt``, ``exp`` and
-    ``erfc`` (the same weights; the loss uses ``erf = 1 - erfc``)."""
+    ``erfc``, and without element-wise selections (``torch.where`` on a bool mask costs ten
+    float ops on CPU): beyond ``k sigma`` the clamped ``x`` gives ``Gamma(3/2, x) = Gamma(3/2,
+    k^2 / 2)`` exactly, so the weight is 0 there and the loss the outlier loss (up to
+    rounding). The same weights; the loss uses ``erf = 1 - erfc``."""
     s2 = sigma * sigma
-    x = (err2 / (2.0 * sigma * sigma)).clamp_min(1e-12)  # as magsac_weight: the same weights
-    inside = x < _K2_HALF
-    x = torch.where(inside, x, torch.full_like(x, _K2_HALF))  # no slow paths beyond
+    x = (err2 / (2.0 * sigma * sigma)).clamp(1e-12, _K2_HALF)  # as magsac_weight: the same weights
     r = x.sqrt()
     re = r * torch.exp(-x)
     erfc = torch.erfc(r)
     upper = re + _SQRT_PI_2 * erfc  # Gamma(3/2, x)
-    weight = torch.where(inside, ((upper - _UPPER_K) / _WEIGHT_MAX).clamp(0.0, 1.0), torch.zeros_like(x))
+    weight = ((upper - _UPPER_K) / _WEIGHT_MAX).clamp(0.0, 1.0)
     with torch.no_grad():
         lower = 1.5 * (_SQRT_PI_2 * (1.0 - erfc) - re) - x * re  # gamma(5/2, x)
-        loss = torch.where(inside, s2 / 2.0 * lower + err2 / 4.0 * (upper - _UPPER_K), s2 / 2.0 * _LOWER_K)
-        if system.padded:
-            loss = torch.where(system.mask, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
-        loss = row_sum(loss)
-    return loss, (weight * system.mask if system.padded else weight)
+        loss = s2 / 2.0 * lower + err2 / 4.0 * (upper - _UPPER_K).clamp_min(0.0)
+        loss = row_sum(loss * system.real_weight if system.padded else loss)
+    return loss, (weight * system.real_weight if system.padded else weight)
 
 
 def _sigma_consensus(system, Hn, err2, found, threshold):

@@ -1047,9 +1047,9 @@ class _System:
             self.inv_sd = torch.ones((P, 1), dtype=f64, device=src.device)
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
-        self.planar = torch.stack([x, y, u, v])  # (4, P, K) for err2
         xy = x * y
         one = torch.ones_like(x)
+        self.hom, self.dst_planar = torch.stack([x, y, one], dim=1), torch.stack([u, v], dim=1)  # for err2
         self.qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
@@ -1057,10 +1057,9 @@ class _System:
     def subset(self, ids):
         """The view of problems ``ids`` only (for refinement steps that only some need)."""
         sub = object.__new__(_System)
-        for name in ("mask", "real_weight", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult"):
+        for name in ("mask", "real_weight", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult", "hom", "dst_planar"):
             value = getattr(self, name)
             setattr(sub, name, None if value is None else value[ids])
-        sub.planar = self.planar[:, ids]
         sub.padded = self.padded
         return sub
 
@@ -1086,18 +1085,15 @@ class _System:
 
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
-        # project() on planar (P, K) coordinates (contiguous rows: a third of the time of its
-        # (P, K, 2) @ (P, 2, 3) product) with a sign-keeping guard |w| >= 1e-12 (a torch.where
-        # on a bool mask costs more than the rest on CPU)
-        h = Hn.reshape(-1, 9, 1)
-        x, y = self.planar[0], self.planar[1]
-        u = torch.addcmul(h[:, 2], h[:, 0], x).addcmul_(h[:, 1], y)
-        v = torch.addcmul(h[:, 5], h[:, 3], x).addcmul_(h[:, 4], y)
-        w = torch.addcmul(h[:, 8], h[:, 6], x).addcmul_(h[:, 7], y)
+        # project() on planar homogeneous coordinates (one (P, 3, 3) @ (P, 3, K) product with
+        # contiguous rows, instead of a (P, K, 2) @ (P, 2, 3) product and an add) with a
+        # sign-keeping guard |w| >= 1e-12 (a torch.where on a bool mask costs more than the
+        # rest on CPU)
+        uvw = Hn @ self.hom
+        w = uvw[:, 2:]
         w = torch.copysign(w.abs().clamp_min(1e-12), w)
-        ex = (u / w - self.planar[2]) * self.inv_sd
-        ey = (v / w - self.planar[3]) * self.inv_sd
-        return torch.addcmul(ex.square(), ey, ey)
+        diff = (uvw[:, :2] / w - self.dst_planar) * self.inv_sd[:, :, None]
+        return torch.addcmul(diff[:, 0].square(), diff[:, 1], diff[:, 1])
 
     def minimal(self, rows4, found):
         """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
@@ -1131,10 +1127,9 @@ def _smallest_eigenvector(M: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
     L, _ = torch.linalg.cholesky_ex(M + shift[:, None, None] * _eye9(M))
     x = start[..., None]
-    for _ in range(_INVERSE_ITERS):
+    for _ in range(_INVERSE_ITERS):  # normalised once (each step scales by at most 1 / shift)
         x = torch.cholesky_solve(x, L)
-        x = x / torch.linalg.vector_norm(x, dim=1, keepdim=True)
-    return x[..., 0]
+    return (x / torch.linalg.vector_norm(x, dim=1, keepdim=True))[..., 0]
 
 
 def _m_map_cpu() -> torch.Tensor:

@@ -273,3 +273,81 @@ def test_search_rounds_equal_one_hypothesis_at_a_time(method, monkeypatch):
     for other in (sliced, sequential):
         for name in ("H", "inliers", "weights", "num_inliers", "success", "num_iterations"):
             assert torch.equal(getattr(planned, name), getattr(other, name)), name
+
+
+def test_checkpoint_stop_keeps_the_best_of_the_hypotheses_drawn():
+    """A problem stopped at a checkpoint (its bound lowered by the re-fitted best's inlier count)
+    ends with the best of the hypotheses it drew: the same fit as a search limited to them;
+    without the checkpoints it would have drawn more."""
+    from depthguided_torch.core import robust
+
+    src, dst, truth, _ = make_problems(24, 200, outliers=0.45, noise=1.0, seed=41)
+    s, d = src.float(), dst.float()
+    for method in ("ransac", "magsac++"):
+        fit = dg.fit_homographies(s, d, method=method, seed=1)
+        at_checkpoint = fit.num_iterations == robust._FIRST_CHUNK
+        limited = dg.fit_homographies(s, d, method=method, seed=1, max_iters=robust._FIRST_CHUNK)
+        assert at_checkpoint.any()
+        for name in ("H", "inliers", "weights"):
+            assert torch.equal(getattr(fit, name)[at_checkpoint], getattr(limited, name)[at_checkpoint]), name
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(robust, "_checkpoints", lambda method, max_iters: frozenset())
+            without = dg.fit_homographies(s, d, method=method, seed=1)
+        assert (without.num_iterations[at_checkpoint] >= fit.num_iterations[at_checkpoint]).all()
+        assert (without.num_iterations > fit.num_iterations).any()
+        assert without.num_iterations.sum() > fit.num_iterations.sum()
+        r, p = recall_precision(fit.inliers, truth)
+        rw, pw = recall_precision(without.inliers, truth)
+        assert r >= rw - 0.005 and p >= pw - 0.005, (r, p, rw, pw)
+
+
+def test_smallest_eigenvector_matches_eigh():
+    """The DLT's inverse iteration from a nearby start gives eigh's eigenvector of the smallest
+    eigenvalue (up to sign), also for an exactly singular normal matrix."""
+    from depthguided_torch.core.robust import _smallest_eigenvector
+
+    g = torch.Generator().manual_seed(3)
+    A = torch.randn(32, 9, 40, generator=g, dtype=torch.float64)
+    v = torch.randn(32, 9, 1, generator=g, dtype=torch.float64)
+    v = v / v.norm(dim=1, keepdim=True)
+    A = A - v @ (v.transpose(1, 2) @ A)  # v spans the null space
+    noisy = A + 1e-3 * torch.randn(A.shape, generator=g, dtype=torch.float64)
+    for M in (A @ A.transpose(1, 2), noisy @ noisy.transpose(1, 2)):
+        start = v[..., 0] + 0.05 * torch.randn(32, 9, generator=g, dtype=torch.float64)
+        got = _smallest_eigenvector(M, start)
+        ref = torch.linalg.eigh(M).eigenvectors[..., 0]
+        ref = ref * torch.sign((ref * got).sum(-1, keepdim=True))
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-9)
+
+
+def test_magsac_terms_equal_loss_and_weight():
+    """The refinement's one-pass MAGSAC++ terms: magsac_weight's weights exactly, magsac_loss's
+    summed loss up to rounding, padding excluded."""
+    from depthguided_torch.core.robust import _System, _magsac_terms, magsac_loss, magsac_weight
+
+    g = torch.Generator().manual_seed(4)
+    src = torch.rand(3, 50, 2, generator=g, dtype=torch.float64) * 100
+    mask = torch.rand(3, 50, generator=g) < 0.8
+    system = _System(src, src, mask)
+    err2 = torch.rand(3, 50, generator=g, dtype=torch.float64) * 300  # beyond 3.64 * 3 px too
+    sigma = torch.full((3, 1), 3.0, dtype=torch.float64)
+    loss, weight = _magsac_terms(system, err2, sigma)
+    assert torch.equal(weight, magsac_weight(err2, sigma) * mask)
+    expected = torch.where(mask, magsac_loss(err2, sigma), 0.0).sum(-1)
+    torch.testing.assert_close(loss, expected, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("method", ["ransac", "magsac++"])
+def test_score_tiers_do_not_change_results(method, monkeypatch):
+    """Scoring a slice's problems in two tiers (by how many hypotheses each kept) gives the
+    same fits as padding every problem to the largest count."""
+    from depthguided_torch.core import robust
+
+    src, dst, mask = _mixed_problems()
+    monkeypatch.setattr(robust, "_GROUP_OVERHEAD", 0)  # split wherever it saves anything
+    tiers = dg.fit_homographies(src, dst, mask, method=method, seed=5)
+    monkeypatch.setattr(robust, "_GROUP_OVERHEAD", 2**62)  # never split
+    one = dg.fit_homographies(src, dst, mask, method=method, seed=5)
+    for name in ("H", "inliers", "weights", "num_iterations"):
+        assert torch.equal(getattr(tiers, name), getattr(one, name)), name

@@ -18,19 +18,26 @@ How it works
    fixed rows of its problem (problems of at least 128 rows); once the best so far (a running
    maximum in hypothesis order) has at least half of those rows as inliers, only hypotheses with
    at least half its pre-test inliers are scored on every row, in one tensor op for the chunk
-   (below that, a 32-row count is too noisy to reject on: every hypothesis is scored). The per-problem adaptive stopping rule for
-   ``confidence`` is evaluated hypothesis by hypothesis (a cumulative maximum; on equal scores
-   the earlier hypothesis and its inlier count), so the result equals that of a sequential
-   RANSAC loop, whatever the chunking. The search runs in a fixed number of rounds for the
-   settings (64 hypotheses, then up to 4x more per round, up to ``max_iters``): at the start of
-   a round one read of every problem's iteration bound plans it on the host (the problems that
-   have not stopped, grouped by how many more hypotheses they need, in power-of-2 classes);
-   inside a round the stop is emulated on the device (a problem ignores its hypotheses after its
-   stop) and one read sizes the scored tensors after the pre-test of all its slices.
+   (below that, a 32-row count is too noisy to reject on: every hypothesis is scored; problems
+   that kept few hypotheses are scored in a tier of their own). The per-problem adaptive
+   stopping rule for ``confidence`` is evaluated hypothesis by hypothesis (a cumulative
+   maximum of the inlier counts; the best: on equal scores the earlier hypothesis), so the
+   result equals that of a sequential RANSAC loop, whatever the chunking. The search runs in a
+   fixed number of rounds for the settings (64 hypotheses, then up to 4x more per round, up to
+   ``max_iters``): at the start of a round one read of every problem's iteration bound plans it
+   on the host (the problems that have not stopped, grouped by how many more hypotheses they
+   need, in power-of-2 classes); inside a round the stop is emulated on the device (a problem
+   ignores its hypotheses after its stop) and one read sizes the scored tensors after the
+   pre-test of all its slices. At the end of every round but the last (fixed hypothesis
+   counts), the best so far of the problems still searching is re-fitted once on its inliers
+   and its inlier count lowers their bound (as LO-RANSAC: a minimal model's count underestimates
+   the inlier ratio, which would about double the hypotheses drawn), then read again.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
-   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
-   reweighted least squares for MAGSAC++; a problem that a further step cannot change (its
+   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
+   iteration from the model being refined): inlier re-fitting for RANSAC and LMedS, the same
+   at 3x and 1.5x the threshold then sigma-consensus++ iteratively reweighted least squares
+   for MAGSAC++; a problem that a further step cannot change (its
    inlier set did not change, or its step was not kept) takes no more steps (the steps run,
    on no problems, once none is left: a fixed number of host reads).
    The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
@@ -40,10 +47,11 @@ same arithmetic) and return normal tensors. The search's error terms of a chunk 
 products on the row-feature windows each residual uses.
 
 Host synchronisations (none per hypothesis, problem or row): one for checking the input and
-one for planning the blocks; per block, one for the first round's pre-test and two per later
-round (the plan, the pre-test), with a number of rounds set by ``max_iters`` alone (four for
-2000, one for LMedS; none for the pre-test below 128 rows); one before each refinement step
-that only the problems it can still change take (RANSAC and LMedS: one, MAGSAC++: three),
+one for planning the blocks; per block, one for the first round's pre-test and three per later
+round (the plan, the plan after the re-fits, the pre-test; LMedS: one round), with a number
+of rounds set by ``max_iters`` alone (four for 2000; none for the pre-test below 128 rows);
+one before each refinement step that only the problems it can still change take (RANSAC and
+LMedS: one, MAGSAC++: two),
 whether or not any are left. So the count is the same for one problem or many, a thousand rows or twenty thousand;
 it grows only with the number of size blocks of a ragged batch (each is fitted on its own).
 """
@@ -61,7 +69,6 @@ from .geometry import (
     _hartley,
     _similarity,
     homography_from_4,
-    project,
     row_sum,
     solve_minimal_planar,
 )
@@ -514,7 +521,8 @@ def _search_block(src, dst, n, **settings):
     first, ties to the earlier hypothesis; -1 where none was good) and hypotheses drawn.
 
     The search runs in rounds whose number depends only on the settings (:func:`_round_caps`),
-    each with two host reads (:func:`_search_round` and the plan), whatever the number of
+    each with three host reads (:func:`_search_round`, the plan and the plan after the
+    checkpoint's re-fits), whatever the number of
     problems, rows or hypotheses: round ``r`` takes every problem that has not stopped up to its
     iteration bound (read at the start of the round), at most ``caps[r]`` hypotheses, in groups
     of problems that need about as many (:func:`_plan_round`). The sequential stop is emulated
@@ -775,7 +783,7 @@ def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, scor
     for MAGSAC++ a bound that never grows); a problem stops at the first hypothesis that
     reaches its bound. Problems that stopped before ignore the slice, and each ignores the
     hypotheses after its stop. Independent of slicing: the same as one hypothesis at a time."""
-    Pa, C = score.shape
+    C = score.shape[1]
     device = score.device
     pick = lambda x: block.pick(x, ids)
     prev, prev_count, stopped = pick(state.best_score), pick(state.best_count), pick(state.stopped)

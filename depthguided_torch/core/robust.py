@@ -1250,6 +1250,10 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=(), repeats=None):
     live = None  # the problems whose next step can change something (None: all)
     factors = tuple(schedule) + (1.0,) * (_REFINE_ITERS if repeats is None else repeats)
     for step, factor in enumerate(factors):
+        if _none_left(live):  # the step's ops skipped; its host read (below) still runs
+            if factor == 1.0 and step + 1 < len(factors):
+                live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
+            continue
         sub, pick = _live_view(system, live)
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
         fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
@@ -1268,6 +1272,13 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=(), repeats=None):
             # rejected) for the problems whose inlier set did not change: nothing would change
             live = _still_live(live, (inl_next != fit_on).any(-1))
     return Hn, err2
+
+
+def _none_left(live) -> bool:
+    """Whether no problem takes the next refinement step (``live`` empty: its size is known on
+    the host, no read): its ops on empty tensors are skipped (their per-op cost is most of a
+    single problem's step)."""
+    return live is not None and live.numel() == 0
 
 
 def _live_view(system, live):
@@ -1323,6 +1334,10 @@ def _sigma_consensus(system, Hn, err2, found, threshold):
     loss, w = _magsac_terms(system, err2, sigma)
     live = None
     for step in range(_IRLS_ITERS):
+        if _none_left(live):  # the step's ops skipped; its host read (below) still runs
+            if step + 1 < _IRLS_ITERS:
+                live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
+            continue
         sub, pick = _live_view(system, live)
         e2, sig = pick(err2), pick(sigma)
         H2, ok = sub.dlt(pick(w), pick(Hn))

@@ -30,8 +30,9 @@ How it works
    ignores its hypotheses after its stop) and one read sizes the scored tensors after the
    pre-test of all its slices. At the end of every round but the last (fixed hypothesis
    counts), the best so far of the problems still searching is re-fitted once on its inliers
-   and its inlier count lowers their bound (as LO-RANSAC: a minimal model's count underestimates
-   the inlier ratio, which would about double the hypotheses drawn), then read again.
+   (at 1.5x the threshold) and its inlier count lowers their bound (as LO-RANSAC: a minimal
+   model's count underestimates the inlier ratio, which would about double the hypotheses
+   drawn), then read again.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
    ``(P, 9, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
@@ -97,8 +98,10 @@ _PRETEST_ROWS = 32
 _LO_CANDIDATES = 1
 #: local optimisation: re-fit on the inliers at these multiples of the threshold, then at 1x
 _LO_SCHEDULE = (3.0, 1.5)
-#: the checkpoints' re-fits (:func:`_lo_checkpoint`), at these multiples of the threshold
-_LO_CHECK_SCHEDULE = (2.0,)
+#: the checkpoints' re-fits (:func:`_lo_checkpoint`), at these multiples of the threshold (2x
+#: inflates some counts of the filter's multi-structure clusters: 0.5 points of precision lost
+#: on Motorcycle)
+_LO_CHECK_SCHEDULE = (1.5,)
 
 
 @dataclass
@@ -593,8 +596,8 @@ def _checkpoints(method: str, max_iters: int) -> frozenset:
 def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: int) -> None:
     """Lower the iteration bound of the problems ``ids`` that have not stopped (all of them have
     evaluated ``done`` hypotheses) with the inlier count of their best minimal model re-fitted
-    once (DLT, float64) on its inliers, as LO-RANSAC updates its stop with the locally optimised
-    model: a minimal model's count underestimates the inlier ratio (its noise), so without
+    once (DLT, float64) on its inliers at ``_LO_CHECK_SCHEDULE`` times the threshold, as
+    LO-RANSAC updates its stop with the locally optimised model: a minimal model's count underestimates the inlier ratio (its noise), so without
     this the search draws about twice the hypotheses the confidence needs. The bound is that of
     the largest count, the re-fit's or any hypothesis's; a problem whose bound is now reached
     stops here. No host reads; the best hypothesis is unchanged."""

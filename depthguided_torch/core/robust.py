@@ -18,19 +18,27 @@ How it works
    fixed rows of its problem (problems of at least 128 rows); once the best so far (a running
    maximum in hypothesis order) has at least half of those rows as inliers, only hypotheses with
    at least half its pre-test inliers are scored on every row, in one tensor op for the chunk
-   (below that, a 32-row count is too noisy to reject on: every hypothesis is scored). The per-problem adaptive stopping rule for
-   ``confidence`` is evaluated hypothesis by hypothesis (a cumulative maximum; on equal scores
-   the earlier hypothesis and its inlier count), so the result equals that of a sequential
-   RANSAC loop, whatever the chunking. The search runs in a fixed number of rounds for the
-   settings (64 hypotheses, then up to 4x more per round, up to ``max_iters``): at the start of
-   a round one read of every problem's iteration bound plans it on the host (the problems that
-   have not stopped, grouped by how many more hypotheses they need, in power-of-2 classes);
-   inside a round the stop is emulated on the device (a problem ignores its hypotheses after its
-   stop) and one read sizes the scored tensors after the pre-test of all its slices.
+   (below that, a 32-row count is too noisy to reject on: every hypothesis is scored; problems
+   that kept few hypotheses are scored in a tier of their own). The per-problem adaptive
+   stopping rule for ``confidence`` is evaluated hypothesis by hypothesis (a cumulative
+   maximum of the inlier counts; the best: on equal scores the earlier hypothesis), so the
+   result equals that of a sequential RANSAC loop, whatever the chunking. The search runs in a
+   fixed number of rounds for the settings (64 hypotheses, then up to 4x more per round, up to
+   ``max_iters``): at the start of a round one read of every problem's iteration bound plans it
+   on the host (the problems that have not stopped, grouped by how many more hypotheses they
+   need, in power-of-2 classes); inside a round the stop is emulated on the device (a problem
+   ignores its hypotheses after its stop) and one read sizes the scored tensors after the
+   pre-test of all its slices. At the end of every round but the last (fixed hypothesis
+   counts), the best so far of the problems still searching is re-fitted once on its inliers
+   (at 1.5x the threshold) and its inlier count lowers their bound (as LO-RANSAC: a minimal
+   model's count underestimates the inlier ratio, which would about double the hypotheses
+   drawn), then read again.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
-   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms): inlier re-fitting for RANSAC and LMedS, sigma-consensus++ iteratively
-   reweighted least squares for MAGSAC++; a problem that a further step cannot change (its
+   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
+   iteration from the model being refined): inlier re-fitting for RANSAC and LMedS, the same
+   at 3x and 1.5x the threshold then sigma-consensus++ iteratively reweighted least squares
+   for MAGSAC++; a problem that a further step cannot change (its
    inlier set did not change, or its step was not kept) takes no more steps (the steps run,
    on no problems, once none is left: a fixed number of host reads).
    The returned ``H`` and ``weights`` are differentiable w.r.t. ``src``/``dst``.
@@ -40,10 +48,11 @@ same arithmetic) and return normal tensors. The search's error terms of a chunk 
 products on the row-feature windows each residual uses.
 
 Host synchronisations (none per hypothesis, problem or row): one for checking the input and
-one for planning the blocks; per block, one for the first round's pre-test and two per later
-round (the plan, the pre-test), with a number of rounds set by ``max_iters`` alone (four for
-2000, one for LMedS; none for the pre-test below 128 rows); one before each refinement step
-that only the problems it can still change take (RANSAC and LMedS: one, MAGSAC++: three),
+one for planning the blocks; per block, one for the first round's pre-test and three per later
+round (the plan, the plan after the re-fits, the pre-test; LMedS: one round), with a number
+of rounds set by ``max_iters`` alone (four for 2000; none for the pre-test below 128 rows);
+one before each refinement step that only the problems it can still change take (RANSAC and
+LMedS: one, MAGSAC++: two),
 whether or not any are left. So the count is the same for one problem or many, a thousand rows or twenty thousand;
 it grows only with the number of size blocks of a ragged batch (each is fitted on its own).
 """
@@ -61,7 +70,6 @@ from .geometry import (
     _hartley,
     _similarity,
     homography_from_4,
-    project,
     row_sum,
     solve_minimal_planar,
 )
@@ -77,6 +85,9 @@ MAGSAC_SIGMA_QUANTILE = 3.64
 _SQRT_PI_2 = math.sqrt(math.pi) / 2.0
 _REFINE_ITERS = 2
 _IRLS_ITERS = 3
+#: MAGSAC++ re-fits at the threshold before sigma-consensus (none: its IRLS at sigma = threshold
+#: does their work; the same quality on the benchmarks and the dump check)
+_MAGSAC_REFINE_ITERS = 0
 _FIRST_CHUNK = 64  # a performance knob only: results do not depend on chunking
 _MAX_CHUNK = 1024
 #: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
@@ -87,6 +98,10 @@ _PRETEST_ROWS = 32
 _LO_CANDIDATES = 1
 #: local optimisation: re-fit on the inliers at these multiples of the threshold, then at 1x
 _LO_SCHEDULE = (3.0, 1.5)
+#: the checkpoints' re-fits (:func:`_lo_checkpoint`), at these multiples of the threshold (2x
+#: inflates some counts of the filter's multi-structure clusters: 0.5 points of precision lost
+#: on Motorcycle)
+_LO_CHECK_SCHEDULE = (1.5,)
 
 
 @dataclass
@@ -386,11 +401,13 @@ def _error_terms(H, feats, den_scale=None):
     return eu.square_().addcmul_(ev, ev), w.square_()
 
 
-def _score_chunk(method, num, den, rows, sigma, n, table):
+def _score_chunk(method, num, den, rows, n, table):
     """Scores (higher is better) and inlier counts ``(Pa, C)`` of a chunk of hypotheses.
 
     ``rows`` ``(Pa, 1, K)`` marks real rows (None: all real). For RANSAC ``den`` already holds
-    the squared threshold (inliers: ``num <= den``); MAGSAC++ counts rows within ``sigma``.
+    the squared threshold (inliers: ``num <= den``); for MAGSAC++ ``den`` is scaled so that
+    ``num / den`` is the loss table's position (:func:`_magsac_table_loss`; inliers: rows
+    within sigma).
     """
     if method == "lmeds":
         e = num / den.clamp_min(1e-24)
@@ -400,25 +417,36 @@ def _score_chunk(method, num, den, rows, sigma, n, table):
         k = torch.minimum((n // 2).clamp_min(4), n - 1)
         med = torch.sort(e, dim=-1).values.gather(-1, k[:, None, None].expand(-1, e.shape[1], 1))[..., 0]
         return -med, torch.zeros_like(med, dtype=torch.long)
-    inl = torch.le(num, den) if method == "ransac" else torch.le(num, den * (sigma * sigma)[:, None, None])
+    if method == "ransac":
+        inl = torch.le(num, den)
+    else:
+        # table positions, in place (the chunk's score tensors are the largest buffers of the
+        # search: every fresh one costs page faults and memory traffic); 0 * inf (sigma_n^2
+        # underflows: threshold far below the coordinates' resolution) -> outlier
+        pos = num.div_(den.clamp_min_(1e-24)).nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(max=_LOSS_TABLE_SIZE)
+        inl = torch.le(pos, _SIGMA_POSITION)
     if rows is not None:
         inl.logical_and_(rows)
     count = inl.sum(-1, dtype=torch.int32).long()
     if method == "ransac":
         return count.to(num.dtype), count
-    return -_magsac_table_loss(num, den, rows, sigma, table), count
+    return -_magsac_table_loss(pos, rows, table), count
 
 
-def _magsac_table_loss(num, den, rows, sigma, table):
-    """Summed MAGSAC++ loss ``(Pa, C)`` (float64, in table units) of squared errors
-    ``num / den`` by table look-up.
+#: table position of an error of sigma (``x = 1 / 2``)
+_SIGMA_POSITION = 0.5 * (_LOSS_TABLE_SIZE - 1) / _K2_HALF
 
-    ``num`` and ``den`` are consumed (overwritten in place): the chunk's score tensors are the
-    largest buffers of the search, and every fresh one costs page faults and memory traffic."""
-    scale = (_LOSS_TABLE_SIZE - 1) / _K2_HALF / (2.0 * sigma * sigma)
-    pos = num.mul_(scale[:, None, None]).div_(den.clamp_min_(1e-24))
-    # 0 * inf (sigma_n^2 underflows: threshold far below the coordinates' resolution) -> outlier
-    pos = pos.nan_to_num_(nan=float(_LOSS_TABLE_SIZE)).clamp_(0, _LOSS_TABLE_SIZE)
+
+def _magsac_den_scale(sigma: torch.Tensor) -> torch.Tensor:
+    """Per-problem scale of the transfer error's ``w`` such that ``num / den`` is the loss
+    table's position ``err^2 / (2 sigma^2) * (size - 1) / (k^2 / 2)`` (one multiply fewer per
+    scored element than scaling ``num``)."""
+    return sigma * math.sqrt(2.0 * _K2_HALF / (_LOSS_TABLE_SIZE - 1))
+
+
+def _magsac_table_loss(pos, rows, table):
+    """Summed MAGSAC++ loss ``(Pa, C)`` (float64, in table units) at table positions ``pos``
+    (in ``[0, size]``) by look-up."""
     index = pos.to(torch.int32)  # truncation, as .long() (which is ten times slower)
     loss = torch.index_select(table, 0, index.view(-1)).view_as(index)
     if rows is not None:
@@ -449,6 +477,9 @@ class _Block:
             self.few_rows = (n < 4 * _PRETEST_ROWS)[:, None]  # too few rows for the pre-test to decide
         self.rows_all = None if all_real else (torch.arange(Kb, device=device)[None, :] < n[:, None])[:, None, :]
         self.thr = thr2.sqrt().clamp_max(torch.finfo(src.dtype).max)  # 0 * inf = nan
+        # the scale of the scored error terms' denominator (see _score_chunk)
+        self.den_scale = self.thr if method == "ransac" else _magsac_den_scale(sigma) if method == "magsac++" else None
+        self.src, self.dst, self.thr2, self.all_real = src, dst, thr2, all_real  # for _lo_checkpoint
         self.table = _magsac_loss_table(device) if method == "magsac++" else None
 
     @staticmethod
@@ -494,24 +525,32 @@ def _search_block(src, dst, n, **settings):
     first, ties to the earlier hypothesis; -1 where none was good) and hypotheses drawn.
 
     The search runs in rounds whose number depends only on the settings (:func:`_round_caps`),
-    each with two host reads (:func:`_search_round` and the plan), whatever the number of
+    each with three host reads (:func:`_search_round`, the plan and the plan after the
+    checkpoint's re-fits), whatever the number of
     problems, rows or hypotheses: round ``r`` takes every problem that has not stopped up to its
     iteration bound (read at the start of the round), at most ``caps[r]`` hypotheses, in groups
     of problems that need about as many (:func:`_plan_round`). The sequential stop is emulated
     on the device (:func:`_emulate_stop`): hypotheses after a problem's stop are evaluated but
-    ignored. RANSAC's bound never grows (the best's inlier count never drops) and LMedS's is
-    fixed; MAGSAC++'s can grow (a model of lower loss may have fewer inliers), so its last round
-    runs to ``max_iters`` (where every problem stops).
+    ignored. The bound never grows (it follows the largest inlier count so far; LMedS's is
+    fixed), so a problem that has not stopped after a round has evaluated all its hypotheses up
+    to the round's cap. At the checkpoints (:func:`_checkpoints`, fixed hypothesis indices) the
+    best so far of those problems is locally optimised and its inlier count lowers the bound
+    (:func:`_lo_checkpoint`): the count of a minimal model underestimates the inlier ratio.
     """
     block = _Block(src, dst, n, **settings)
     state = _SearchState(block)
     caps = _round_caps(block.method, block.lmeds_iters, block.max_iters)
+    checkpoints = _checkpoints(block.method, block.max_iters)
     _search_round(block, state, [(None, 0, caps[0])])
     next_first = [caps[0]] * block.Pb  # host copy: hypotheses evaluated so far per problem
-    for cap in caps[1:]:
+    for done, cap in zip(caps, caps[1:]):
         needs = torch.where(state.stopped, 0, state.need).tolist()  # one host sync per round
-        # MAGSAC++'s last round runs to max_iters: its bound may still grow
-        groups = _plan_round(needs, next_first, cap, block.method == "magsac++" and cap == block.max_iters, block.Kb)
+        if done in checkpoints:  # only the problems still searching; one more host sync
+            live = [p for p, need in enumerate(needs) if need > 0]
+            if live:
+                _lo_checkpoint(block, state, torch.tensor(live, dtype=torch.long, device=n.device), done)
+            needs = torch.where(state.stopped, 0, state.need).tolist()
+        groups = _plan_round(needs, next_first, cap, block.Kb)
         _search_round(block, state, _groups_on_device(groups, block.Pb, n.device))
         for ids, first, count in groups:
             for p in ids:
@@ -536,23 +575,61 @@ def _round_caps(method: str, lmeds_iters: int, max_iters: int) -> List[int]:
     problem evaluates past its stop to ``_ROUND_GROWTH`` times what it drew."""
     if method == "lmeds":  # its bound is fixed: one round
         return [min(lmeds_iters, max_iters)]
+    return _geometric_caps(max_iters)
+
+
+def _geometric_caps(max_iters: int) -> List[int]:
+    """``_FIRST_CHUNK``, then ``_ROUND_GROWTH`` times more each, up to ``max_iters``."""
     caps = [min(_FIRST_CHUNK, max_iters)]
     while caps[-1] < max_iters:
         caps.append(min(caps[-1] * _ROUND_GROWTH, max_iters))
     return caps
 
 
-def _plan_round(needs: List[int], next_first: List[int], cap: int, to_cap: bool, rows: int):
+def _checkpoints(method: str, max_iters: int) -> frozenset:
+    """Hypothesis counts after which the search locally optimises the best so far to lower the
+    iteration bound (:func:`_lo_checkpoint`): the ends of the rounds but the last. A function
+    of the settings only (not of the rounds a search is cut into), so that results do not
+    depend on the rounds; none for LMedS (a fixed number of hypotheses)."""
+    return frozenset() if method == "lmeds" else frozenset(_geometric_caps(max_iters)[:-1])
+
+
+def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: int) -> None:
+    """Lower the iteration bound of the problems ``ids`` that have not stopped (all of them have
+    evaluated ``done`` hypotheses) with the inlier count of their best minimal model re-fitted
+    once (DLT, float64) on its inliers at ``_LO_CHECK_SCHEDULE`` times the threshold, as
+    LO-RANSAC updates its stop with the locally optimised model: a minimal model's count underestimates the inlier ratio (its noise), so without
+    this the search draws about twice the hypotheses the confidence needs. The bound is that of
+    the largest count, the re-fit's or any hypothesis's; a problem whose bound is now reached
+    stops here. No host reads; the best hypothesis is unchanged."""
+    n = block.n[ids]
+    mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
+    system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)
+    rows4 = state.top_idx[ids, 0]
+    Hn, found = system.minimal(rows4, torch.isfinite(state.best_score[ids]) & (rows4[:, 0] >= 0))
+    thr2 = block.thr2[ids, None]
+    err2, best = system.err2(Hn), state.best_count[ids]
+    for factor in _LO_CHECK_SCHEDULE:
+        Hn, ok = system.dlt(system.real(err2 <= (factor * factor) * thr2), Hn)
+        err2 = system.err2(Hn)
+        count = system.real(err2 <= thr2).sum(-1)
+        best = torch.maximum(best, torch.where(ok & found, count, 0))
+    need = _iteration_bound(torch.maximum(best, block.count_floor[ids]), n, block.confidence, block.max_iters)
+    state.best_count[ids], state.need[ids] = best, need
+    state.stopped[ids] = need <= done
+
+
+def _plan_round(needs: List[int], next_first: List[int], cap: int, rows: int):
     """Groups ``(problem ids, first hypothesis, count)`` of the problems still searching (``need``
     > 0; a problem that has not stopped needs more than it evaluated) up to their bound, at most
-    ``cap`` (``to_cap``: up to ``cap``), by the hypotheses they still need in power-of-2 classes
+    ``cap``, by the hypotheses they still need in power-of-2 classes
     (at least ``_MIN_GROUP``, at most to ``cap``). Plain Python on the host (a few entries per
     problem, no tensor ops)."""
     classes = {}
     for p, (need, first) in enumerate(zip(needs, next_first)):
         if need <= 0 or first >= cap:
             continue
-        todo = cap - first if to_cap else min(need, cap) - first
+        todo = min(need, cap) - first
         count = _MIN_GROUP
         while count < todo:
             count *= _CLASS_GROWTH
@@ -597,8 +674,9 @@ def _search_round(block: _Block, state: _SearchState, groups) -> None:
 
     Two passes, so that the round reads the host exactly once (none without the pre-test),
     whatever the number of groups and slices: the pre-test of every slice (which hypotheses are
-    scored on all rows), one read of the largest number kept per slice (the size of the scored
-    tensors), then the scoring and the emulated stop slice by slice in hypothesis order."""
+    scored on all rows), one read of the number kept by every problem of every slice (the sizes
+    of the scored tensors: :func:`_score_tiers`), then the scoring and the emulated stop slice
+    by slice in hypothesis order."""
     slices = []
     for ids, first, count in groups:
         Pa = block.Pb if ids is None else len(ids)
@@ -608,12 +686,40 @@ def _search_round(block: _Block, state: _SearchState, groups) -> None:
         # draws and models are kept for the scoring pass while they fit the memory bound
         budget = [block.chunk_budget]
         drawn = [_pretest_slice(block, state, ids, start, C, budget) for ids, start, C in slices]
-        kept = [most for *_, most in drawn] or [torch.zeros((), dtype=torch.long, device=block.n.device)]
-        sizes = torch.stack(kept).tolist()  # one host sync (also for an empty round: a fixed count)
+        kept = [per_problem for *_, per_problem in drawn] or [torch.zeros(0, dtype=torch.long, device=block.n.device)]
+        counts = torch.cat(kept).tolist()  # one host sync (also for an empty round: a fixed count)
     else:
-        drawn, sizes = [None] * len(slices), [C for _, _, C in slices]
-    for (ids, start, C), pre, S in zip(slices, drawn, sizes):
-        _score_slice(block, state, ids, start, C, pre, S)
+        drawn, counts = [None] * len(slices), []
+    for (ids, start, C), pre in zip(slices, drawn):
+        if pre is None:
+            _score_slice(block, state, ids, start, C, None, C)
+            continue
+        Pa = pre[1].shape[0]
+        mine, counts = counts[:Pa], counts[Pa:]
+        for part, S in _score_tiers(mine, block.Kb):
+            if part is None:  # every problem of the slice
+                _score_slice(block, state, ids, start, C, pre, S)
+                continue
+            at = torch.tensor(part, dtype=torch.long, device=block.n.device)
+            draws, keep, _ = pre
+            draws = None if draws is None else tuple(t[at] for t in draws)
+            _score_slice(block, state, at if ids is None else ids[at], start, C, (draws, keep[at], None), S)
+
+
+def _score_tiers(counts: List[int], rows: int):
+    """The problems of a slice in at most two tiers ``(positions or None for all, S)``, each
+    scored on the most hypotheses one of its problems kept (``S``): the problems that kept few
+    are not padded to the largest count when that saves more than ``_GROUP_OVERHEAD`` scored
+    elements (a tier's own ops cost about that). Plain Python on the host; results do not
+    depend on the tiers (problems are independent)."""
+    if not counts:
+        return []
+    order = sorted(range(len(counts)), key=counts.__getitem__)
+    most = counts[order[-1]]
+    saved, split = max(((most - counts[order[i - 1]]) * i, i) for i in range(1, len(counts) + 1))
+    if saved * rows < _GROUP_OVERHEAD or split == len(counts):
+        return [(None, most)]
+    return [(sorted(order[:split]), counts[order[split - 1]]), (sorted(order[split:]), most)]
 
 
 def _draw(block: _Block, ids, first: int, count: int):
@@ -630,7 +736,7 @@ def _pretest_slice(block: _Block, state: _SearchState, ids, first: int, C: int, 
     the subset inliers of the best so far (a running maximum in hypothesis order, so slicing
     does not matter) are scored on all rows; problems with few rows score every hypothesis.
     Returns the draws (None where they would not fit ``budget``: redrawn when scored), which
-    hypotheses are kept and the largest number kept by a problem (a device scalar)."""
+    hypotheses are kept and the number kept by each problem (on the device)."""
     idx, Hc, good = _draw(block, ids, first, C)
     pn, pd = _error_terms(Hc, block.pick(block.feats_sub, ids), den_scale=block.pick(block.thr, ids))
     pc = torch.where(good, torch.le(pn, pd).sum(-1, dtype=torch.int32), -1)
@@ -641,7 +747,7 @@ def _pretest_slice(block: _Block, state: _SearchState, ids, first: int, C: int, 
     state.put("best_pc", ids, run_pc[:, -1])
     budget[0] -= idx.shape[0] * C * 13  # samples and models: 13 numbers per hypothesis
     draws = (idx, Hc, good) if budget[0] >= 0 else None
-    return draws, keep, keep.sum(1).max()
+    return draws, keep, keep.sum(1)
 
 
 def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pre, S: int) -> None:
@@ -660,11 +766,11 @@ def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pr
     else:
         at = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :max(S, 1)]  # kept first
         Hs = Hc.gather(1, at[..., None, None].expand(-1, -1, 3, 3))
-    # RANSAC compares num <= den directly: the threshold scales den inside the product
-    thr = block.pick(block.thr, ids)
-    num, den = _error_terms(Hs, block.pick(block.feats, ids), den_scale=thr if block.method == "ransac" else None)
-    score, count = _score_chunk(block.method, num, den, block.pick(block.rows_all, ids), block.pick(block.sigma, ids),
-                                block.pick(block.n, ids), block.table)
+    # RANSAC compares num <= den directly (the threshold scales den inside the product), MAGSAC++
+    # looks num / den up in its loss table (den scaled to table positions)
+    num, den = _error_terms(Hs, block.pick(block.feats, ids), den_scale=block.pick(block.den_scale, ids))
+    score, count = _score_chunk(block.method, num, den, block.pick(block.rows_all, ids), block.pick(block.n, ids),
+                                block.table)
     if at is not None:
         score = torch.full((Pa, C), -float("inf"), dtype=score.dtype, device=score.device).scatter(1, at, score)
         count = torch.zeros((Pa, C), dtype=count.dtype, device=count.device).scatter(1, at, count)
@@ -673,29 +779,20 @@ def _score_slice(block: _Block, state: _SearchState, ids, first: int, C: int, pr
     _emulate_stop(block, state, ids, first, idx, score, count)
 
 
-def _running_best_index(values: torch.Tensor) -> torch.Tensor:
-    """Index ``(Pa, 1 + C)`` of the first entry that attains the running maximum of each row
-    (``torch.cummax`` gives the last one on ties): the index of the last strict rise."""
-    run = torch.cummax(values, dim=1).values
-    rise = values[:, 1:] > run[:, :-1]
-    at = torch.arange(1, values.shape[1], device=values.device)
-    last_rise = torch.cummax(torch.where(rise, at, 0), dim=1).values
-    return torch.cat([torch.zeros_like(last_rise[:, :1]), last_rise], dim=1)
-
-
 def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, score, count) -> None:
     """The sequential RANSAC loop over hypotheses ``first .. first + C - 1`` of the problems
     ``ids``, from their state: after every hypothesis the running best (earlier hypothesis on
-    ties, its inlier count) and the iteration bound; a problem stops at the first hypothesis
-    that reaches its bound. Problems that stopped before ignore the slice, and each ignores the
+    ties) and the iteration bound of the largest inlier count so far (of any hypothesis, or of
+    a local optimisation at a checkpoint: :func:`_lo_checkpoint`; for RANSAC the best's count,
+    for MAGSAC++ a bound that never grows); a problem stops at the first hypothesis that
+    reaches its bound. Problems that stopped before ignore the slice, and each ignores the
     hypotheses after its stop. Independent of slicing: the same as one hypothesis at a time."""
-    Pa, C = score.shape
+    C = score.shape[1]
     device = score.device
     pick = lambda x: block.pick(x, ids)
     prev, prev_count, stopped = pick(state.best_score), pick(state.best_count), pick(state.stopped)
     score = torch.where(stopped[:, None], -float("inf"), score)
-    run_arg = _running_best_index(torch.cat([prev[:, None], score], dim=1))
-    run_count = torch.cat([prev_count[:, None], count], dim=1).gather(1, run_arg)[:, 1:]
+    run_count = torch.cummax(torch.cat([prev_count[:, None], count], dim=1), dim=1).values[:, 1:]
     offsets = torch.arange(C, device=device)
     if block.method == "lmeds":
         need = torch.full_like(run_count, block.lmeds_iters)
@@ -710,7 +807,7 @@ def _emulate_stop(block: _Block, state: _SearchState, ids, first: int, idx, scor
     cand = masked.gather(1, j[:, None])[:, 0]
     better = cand > prev
     state.put("best_score", ids, torch.where(better, cand, prev))
-    state.put("best_count", ids, torch.where(better, count.gather(1, j[:, None])[:, 0], prev_count))
+    state.put("best_count", ids, torch.where(stopped, prev_count, run_count.gather(1, stop_at[:, None])[:, 0]))
     if _LO_CANDIDATES == 1:  # the best so far, just found: no merge needed (top_score is best_score)
         best_idx = idx.gather(1, j[:, None, None].expand(-1, 1, 4))
         state.put("top_idx", ids, torch.where(better[:, None, None], best_idx, pick(state.top_idx)))
@@ -971,22 +1068,29 @@ class _System:
     residuals are evaluated in normalised coordinates (returned in pixel units). Differentiable
     w.r.t. ``src`` and ``dst``."""
 
-    def __init__(self, src, dst, mask, padded=True):
+    def __init__(self, src, dst, mask, padded=True, normalise=True):
         f64 = torch.float64
         P = src.shape[0]
         self.mask = mask
         self.padded = padded  # False: every row is real (``mask`` all True)
-        # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
-        weights = mask.to(f64) if padded else None
-        both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
-        self.s, self.d = both[:P], both[P:]
-        self.cd, self.sd = centre[P:], scale[P:]
-        self.Ts = _similarity(centre[:P], scale[:P])
-        self.inv_sd = (1.0 / self.sd)[:, None, None]
+        self.real_weight = mask.to(torch.float64) if padded else None  # (a product is faster than a where)
+        if normalise:
+            # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
+            weights = mask.to(f64) if padded else None
+            both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
+            self.s, self.d = both[:P], both[P:]
+            self.cd, self.sd = centre[P:], scale[P:]
+            self.Ts = _similarity(centre[:P], scale[:P])
+            self.inv_sd = (1.0 / self.sd)[:, None]
+        else:  # coordinates normalised already (the search's): errors in their units, no pixel()
+            self.s, self.d = src.to(f64), dst.to(f64)
+            self.cd = self.sd = self.Ts = None
+            self.inv_sd = torch.ones((P, 1), dtype=f64, device=src.device)
         x, y = self.s.unbind(-1)
         u, v = self.d.unbind(-1)
         xy = x * y
         one = torch.ones_like(x)
+        self.hom, self.dst_planar = torch.stack([x, y, one], dim=1), torch.stack([u, v], dim=1)  # for err2
         self.qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
@@ -994,8 +1098,9 @@ class _System:
     def subset(self, ids):
         """The view of problems ``ids`` only (for refinement steps that only some need)."""
         sub = object.__new__(_System)
-        for name in ("mask", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult"):
-            setattr(sub, name, getattr(self, name)[ids])
+        for name in ("mask", "real_weight", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult", "hom", "dst_planar"):
+            value = getattr(self, name)
+            setattr(sub, name, None if value is None else value[ids])
         sub.padded = self.padded
         return sub
 
@@ -1003,25 +1108,33 @@ class _System:
         """``rows & mask`` (bool ``(P, K)``), skipped without padding."""
         return rows & self.mask if self.padded else rows
 
-    def dlt(self, w):
-        """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``."""
+    def dlt(self, w, start):
+        """Weighted DLT ``(P, K)`` weights -> normalised ``Hn (P, 3, 3)`` and ``ok (P,)``: the
+        unit eigenvector of the normal matrix's smallest eigenvalue, by inverse iteration from
+        the normalised model ``start (P, 3, 3)`` (the model being refined: close to it)."""
         P = w.shape[0]
         # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
         # product with precomputed (P, 36, K) terms)
         S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 36)
         M = (S @ _m_map(S)).view(P, 9, 9)
-        # coordinates whose squares overflow float64 give 0 * inf = nan: eigh would raise
+        # coordinates whose squares overflow float64 give 0 * inf = nan
         finite = torch.isfinite(M).all(dim=(-1, -2))
         M = torch.where(finite[:, None, None], M, _eye9(M))
-        _, vecs = torch.linalg.eigh(M)  # of a finite symmetric matrix: finite (or it raises)
-        Hn = vecs[..., 0].reshape(P, 3, 3)
-        ok = ((w if w.dtype == torch.bool else w > 0).sum(-1) >= 4) & finite
+        Hn = _smallest_eigenvector(M, start.reshape(P, 9)).reshape(P, 3, 3)
+        ok = ((w if w.dtype == torch.bool else w > 0).sum(-1) >= 4) & finite & torch.isfinite(Hn).all(dim=(-1, -2))
         return Hn, ok
 
     def err2(self, Hn):
         """Squared transfer errors ``(P, K)`` in pixels of normalised models."""
-        diff = (project(Hn, self.s) - self.d) * self.inv_sd
-        return diff[..., 0].square() + diff[..., 1].square()  # (a sum over the last dim is slower)
+        # project() on planar homogeneous coordinates (one (P, 3, 3) @ (P, 3, K) product with
+        # contiguous rows, instead of a (P, K, 2) @ (P, 2, 3) product and an add) with a
+        # sign-keeping guard |w| >= 1e-12 (a torch.where on a bool mask costs more than the
+        # rest on CPU)
+        uvw = Hn @ self.hom
+        w = uvw[:, 2:]
+        w = torch.copysign(w.abs().clamp_min(1e-12), w)
+        diff = (uvw[:, :2] / w - self.dst_planar) * self.inv_sd[:, :, None]
+        return torch.addcmul(diff[:, 0].square(), diff[:, 1], diff[:, 1])
 
     def minimal(self, rows4, found):
         """Normalised models of 4-row samples ``(P, 4)`` and which are usable."""
@@ -1035,6 +1148,29 @@ class _System:
     def pixel(self, Hn):
         """``Td^-1 @ Hn @ Ts`` in pixel units (``H[2, 2] = 1`` where possible)."""
         return _denormalize(Hn, self.Ts, self.cd, self.sd)
+
+
+#: inverse iterations of :func:`_smallest_eigenvector`
+_INVERSE_ITERS = 3
+#: its shift, relative to the trace: keeps the factorisation of a singular (exact-data) normal
+#: matrix definite, while a step still shrinks the other directions by ``lambda_2 / shift``
+_INVERSE_SHIFT = 1e-10
+
+
+def _smallest_eigenvector(M: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    """Unit eigenvector ``(P, 9)`` of the smallest eigenvalue of symmetric positive
+    semi-definite ``M (P, 9, 9)``, by ``_INVERSE_ITERS`` steps of inverse iteration from
+    ``start (P, 9)`` on one Cholesky factor of ``M + shift I``: each step shrinks the error by
+    ``lambda_1 / lambda_2``, tiny for a DLT normal matrix near its model (the noise over the
+    coordinates' extent), so a few steps from the model being refined converge. A tenth of
+    the time of ``torch.linalg.eigh``, which computes all nine; differentiable. Non-finite
+    where the factorisation fails."""
+    shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
+    L, _ = torch.linalg.cholesky_ex(M + shift[:, None, None] * _eye9(M))
+    x = start[..., None]
+    for _ in range(_INVERSE_ITERS):  # normalised once (each step scales by at most 1 / shift)
+        x = torch.cholesky_solve(x, L)
+    return (x / torch.linalg.vector_norm(x, dim=1, keepdim=True))[..., 0]
 
 
 def _m_map_cpu() -> torch.Tensor:
@@ -1085,7 +1221,7 @@ def _refine(method, system, Hn, found, threshold, n, need_quality=False):
     f64 = err2.dtype
     if method == "magsac++":
         t2 = _const(threshold, P, f64, err2.device).square()
-        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE)  # local optimisation
+        Hn, err2 = _refit_inliers(system, Hn, err2, found, t2, schedule=_LO_SCHEDULE, repeats=_MAGSAC_REFINE_ITERS)
         Hn, thr2, loss, err2 = _sigma_consensus(system, Hn, err2, found, threshold)
         return Hn, thr2, (-loss if need_quality else None), err2
     if method == "lmeds":
@@ -1133,7 +1269,7 @@ def _lmeds_threshold_sq(err2, mask, n):
     return torch.where(torch.isfinite(sigma), sigma, torch.zeros_like(sigma)) ** 2
 
 
-def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
+def _refit_inliers(system, Hn, err2, found, thr2, schedule=(), repeats=None):
     """Local optimisation: re-fit on the inliers at each multiple of the threshold in
     ``schedule``, then up to ``_REFINE_ITERS`` times at the threshold itself, keeping a step only
     if the number of inliers at the threshold does not drop. Returns ``Hn`` and its squared errors.
@@ -1145,12 +1281,16 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
     inl = system.real(err2 <= t2)
     cnt = inl.sum(-1)
     live = None  # the problems whose next step can change something (None: all)
-    factors = tuple(schedule) + (1.0,) * _REFINE_ITERS
+    factors = tuple(schedule) + (1.0,) * (_REFINE_ITERS if repeats is None else repeats)
     for step, factor in enumerate(factors):
+        if _none_left(live):  # the step's ops skipped; its host read (below) still runs
+            if factor == 1.0 and step + 1 < len(factors):
+                live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
+            continue
         sub, pick = _live_view(system, live)
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
         fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
-        H2, ok = sub.dlt(fit_on)
+        H2, ok = sub.dlt(fit_on, pick(Hn))
         err2_new = sub.err2(H2)
         inl2 = sub.real(err2_new <= pick(t2))
         cnt2 = inl2.sum(-1)
@@ -1165,6 +1305,13 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=()):
             # rejected) for the problems whose inlier set did not change: nothing would change
             live = _still_live(live, (inl_next != fit_on).any(-1))
     return Hn, err2
+
+
+def _none_left(live) -> bool:
+    """Whether no problem takes the next refinement step (``live`` empty: its size is known on
+    the host, no read): its ops on empty tensors are skipped (their per-op cost is most of a
+    single problem's step)."""
+    return live is not None and live.numel() == 0
 
 
 def _live_view(system, live):
@@ -1189,33 +1336,52 @@ def _still_live(live, again):
     return ids if live is None else live[ids]
 
 
+def _magsac_terms(system, err2, sigma):
+    """The summed MAGSAC++ loss ``(P,)`` of squared errors ``err2 (P, K)`` (real rows; the
+    errors detached: it only decides which steps are kept) and their weights ``(P, K)`` (0 on
+    padding): :func:`magsac_loss` and :func:`magsac_weight` sharing one ``sqrt``, ``exp`` and
+    ``erfc``, and without element-wise selections (``torch.where`` on a bool mask costs ten
+    float ops on CPU): beyond ``k sigma`` the clamped ``x`` gives ``Gamma(3/2, x) = Gamma(3/2,
+    k^2 / 2)`` exactly, so the weight is 0 there and the loss the outlier loss (up to
+    rounding). The same weights; the loss uses ``erf = 1 - erfc``."""
+    s2 = sigma * sigma
+    x = (err2 / (2.0 * sigma * sigma)).clamp(1e-12, _K2_HALF)  # as magsac_weight: the same weights
+    r = x.sqrt()
+    re = r * torch.exp(-x)
+    erfc = torch.erfc(r)
+    upper = re + _SQRT_PI_2 * erfc  # Gamma(3/2, x)
+    weight = ((upper - _UPPER_K) / _WEIGHT_MAX).clamp(0.0, 1.0)
+    with torch.no_grad():
+        lower = 1.5 * (_SQRT_PI_2 * (1.0 - erfc) - re) - x * re  # gamma(5/2, x)
+        loss = s2 / 2.0 * lower + err2 / 4.0 * (upper - _UPPER_K).clamp_min(0.0)
+        loss = row_sum(loss * system.real_weight if system.padded else loss)
+    return loss, (weight * system.real_weight if system.padded else weight)
+
+
 def _sigma_consensus(system, Hn, err2, found, threshold):
     """Sigma-consensus++: IRLS with MAGSAC++ weights, keeping a step only if the loss drops.
     A problem whose step was not kept would take the same step again: only the others go on
     (one host sync before every step but the first, whatever the data). ``err2``: squared errors of ``Hn``; returns
     ``Hn``, ``sigma^2``, the loss and the errors."""
     sigma = _const(threshold, err2.shape[0], err2.dtype, err2.device)[:, None]
-    zero = torch.zeros((), dtype=err2.dtype, device=err2.device)
-
-    def total_loss(sub, e2, sig):
-        loss = magsac_loss(e2, sig)
-        return row_sum(torch.where(sub.mask, loss, zero) if sub.padded else loss)
-
-    loss = total_loss(system, err2.detach(), sigma)
+    loss, w = _magsac_terms(system, err2, sigma)
     live = None
     for step in range(_IRLS_ITERS):
+        if _none_left(live):  # the step's ops skipped; its host read (below) still runs
+            if step + 1 < _IRLS_ITERS:
+                live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
+            continue
         sub, pick = _live_view(system, live)
         e2, sig = pick(err2), pick(sigma)
-        w = magsac_weight(e2, sig)
-        w = w * sub.mask if sub.padded else w
-        H2, ok = sub.dlt(w)
+        H2, ok = sub.dlt(pick(w), pick(Hn))
         err2_new = sub.err2(H2)
-        loss2 = total_loss(sub, err2_new.detach(), sig)
+        loss2, w2 = _magsac_terms(sub, err2_new, sig)
         loss_now = pick(loss)
         better = ok & pick(found) & (loss2 < loss_now)
         Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
         err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
         loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
+        w = _put_live(w, live, torch.where(better[:, None], w2, pick(w)))
         if step + 1 < _IRLS_ITERS:
             live = _still_live(live, better)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

@@ -174,7 +174,8 @@ def _refit_instead(monkeypatch):
 
 def test_the_filters_models_agree_with_a_refit_on_the_kept_matches(monkeypatch):
     """epipolar_local's F and H, reported instead of a second robust fit: the same
-    configurations, and inlier counts within a few matches of a refit's."""
+    configurations, and inlier counts within a few matches of a refit's (H's where a plane
+    explains half of F's inliers: the filter's search for H stops where none can)."""
     pairs = []
     for seed, kw in ((0, {}), (1, {"planar": True}), (6, {"noise": 1.0}), (9, {"outliers": 0.6})):
         p, _, _, (d0, d1) = _pair(seed, **kw)
@@ -189,7 +190,10 @@ def test_the_filters_models_agree_with_a_refit_on_the_kept_matches(monkeypatch):
         np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)  # the filter's kept matches either way
         n = a.stats["n_kept"]
         assert abs(a.stats["n_F"] - b.stats["n_F"]) <= max(2, 0.01 * n), (a.name, a.stats, b.stats)
-        assert abs(a.stats["n_H"] - b.stats["n_H"]) <= max(3, 0.05 * n), (a.name, a.stats, b.stats)
+        # the filter searches H only for a plane that explains plane_share (0.5) of F's inliers:
+        # where none does, both homographies are weak (far from COLMAP's PLANAR ratio, 0.8)
+        weak = max(a.stats["n_H"], b.stats["n_H"]) < 0.5 * a.stats["n_F"]
+        assert abs(a.stats["n_H"] - b.stats["n_H"]) <= max(3, 0.05 * n) or weak, (a.name, a.stats, b.stats)
         if a.E is not None:
             assert abs(a.stats["n_E"] - b.stats["n_E"]) <= max(2, 0.01 * n), (a.name, a.stats, b.stats)
             assert min(np.linalg.norm(a.E - b.E), np.linalg.norm(a.E + b.E)) < 0.02

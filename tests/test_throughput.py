@@ -152,7 +152,7 @@ def _pad(pairs):
 def test_ragged_batch_equals_one_call_per_pair(method):
     pairs = [stereo_pair(n, seed=i) for i, n in enumerate((120, 900, 40, 350, 7))]
     padded, mask = _pad(pairs)
-    kw = dict(strategy="epipolar_local", method=method, seed=0)
+    kw = {"strategy": "epipolar_local", "method": method, "seed": 0}
     both = dg.depth_guided_filter(padded["kpts0"], padded["kpts1"], mask=mask, point_depth0=padded["depth0"],
                                   point_depth1=padded["depth1"], **kw)
     for b, p in enumerate(pairs):
@@ -178,7 +178,7 @@ def test_fundamental_blocks_equal_one_problem_each():
 # ----------------------------------------------------------------------------- return_clusters
 def test_return_clusters_off_gives_shaped_empty_cluster_fields():
     s = two_plane_scene(seed=2)
-    kw = dict(depth0=s["depth0"], depth1=s["depth1"], seed=0, method="magsac++", strategy="epipolar_local")
+    kw = {"depth0": s["depth0"], "depth1": s["depth1"], "seed": 0, "method": "magsac++", "strategy": "epipolar_local"}
     off = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw)
     on = dg.depth_guided_filter(s["kpts0"], s["kpts1"], return_clusters=True, **kw)
     paper = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **{**kw, "strategy": "paper"})

@@ -337,7 +337,12 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
     bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
     everyone = torch.arange(P, device=device)
-    pix = lambda Fn: (lambda Fp: Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None])(to_pixels(Fn[:, None], everyone)[:, 0])
+
+    def pix(Fn):
+        """A normalised model in pixel units, unit Frobenius norm."""
+        Fp = to_pixels(Fn[:, None], everyone)[:, 0]
+        return Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None]
+
     A = _design(s, d)  # the 8-point system of all rows (local optimisation, refit)
     with torch.no_grad():
         # round 1: the first chunk of every problem (a block's problems all have 8 rows or more)

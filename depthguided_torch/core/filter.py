@@ -27,10 +27,10 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import nn
 
+from .check import InvalidInputError, check_choice, check_positive, describe
 from .clustering import ClusterPack, dbscan_labels, pack_clusters
 from .lifting import as_depth_batch, depth_range_of_maps, lift_points, normalize_depth, sample_depth
 from .robust import METHODS, fit_homographies
-from .check import InvalidInputError, check_choice, check_positive, describe
 
 __all__ = ["STRATEGIES", "FilterResult", "DepthGuidedFilter", "depth_guided_filter", "default_conf"]
 

@@ -65,6 +65,7 @@ from typing import List, Optional, Tuple, Union
 
 import torch
 
+from .check import InvalidInputError, check_choice, check_positive, check_same_device, describe
 from .geometry import (
     _denormalize,
     _hartley,
@@ -73,7 +74,6 @@ from .geometry import (
     row_sum,
     solve_minimal_planar,
 )
-from .check import InvalidInputError, check_choice, check_positive, check_same_device, describe
 
 __all__ = ["HomographyFit", "fit_homographies", "METHODS", "magsac_weight", "magsac_loss"]
 

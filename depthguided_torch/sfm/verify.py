@@ -190,8 +190,9 @@ def _project_essential(E: torch.Tensor) -> torch.Tensor:
 def _linear_8pt(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted linear 8-point fit of ``x1n^T M x0n = 0`` on points ``(P, K, 2)`` -> ``M (P, 3, 3)``
     (unit norm, no rank constraint)."""
-    u0, v0, u1, v1 = x0n[..., 0], x0n[..., 1], x1n[..., 0], x1n[..., 1]
-    A = torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1)
+    from ..core.epipolar import _design
+
+    A = _design(x0n, x1n).to(x0n.dtype)
     M = (A * w[..., None]).transpose(-1, -2) @ A
     _, vecs = torch.linalg.eigh(M)
     return vecs[..., 0].reshape(-1, 3, 3)
@@ -208,7 +209,7 @@ def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
     points (rank 2 enforced); per pair the polished F replaces F where it has more inliers among
     the kept matches (Sampson distance <= threshold) and F had 8 inliers at least. Returns F
     and its inliers."""
-    from ..core.epipolar import sampson_distance_sq
+    from ..core.epipolar import _design, _eight_point, sampson_distance_sq
 
     w = inliers.to(x0.dtype)
     n = w.sum(-1).clamp_min(1)[:, None]
@@ -224,9 +225,7 @@ def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
         return (x - c[:, None]) * s[:, None], T
 
     (y0, T0), (y1, T1) = normaliser(x0), normaliser(x1)
-    U, S, Vh = torch.linalg.svd(_linear_8pt(y0, y1, w))
-    Fn = (U * torch.stack([S[:, 0], S[:, 1], torch.zeros_like(S[:, 2])], -1)[:, None, :]) @ Vh
-    F2 = T1.transpose(-1, -2) @ Fn @ T0
+    F2 = T1.transpose(-1, -2) @ _eight_point(_design(y0, y1), w).to(x0.dtype) @ T0  # the filter's 8-point solve
     in2 = (sampson_distance_sq(F2, x0, x1) <= thr2) & kept
     better = (in2.sum(-1) > inliers.sum(-1)) & (inliers.sum(-1) >= 8) & torch.isfinite(F2).flatten(1).all(-1)
     return torch.where(better[:, None, None], F2, F), torch.where(better[:, None], in2, inliers)

@@ -98,6 +98,37 @@ def test_compare_plain_equals_a_plain_fit_on_the_same_neighbours():
         assert torch.equal(getattr(both, name), getattr(alone, name)), name
 
 
+def test_compare_plain_on_a_subset_of_the_queries(monkeypatch):
+    """A ``(B, N)`` ``compare_plain`` fits the plain model on those queries only: their
+    ``plain_err`` equals the full comparison's (also across slices), ``inf`` elsewhere, and the
+    depth model's fields stay as without it."""
+    k0, k1, d, mask = _scene(seed=2)
+    feats, xyd = torch.cat([k0, 5 * d], -1), torch.cat([k0, d], -1)
+    some = mask & (torch.arange(mask.shape[1]) % 3 == 1)
+    some[1] = False  # a problem with none compared
+    monkeypatch.setattr(consistency, "_LOCAL_ELEMENTS", 12 * 37)
+    full = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=xyd, queries=mask, compare_plain=True)
+    part = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=xyd, queries=mask, compare_plain=some)
+    assert torch.equal(part.plain_err[some], full.plain_err[some])
+    assert torch.isinf(part.plain_err[~some]).all() and torch.isfinite(part.plain_err[some]).all()
+    for name in ("err", "spread", "enough", "radius", "neighbours", "err_sq"):
+        assert torch.equal(getattr(part, name), getattr(full, name)), name
+    nothing = local_affine_residuals(k0, k1, mask, feats, k=12, regress_on=xyd, queries=mask, compare_plain=torch.zeros_like(mask))
+    assert nothing.plain_err.shape == mask.shape and torch.isinf(nothing.plain_err).all()
+
+
+def test_evenly_spaced_sample_keeps_small_rows_whole():
+    from depthguided_torch.core.filter import _evenly_spaced
+
+    where = torch.zeros(3, 50, dtype=torch.bool)
+    where[0, ::2] = True  # 25
+    where[1, :] = True  # 50
+    got = _evenly_spaced(where, 25)
+    assert torch.equal(got[0], where[0]) and not got[2].any()
+    assert got[1].sum() == 25 and torch.equal(got[1].nonzero().flatten(), torch.arange(0, 50, 2))
+    assert (got <= where).all() and (_evenly_spaced(where, 7).sum(-1) <= 7).all()
+
+
 def test_sliced_fundamental_scoring_equals_one_pass(monkeypatch):
     k0, k1, _, mask = _scene(B=5, N=400, seed=1)
     whole = epipolar.fit_fundamentals(k0.float(), k1.float(), mask, threshold=1.5, seed=3)

@@ -12,7 +12,7 @@ the motion of its neighbours.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Union
 
 import numpy as np
 import torch
@@ -34,8 +34,9 @@ class LocalResiduals(NamedTuple):
         neighbours: ``(B, N, k)`` long, the neighbours' indices (pass them back as
             ``neighbours=`` to fit another local model on the same neighbourhoods).
         err_sq: ``err`` squared, summed axis by axis (smooth at 0, for gradients).
-        plain_err: with ``compare_plain=True``, ``err`` of a plain affine map in ``kpts0`` fitted
-            on the same neighbours the same way (what the ``regress_on`` terms gain); else None.
+        plain_err: with ``compare_plain``, ``err`` of a plain affine map in ``kpts0`` fitted
+            on the same neighbours the same way (what the ``regress_on`` terms gain; ``inf``
+            outside the queries compared); else None.
     """
 
     err: torch.Tensor
@@ -193,7 +194,7 @@ def _knn_few(points, valid, k, queries):
 
 #: extra neighbours asked of the k-d tree beyond ``k + 1`` (the query itself may be one): room
 #: for ties and rounding at the ``k``-th distance before a query needs the exact fallback
-_TREE_SLACK = 4
+_TREE_SLACK = 1
 
 
 def _knn_tree(points, valid, k, queries, budget):
@@ -536,7 +537,7 @@ def local_affine_residuals(
     regress_on: Optional[torch.Tensor] = None,
     neighbours: Optional[torch.Tensor] = None,
     queries: Optional[torch.Tensor] = None,
-    compare_plain: bool = False,
+    compare_plain: Union[bool, torch.Tensor] = False,
 ) -> LocalResiduals:
     """Transfer error of every match to the local motion of its neighbours.
 
@@ -548,7 +549,9 @@ def local_affine_residuals(
     ``(B, N)`` bool: the matches to judge (default all); the others get ``err = inf``,
     ``spread = radius = 0``, ``enough = False`` and neighbour index 0, at no cost.
     ``compare_plain=True`` also fits the plain affine map in ``kpts0`` on the same
-    neighbourhoods (``plain_err``), sharing the neighbour search and gathers.
+    neighbourhoods (``plain_err``), sharing the neighbour search; a ``(B, N)`` bool tensor
+    fits it on those queries only (``plain_err = inf`` elsewhere): enough for a statistic over
+    the pair, at a fraction of the cost.
 
     Returns:
         :class:`LocalResiduals`.
@@ -563,11 +566,18 @@ def local_affine_residuals(
     nn = knn_indices(feats, candidates, k, queries=queries) if neighbours is None else neighbours  # (B, N, k)
     kk = nn.shape[-1]
     qb, qi = torch.nonzero(queries, as_tuple=True)  # the rows to judge, flat
+    if isinstance(compare_plain, torch.Tensor):  # the compared queries first: they fill the first slices
+        compared = _take(compare_plain, qb, qi)
+        order = torch.argsort((~compared).to(torch.int8), stable=True)
+        qb, qi = qb[order], qi[order]
+        n_plain = int(compared.sum())  # one host read
+    else:
+        n_plain = len(qb) if compare_plain else 0
     nq = _take(nn, qb, qi)  # (Q, k)
 
-    def fit_rows(qb, qi, nq):
-        """err, spread, enough, radius, err_sq (and the plain model's err) of the queries
-        ``(qb, qi)`` with neighbours ``nq``."""
+    def fit_rows(qb, qi, nq, plain):
+        """err, spread, enough, radius, err_sq (and, with ``plain``, the plain model's err) of
+        the queries ``(qb, qi)`` with neighbours ``nq``."""
 
         def gather(t):
             return _take(t, qb, nq)  # (Q, k, C)
@@ -581,23 +591,31 @@ def local_affine_residuals(
         err_q = diff.norm(dim=-1)
         spread_q = _kept_median(res, w) if kk else err_q.new_zeros(len(qb))
         out = [err_q, spread_q, w.sum(-1) >= 4, radius, diff.square().sum(-1)]
-        if compare_plain:
+        if plain:
             out.append(_local_fit(gather(x0) - _take(x0, qb, qi)[:, None, :], n1, nvalid, x1_q)[0].norm(dim=-1))
         return out
 
     # on the CPU, the queries in slices of about _LOCAL_ELEMENTS (query, neighbour) rows:
-    # cache-sized temporaries; every query's numbers are its own either way
+    # cache-sized temporaries; every query's numbers are its own either way. The plain model is
+    # fitted in the slices that hold compared queries.
     step = max(1, _LOCAL_ELEMENTS // max(kk, 1)) if device.type == "cpu" else max(len(qb), 1)
-    parts = [fit_rows(qb[a : a + step], qi[a : a + step], nq[a : a + step]) for a in range(0, max(len(qb), 1), step)]
-    cols = parts[0] if len(parts) == 1 else [torch.cat(list(c)) for c in zip(*parts)]
+    parts = [fit_rows(qb[a : a + step], qi[a : a + step], nq[a : a + step], a < n_plain) for a in range(0, max(len(qb), 1), step)]
 
-    def scatter(v, fill):
+    def joined(col):
+        return col[0] if len(col) == 1 else torch.cat(col)
+
+    def scatter(v, fill, n=None):
+        """``(B, N)`` of ``fill`` with the first ``n`` queries' values (default all)."""
         full = torch.full((B, N), fill, dtype=v.dtype, device=device)
-        return full.index_put((qb, qi), v)
+        return full.index_put((qb[:n], qi[:n]), v[:n])
 
     inf = float("inf")
-    return LocalResiduals(scatter(cols[0], inf), scatter(cols[1], 0.0), scatter(cols[2], False), scatter(cols[3], 0.0), nn,
-                          scatter(cols[4], inf), scatter(cols[5], inf) if compare_plain else None)
+    err, spread, enough, radius, err_sq = (joined([p[j] for p in parts]) for j in range(5))
+    plain_err = None
+    if isinstance(compare_plain, torch.Tensor) or compare_plain:
+        plain_err = scatter(joined([p[5] for p in parts if len(p) > 5]), inf, n_plain) if n_plain else torch.full_like(x1[..., 0], inf)
+    return LocalResiduals(scatter(err, inf), scatter(spread, 0.0), scatter(enough, False), scatter(radius, 0.0), nn, scatter(err_sq, inf),
+                          plain_err)
 
 
 def local_affine_consistency(

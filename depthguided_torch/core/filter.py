@@ -384,6 +384,20 @@ def _noise_adaptive_gate(dist_sq: torch.Tensor, valid: torch.Tensor, floor: floa
     return torch.maximum(gate, sigmas * sigma), sigma
 
 
+#: candidates per problem at most on which "is depth sharp?" compares the plain affine model
+#: with the depth model: the pair's median ratio needs a sample, not every match (pairs with
+#: fewer candidates use all of them)
+_GAIN_SAMPLE = 2048
+
+
+def _evenly_spaced(where: torch.Tensor, most: int) -> torch.Tensor:
+    """``(B, N)`` bool: every ``ceil(n / most)``-th True of each row of ``where`` (``n`` its
+    count), so at most ``most`` a row, spread over the row; all of them where ``n <= most``."""
+    rank = where.long().cumsum(-1) - 1
+    stride = ((where.sum(-1, keepdim=True) + most - 1) // most).clamp_min(1)
+    return where & (rank % stride == 0)
+
+
 def _median_over(values: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
     """Per row of ``(B, N)`` values, the median over ``where`` (NaN for an empty row)."""
     if values.shape[-1] == 0:
@@ -508,7 +522,9 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
     cand2 = candidates.repeat(2, 1)
     halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
-    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2, compare_plain=with_depth)
+    sample = _evenly_spaced(candidates, _GAIN_SAMPLE)  # where step 4 compares the two models
+    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2,
+                                    compare_plain=sample.repeat(2, 1) if with_depth else False)
     local = halves(local2)
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
     # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
@@ -516,7 +532,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # neighbourhood radius: isolated true matches survive, decisive outliers do not.
     slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
     if with_depth:
-        gain = torch.stack([_median_over(r.plain_err, candidates) / _median_over(r.err, candidates).clamp_min(1e-9)
+        gain = torch.stack([_median_over(r.plain_err, sample) / _median_over(r.err, sample).clamp_min(1e-9)
                             for r in local]).mean(0)  # plain affine maps on the same neighbourhoods
         blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
         slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]

@@ -194,7 +194,7 @@ def _knn_few(points, valid, k, queries):
 
 #: extra neighbours asked of the k-d tree beyond ``k + 1`` (the query itself may be one): room
 #: for ties and rounding at the ``k``-th distance before a query needs the exact fallback
-_TREE_SLACK = 1
+_TREE_SLACK = 4
 
 
 def _knn_tree(points, valid, k, queries, budget):

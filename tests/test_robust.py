@@ -313,6 +313,34 @@ def test_min_inlier_ratio_bad_values_name_it(value):
         dg.fit_homographies(src.float(), dst.float(), min_inlier_ratio=value)
 
 
+@pytest.mark.parametrize("method", ("ransac", "magsac++"))
+def test_refinement_steps_gathered_or_gated_give_the_same_fit(method, monkeypatch):
+    """A refinement step that only some problems take runs on them gathered or, when they are
+    most of the batch, on every problem with the others' updates dropped: the same fits, bit
+    for bit (the test sees steps that some but not all problems take)."""
+    from depthguided_torch.core import robust
+
+    src, dst, _, _ = make_problems(48, 200, outliers=0.5, noise=2.0, seed=17)
+    s, d = src.float(), dst.float()
+    partial = []
+    view = robust._LiveView
+
+    class Spy(view):
+        def __init__(self, system, live):
+            super().__init__(system, live)
+            if live is not None and 0 < live.numel() < system.mask.shape[0]:
+                partial.append(live.numel())
+
+    monkeypatch.setattr(robust, "_LiveView", Spy)
+    fits = []
+    for share in (0.0, 2.0):  # never gather, always gather
+        monkeypatch.setattr(robust, "_GATHER_BELOW", share)
+        fits.append(dg.fit_homographies(s, d, method=method, seed=2))
+    assert partial
+    for name in ("H", "inliers", "weights", "num_inliers", "success", "num_iterations"):
+        assert torch.equal(getattr(fits[0], name), getattr(fits[1], name)), name
+
+
 def test_checkpoint_stop_keeps_the_best_of_the_hypotheses_drawn():
     """A problem stopped at a checkpoint (its bound lowered by the re-fitted best's inlier count)
     ends with the best of the hypotheses it drew: the same fit as a search limited to them;

@@ -1096,9 +1096,10 @@ class _System:
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
     def subset(self, ids):
-        """The view of problems ``ids`` only (for refinement steps that only some need)."""
+        """The view of problems ``ids`` only, for refinement steps that only some need: what
+        :meth:`dlt`, :meth:`err2` and :meth:`real` use (no coordinates: fewer copies)."""
         sub = object.__new__(_System)
-        for name in ("mask", "real_weight", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult", "hom", "dst_planar"):
+        for name in ("mask", "real_weight", "inv_sd", "qq", "mult", "hom", "dst_planar"):
             value = getattr(self, name)
             setattr(sub, name, None if value is None else value[ids])
         sub.padded = self.padded
@@ -1287,23 +1288,24 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=(), repeats=None):
             if factor == 1.0 and step + 1 < len(factors):
                 live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
             continue
-        sub, pick = _live_view(system, live)
+        view = _LiveView(system, live)
+        sub, pick = view.system, view.pick
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
         fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
         H2, ok = sub.dlt(fit_on, pick(Hn))
         err2_new = sub.err2(H2)
         inl2 = sub.real(err2_new <= pick(t2))
         cnt2 = inl2.sum(-1)
-        better = ok & pick(found) & (cnt2 >= cnt_now)
+        better = view.gate(ok & pick(found) & (cnt2 >= cnt_now))
         inl_next = torch.where(better[:, None], inl2, inl_now)
-        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
-        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
-        inl = _put_live(inl, live, inl_next)
-        cnt = _put_live(cnt, live, torch.where(better, cnt2, cnt_now))
+        Hn = view.put(Hn, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = view.put(err2, torch.where(better[:, None], err2_new, e2))
+        inl = view.put(inl, inl_next)
+        cnt = view.put(cnt, torch.where(better, cnt2, cnt_now))
         if factor == 1.0 and step + 1 < len(factors):
             # the next re-fit at the threshold would be on the set just fitted (or just
             # rejected) for the problems whose inlier set did not change: nothing would change
-            live = _still_live(live, (inl_next != fit_on).any(-1))
+            live = view.still_live((inl_next != fit_on).any(-1))
     return Hn, err2
 
 
@@ -1314,16 +1316,45 @@ def _none_left(live) -> bool:
     return live is not None and live.numel() == 0
 
 
-def _live_view(system, live):
-    """The system and a row selector for the problems ``live`` (None: all, no gathers)."""
-    if live is None:
-        return system, lambda x: x
-    return system.subset(live), lambda x: x[live]
+#: a refinement step gathers its live problems while they are fewer than this share of the batch
+_GATHER_BELOW = 0.5
 
 
-def _put_live(full, live, part):
-    """``full`` with the rows ``live`` replaced by ``part`` (out of place: differentiable)."""
-    return part if live is None else full.index_put((live,), part)
+class _LiveView:
+    """The problems ``live`` (None: all) of a refinement step: gathered (``system``, ``pick``
+    and ``put`` select and write back their rows) while they are fewer than half the batch,
+    else the step runs on every problem and ``gate`` drops the others' updates (a gather of
+    the system's tensors costs about as much as the step's own ops on them). The same results
+    either way: problems are independent."""
+
+    def __init__(self, system, live):
+        P = system.mask.shape[0]
+        self.live = live
+        self.gathered = live is not None and live.numel() < _GATHER_BELOW * P
+        self.system = system.subset(live) if self.gathered else system
+        self.in_live = None  # (P,) bool of the live problems where the step runs on all
+        if live is not None and not self.gathered:
+            self.in_live = torch.zeros(P, dtype=torch.bool, device=live.device).index_fill_(0, live, True)
+
+    def pick(self, x):
+        """The live problems' rows of ``x`` (all of them where the step runs on all)."""
+        return x[self.live] if self.gathered else x
+
+    def put(self, full, part):
+        """``full`` with the step's rows replaced by ``part`` (out of place: differentiable)."""
+        return full.index_put((self.live,), part) if self.gathered else part
+
+    def gate(self, better):
+        """``better`` (over the step's rows), False for the problems that are not live."""
+        return better if self.in_live is None else better & self.in_live
+
+    def still_live(self, again):
+        """The live problems for which ``again`` (over the step's rows) is True, in the batch's
+        numbering (:func:`_still_live`: one host sync)."""
+        if not self.gathered and self.live is not None:
+            ids = _still_live(None, again & self.in_live)
+            return self.live if ids is None or ids.numel() == self.live.numel() else ids
+        return _still_live(self.live, again)
 
 
 def _still_live(live, again):
@@ -1371,17 +1402,18 @@ def _sigma_consensus(system, Hn, err2, found, threshold):
             if step + 1 < _IRLS_ITERS:
                 live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
             continue
-        sub, pick = _live_view(system, live)
+        view = _LiveView(system, live)
+        sub, pick = view.system, view.pick
         e2, sig = pick(err2), pick(sigma)
         H2, ok = sub.dlt(pick(w), pick(Hn))
         err2_new = sub.err2(H2)
         loss2, w2 = _magsac_terms(sub, err2_new, sig)
         loss_now = pick(loss)
-        better = ok & pick(found) & (loss2 < loss_now)
-        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
-        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
-        loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
-        w = _put_live(w, live, torch.where(better[:, None], w2, pick(w)))
+        better = view.gate(ok & pick(found) & (loss2 < loss_now))
+        Hn = view.put(Hn, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = view.put(err2, torch.where(better[:, None], err2_new, e2))
+        loss = view.put(loss, torch.where(better, loss2, loss_now))
+        w = view.put(w, torch.where(better[:, None], w2, pick(w)))
         if step + 1 < _IRLS_ITERS:
-            live = _still_live(live, better)
+            live = view.still_live(better)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

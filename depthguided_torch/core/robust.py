@@ -35,7 +35,7 @@ How it works
    drawn), then read again.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
-   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
+   ``(P, 6, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
    iteration from the model being refined): inlier re-fitting for RANSAC and LMedS, the same
    at 3x and 1.5x the threshold then sigma-consensus++ iteratively reweighted least squares
    for MAGSAC++; a problem that a further step cannot change (its
@@ -1091,7 +1091,9 @@ class _System:
         xy = x * y
         one = torch.ones_like(x)
         self.hom, self.dst_planar = torch.stack([x, y, one], dim=1), torch.stack([u, v], dim=1)  # for err2
-        self.qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
+        # the distinct entries of q q^T, q = (x, y, 1) (a third less traffic than all nine; the
+        # same sums: each is one row of the product)
+        self.qq = torch.stack([x * x, xy, y * y, x, y, one], dim=1)  # (P, 6, K)
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
@@ -1114,9 +1116,9 @@ class _System:
         unit eigenvector of the normal matrix's smallest eigenvalue, by inverse iteration from
         the normalised model ``start (P, 3, 3)`` (the model being refined: close to it)."""
         P = w.shape[0]
-        # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
-        # product with precomputed (P, 36, K) terms)
-        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 36)
+        # (P, 6, K) @ (P, K, 4): the 24 block sums (a sixth of the memory traffic of one
+        # product with precomputed (P, 24, K) terms)
+        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 24)
         M = (S @ _m_map(S)).view(P, 9, 9)
         # coordinates whose squares overflow float64 give 0 * inf = nan
         finite = torch.isfinite(M).all(dim=(-1, -2))
@@ -1174,18 +1176,22 @@ def _smallest_eigenvector(M: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     return (x / torch.linalg.vector_norm(x, dim=1, keepdim=True))[..., 0]
 
 
+#: index of the entry ``(r, c)`` of ``q q^T`` among its distinct entries ``x^2, xy, y^2, x, y, 1``
+_QQ_ENTRY = ((0, 1, 3), (1, 2, 4), (3, 4, 5))
+
+
 def _m_map_cpu() -> torch.Tensor:
-    """``(36, 81)`` map from the block sums ``S[4 i + b]`` (row ``i`` of ``q q^T`` flattened,
-    block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT normal matrix
-    ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]``: one product instead of a gather and a
-    sign multiply; every entry of ``M`` is one term of it times +-1 (exact)."""
-    m = torch.zeros(36, 9, 9, dtype=torch.float64)
+    """``(24, 81)`` map from the block sums ``S[4 i + b]`` (distinct entry ``i`` of ``q q^T``,
+    :data:`_QQ_ENTRY`, block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT
+    normal matrix ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]``: one product instead of
+    a gather and a sign multiply; every entry of ``M`` is one term of it times +-1 (exact)."""
+    m = torch.zeros(24, 9, 9, dtype=torch.float64)
     blocks = {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1), (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}
     for (bi, bj), (b, sign) in blocks.items():
         for r in range(3):
             for c in range(3):
-                m[4 * (3 * r + c) + b, 3 * bi + r, 3 * bj + c] = sign
-    return m.reshape(36, 81)
+                m[4 * _QQ_ENTRY[r][c] + b, 3 * bi + r, 3 * bj + c] = sign
+    return m.reshape(24, 81)
 
 
 _M_MAP = _m_map_cpu()

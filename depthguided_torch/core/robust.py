@@ -944,7 +944,10 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
         src = torch.where(mask[..., None], src, torch.zeros((), dtype=dtype, device=device))
         dst = torch.where(mask[..., None], dst, torch.zeros((), dtype=dtype, device=device))
 
-    src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask if not full else None)
+    # the refinement's system (float64, Hartley-normalised on the real rows) also gives the
+    # search its coordinates: one normalisation, not a second one in the search's dtype
+    system = _System(src, dst, mask, padded=not full)
+    src_n, dst_n, scale_dst = system.s.detach().to(dtype), system.d.detach().to(dtype), system.sd.detach().to(dtype)
     thr2_n = (threshold * scale_dst) ** 2
     sigma_n = threshold * scale_dst
     lmeds_iters = _lmeds_iterations(confidence, max_iters) if method == "lmeds" else 0
@@ -977,7 +980,6 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     # error 1e6 px from the origin)
     f64 = torch.float64
     eye = torch.eye(3, dtype=f64, device=device).expand(P, 3, 3)
-    system = _System(src, dst, mask, padded=not full)
     Hn, found = system.minimal(best_rows, best_rows[:, 0] >= 0)
     Hn, thr2, _, err2 = _refine(method, system, Hn, found, threshold, n)
     H = system.pixel(Hn)
@@ -994,21 +996,6 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     inliers = inliers & success[:, None]
     weights = torch.where(system.real(success[:, None].expand_as(weights)), weights, 0.0).to(dtype)
     return HomographyFit(H, inliers, weights, torch.where(success, num_inliers, 0), success, drawn)
-
-
-def _normalize_pair(src, dst, mask):
-    """Hartley-normalised ``src`` and ``dst`` (the search's coordinates) and the scale ``(P,)``
-    of ``dst``'s normalisation: :func:`normalization_transform` and :func:`apply_transform` on
-    both point sets stacked into one batch (half the ops; the same arithmetic per problem).
-    ``mask`` None: every row is real."""
-    P = src.shape[0]
-    both = torch.cat([src, dst])
-    weights = None if mask is None else mask.to(src.dtype)
-    _, centre, scale = _hartley(both, None if mask is None else torch.cat([weights, weights]))
-    # apply_transform(_similarity(centre, scale), both) written out: its product with
-    # [[s, 0], [0, s]] is x s + y 0 = x s exactly, then the same shift is added
-    normalized = both * scale[:, None, None] + (-scale[:, None] * centre)[:, None, :]
-    return normalized[:P], normalized[P:], scale[P:]
 
 
 def _lmeds_iterations(confidence: float, max_iters: int) -> int:

@@ -370,7 +370,7 @@ def test_checkpoint_stop_keeps_the_best_of_the_hypotheses_drawn():
 def test_smallest_eigenvector_matches_eigh():
     """The DLT's inverse iteration from a nearby start gives eigh's eigenvector of the smallest
     eigenvalue (up to sign), also for an exactly singular normal matrix."""
-    from depthguided_torch.core.robust import _smallest_eigenvector
+    from depthguided_torch.core.robust import _smallest_eigenvector, _with_shift
 
     g = torch.Generator().manual_seed(3)
     A = torch.randn(32, 9, 40, generator=g, dtype=torch.float64)
@@ -380,11 +380,34 @@ def test_smallest_eigenvector_matches_eigh():
     noisy = A + 1e-3 * torch.randn(A.shape, generator=g, dtype=torch.float64)
     for M in (A @ A.transpose(1, 2), noisy @ noisy.transpose(1, 2)):
         start = v[..., 0] + 0.05 * torch.randn(32, 9, generator=g, dtype=torch.float64)
-        got = _smallest_eigenvector(M, start)
+        got = _smallest_eigenvector(_with_shift(M), start)
         ref = torch.linalg.eigh(M).eigenvectors[..., 0]
         ref = ref * torch.sign((ref * got).sum(-1, keepdim=True))
         assert torch.isfinite(got).all()
         torch.testing.assert_close(got, ref, rtol=0, atol=1e-9)
+
+
+def test_system_dlt_matches_eigh_of_the_normal_matrix():
+    """The refinement's DLT (normal matrix from the distinct entries of q q^T, the inverse
+    iteration's shift folded into its map) gives the eigenvector of the smallest eigenvalue of
+    the plain DLT normal matrix ``sum_k w_k (a_k a_k^T + b_k b_k^T)`` (eigh), padding excluded."""
+    from depthguided_torch.core.robust import _System
+
+    src, dst, _, _ = make_problems(16, 120, outliers=0.0, noise=1.0, seed=21)
+    mask = torch.rand(16, 120, generator=torch.Generator().manual_seed(2)) < 0.7
+    w = torch.rand(16, 120, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * mask
+    system = _System(src, dst, mask)
+    q = torch.cat([system.s, torch.ones_like(system.s[..., :1])], -1)  # (P, K, 3)
+    zero = torch.zeros_like(q)
+    a = torch.cat([-q, zero, system.d[..., :1] * q], -1)
+    b = torch.cat([zero, -q, system.d[..., 1:] * q], -1)
+    M = (a.transpose(1, 2) * w[:, None]) @ a + (b.transpose(1, 2) * w[:, None]) @ b
+    ref = torch.linalg.eigh(M).eigenvectors[..., 0]
+    start = system.minimal(torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :4], mask.sum(-1) >= 4)[0]
+    Hn, ok = system.dlt(w, start)
+    got = Hn.reshape(16, 9)
+    assert ok.all()
+    torch.testing.assert_close(got, ref * torch.sign((ref * got).sum(-1, keepdim=True)), rtol=0, atol=1e-9)
 
 
 def test_magsac_terms_equal_loss_and_weight():

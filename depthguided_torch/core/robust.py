@@ -1106,7 +1106,7 @@ class _System:
         # (P, 6, K) @ (P, K, 4): the 24 block sums (a sixth of the memory traffic of one
         # product with precomputed (P, 24, K) terms)
         S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 24)
-        M = (S @ _m_map(S)).view(P, 9, 9)
+        M = (S @ _m_map(S)).view(P, 9, 9)  # M + shift I (:func:`_smallest_eigenvector`)
         # coordinates whose squares overflow float64 give 0 * inf = nan
         finite = torch.isfinite(M).all(dim=(-1, -2))
         M = torch.where(finite[:, None, None], M, _eye9(M))
@@ -1149,18 +1149,24 @@ _INVERSE_SHIFT = 1e-10
 
 def _smallest_eigenvector(M: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     """Unit eigenvector ``(P, 9)`` of the smallest eigenvalue of symmetric positive
-    semi-definite ``M (P, 9, 9)``, by ``_INVERSE_ITERS`` steps of inverse iteration from
-    ``start (P, 9)`` on one Cholesky factor of ``M + shift I``: each step shrinks the error by
+    semi-definite ``M (P, 9, 9)``, given shifted (``M + shift I``, :func:`_with_shift`; the
+    DLT's map folds the shift in: no ops), by ``_INVERSE_ITERS`` steps of inverse iteration from
+    ``start (P, 9)`` on one Cholesky factor of it: each step shrinks the error by
     ``lambda_1 / lambda_2``, tiny for a DLT normal matrix near its model (the noise over the
     coordinates' extent), so a few steps from the model being refined converge. A tenth of
     the time of ``torch.linalg.eigh``, which computes all nine; differentiable. Non-finite
     where the factorisation fails."""
-    shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
-    L, _ = torch.linalg.cholesky_ex(M + shift[:, None, None] * _eye9(M))
+    L, _ = torch.linalg.cholesky_ex(M)
     x = start[..., None]
     for _ in range(_INVERSE_ITERS):  # normalised once (each step scales by at most 1 / shift)
         x = torch.cholesky_solve(x, L)
     return (x / torch.linalg.vector_norm(x, dim=1, keepdim=True))[..., 0]
+
+
+def _with_shift(M: torch.Tensor) -> torch.Tensor:
+    """``M + shift I`` with ``shift = _INVERSE_SHIFT * trace(M)``, what :func:`_smallest_eigenvector` takes."""
+    shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
+    return M + shift[:, None, None] * _eye9(M)
 
 
 #: index of the entry ``(r, c)`` of ``q q^T`` among its distinct entries ``x^2, xy, y^2, x, y, 1``
@@ -1170,15 +1176,18 @@ _QQ_ENTRY = ((0, 1, 3), (1, 2, 4), (3, 4, 5))
 def _m_map_cpu() -> torch.Tensor:
     """``(24, 81)`` map from the block sums ``S[4 i + b]`` (distinct entry ``i`` of ``q q^T``,
     :data:`_QQ_ENTRY`, block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT
-    normal matrix ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]``: one product instead of
-    a gather and a sign multiply; every entry of ``M`` is one term of it times +-1 (exact)."""
+    normal matrix ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]`` plus the shift of
+    :func:`_smallest_eigenvector` (``_INVERSE_SHIFT * trace(M)`` on the diagonal, linear in
+    ``S`` too): one product instead of a gather, a sign multiply and the shift's five ops; off
+    the diagonal every entry of ``M`` is one term of it times +-1 (exact)."""
     m = torch.zeros(24, 9, 9, dtype=torch.float64)
     blocks = {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1), (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}
     for (bi, bj), (b, sign) in blocks.items():
         for r in range(3):
             for c in range(3):
                 m[4 * _QQ_ENTRY[r][c] + b, 3 * bi + r, 3 * bj + c] = sign
-    return m.reshape(24, 81)
+    trace = m.diagonal(dim1=-2, dim2=-1).sum(-1)  # (24,) each sum's coefficient in trace(M)
+    return (m + _INVERSE_SHIFT * trace[:, None, None] * torch.eye(9, dtype=torch.float64)).reshape(24, 81)
 
 
 _M_MAP = _m_map_cpu()

@@ -461,7 +461,7 @@ class _Block:
     settings; ``pick(x, ids)`` selects the problems ``ids`` (None: all, no gather)."""
 
     def __init__(self, src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters,
-                 all_real, count_floor):
+                 all_real, count_floor, system=None, threshold=None):
         Pb, Kb, _ = src.shape
         device = src.device
         self.Pb, self.Kb, self.n, self.method, self.sigma, self.seed = Pb, Kb, n, method, sigma, seed
@@ -480,6 +480,9 @@ class _Block:
         # the scale of the scored error terms' denominator (see _score_chunk)
         self.den_scale = self.thr if method == "ransac" else _magsac_den_scale(sigma) if method == "magsac++" else None
         self.src, self.dst, self.thr2, self.all_real = src, dst, thr2, all_real  # for _lo_checkpoint
+        # the fit's refinement system where its problems and rows are the block's (no padding):
+        # the checkpoints re-fit on it instead of building their own (pixel errors)
+        self.system, self.threshold = system, threshold
         self.table = _magsac_loss_table(device) if method == "magsac++" else None
 
     @staticmethod
@@ -601,13 +604,18 @@ def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: 
     LO-RANSAC updates its stop with the locally optimised model: a minimal model's count underestimates the inlier ratio (its noise), so without
     this the search draws about twice the hypotheses the confidence needs. The bound is that of
     the largest count, the re-fit's or any hypothesis's; a problem whose bound is now reached
-    stops here. No host reads; the best hypothesis is unchanged."""
+    stops here. No host reads; the best hypothesis is unchanged. Without padding the re-fit runs
+    on the fit's refinement system (the block's problems and rows: no second system built)."""
     n = block.n[ids]
-    mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
-    system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)
+    if block.system is not None:
+        system = block.system if ids.numel() == block.Pb else block.system.subset(ids, points=True)
+        thr2 = torch.full((ids.numel(), 1), float(block.threshold) ** 2, dtype=torch.float64, device=n.device)
+    else:
+        mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
+        system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)
+        thr2 = block.thr2[ids, None]
     rows4 = state.top_idx[ids, 0]
     Hn, found = system.minimal(rows4, torch.isfinite(state.best_score[ids]) & (rows4[:, 0] >= 0))
-    thr2 = block.thr2[ids, None]
     err2, best = system.err2(Hn), state.best_count[ids]
     for factor in _LO_CHECK_SCHEDULE:
         Hn, ok = system.dlt(system.real(err2 <= (factor * factor) * thr2), Hn)
@@ -960,7 +968,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     with torch.no_grad():
         if full:  # no padding: the rows and (sorted stably by size) the problems are in order
             cand_rows, drawn = _search_block(src_n.detach(), dst_n.detach(), n, thr2=thr2_n, sigma=sigma_n, count_floor=count_floor,
-                                             **search)
+                                             system=system, threshold=threshold, **search)
         else:
             rows = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[ids, :width]  # real rows first
             bs = src_n.detach()[ids[:, None], rows]
@@ -1084,11 +1092,12 @@ class _System:
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
-    def subset(self, ids):
+    def subset(self, ids, points=False):
         """The view of problems ``ids`` only, for refinement steps that only some need: what
-        :meth:`dlt`, :meth:`err2` and :meth:`real` use (no coordinates: fewer copies)."""
+        :meth:`dlt`, :meth:`err2` and :meth:`real` use (fewer copies), with ``points`` also
+        the coordinates of :meth:`minimal`."""
         sub = object.__new__(_System)
-        for name in ("mask", "real_weight", "inv_sd", "qq", "mult", "hom", "dst_planar"):
+        for name in ("mask", "real_weight", "inv_sd", "qq", "mult", "hom", "dst_planar") + (("s", "d") if points else ()):
             value = getattr(self, name)
             setattr(sub, name, None if value is None else value[ids])
         sub.padded = self.padded

@@ -609,7 +609,7 @@ def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: 
     n = block.n[ids]
     if block.system is not None:
         system = block.system if ids.numel() == block.Pb else block.system.subset(ids, points=True)
-        thr2 = torch.full((ids.numel(), 1), float(block.threshold) ** 2, dtype=torch.float64, device=n.device)
+        thr2 = _const(block.threshold, ids.numel(), torch.float64, n.device).square()[:, None]  # inf on overflow
     else:
         mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
         system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)

@@ -35,7 +35,7 @@ How it works
    drawn), then read again.
 4. The winning minimal model is re-solved with gradients and refined with batched weighted DLT
    in float64 coordinates normalised once on the real rows (each DLT's normal matrix is one
-   ``(P, 9, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
+   ``(P, 6, K) @ (P, K, 4)`` product of per-row terms, its eigenvector found by inverse
    iteration from the model being refined): inlier re-fitting for RANSAC and LMedS, the same
    at 3x and 1.5x the threshold then sigma-consensus++ iteratively reweighted least squares
    for MAGSAC++; a problem that a further step cannot change (its
@@ -461,7 +461,7 @@ class _Block:
     settings; ``pick(x, ids)`` selects the problems ``ids`` (None: all, no gather)."""
 
     def __init__(self, src, dst, n, *, method, thr2, sigma, seed, confidence, max_iters, chunk_budget, lmeds_iters,
-                 all_real, count_floor):
+                 all_real, count_floor, system=None, threshold=None):
         Pb, Kb, _ = src.shape
         device = src.device
         self.Pb, self.Kb, self.n, self.method, self.sigma, self.seed = Pb, Kb, n, method, sigma, seed
@@ -480,6 +480,9 @@ class _Block:
         # the scale of the scored error terms' denominator (see _score_chunk)
         self.den_scale = self.thr if method == "ransac" else _magsac_den_scale(sigma) if method == "magsac++" else None
         self.src, self.dst, self.thr2, self.all_real = src, dst, thr2, all_real  # for _lo_checkpoint
+        # the fit's refinement system where its problems and rows are the block's (no padding):
+        # the checkpoints re-fit on it instead of building their own (pixel errors)
+        self.system, self.threshold = system, threshold
         self.table = _magsac_loss_table(device) if method == "magsac++" else None
 
     @staticmethod
@@ -601,13 +604,18 @@ def _lo_checkpoint(block: _Block, state: _SearchState, ids: torch.Tensor, done: 
     LO-RANSAC updates its stop with the locally optimised model: a minimal model's count underestimates the inlier ratio (its noise), so without
     this the search draws about twice the hypotheses the confidence needs. The bound is that of
     the largest count, the re-fit's or any hypothesis's; a problem whose bound is now reached
-    stops here. No host reads; the best hypothesis is unchanged."""
+    stops here. No host reads; the best hypothesis is unchanged. Without padding the re-fit runs
+    on the fit's refinement system (the block's problems and rows: no second system built)."""
     n = block.n[ids]
-    mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
-    system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)
+    if block.system is not None:
+        system = block.system if ids.numel() == block.Pb else block.system.subset(ids, points=True)
+        thr2 = _const(block.threshold, ids.numel(), torch.float64, n.device).square()[:, None]  # inf on overflow
+    else:
+        mask = torch.arange(block.Kb, device=n.device)[None, :] < n[:, None]
+        system = _System(block.src[ids], block.dst[ids], mask, padded=not block.all_real, normalise=False)
+        thr2 = block.thr2[ids, None]
     rows4 = state.top_idx[ids, 0]
     Hn, found = system.minimal(rows4, torch.isfinite(state.best_score[ids]) & (rows4[:, 0] >= 0))
-    thr2 = block.thr2[ids, None]
     err2, best = system.err2(Hn), state.best_count[ids]
     for factor in _LO_CHECK_SCHEDULE:
         Hn, ok = system.dlt(system.real(err2 <= (factor * factor) * thr2), Hn)
@@ -944,7 +952,10 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
         src = torch.where(mask[..., None], src, torch.zeros((), dtype=dtype, device=device))
         dst = torch.where(mask[..., None], dst, torch.zeros((), dtype=dtype, device=device))
 
-    src_n, dst_n, scale_dst = _normalize_pair(src, dst, mask if not full else None)
+    # the refinement's system (float64, Hartley-normalised on the real rows) also gives the
+    # search its coordinates: one normalisation, not a second one in the search's dtype
+    system = _System(src, dst, mask, padded=not full)
+    src_n, dst_n, scale_dst = system.s.detach().to(dtype), system.d.detach().to(dtype), system.sd.detach().to(dtype)
     thr2_n = (threshold * scale_dst) ** 2
     sigma_n = threshold * scale_dst
     lmeds_iters = _lmeds_iterations(confidence, max_iters) if method == "lmeds" else 0
@@ -957,7 +968,7 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     with torch.no_grad():
         if full:  # no padding: the rows and (sorted stably by size) the problems are in order
             cand_rows, drawn = _search_block(src_n.detach(), dst_n.detach(), n, thr2=thr2_n, sigma=sigma_n, count_floor=count_floor,
-                                             **search)
+                                             system=system, threshold=threshold, **search)
         else:
             rows = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[ids, :width]  # real rows first
             bs = src_n.detach()[ids[:, None], rows]
@@ -977,7 +988,6 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     # error 1e6 px from the origin)
     f64 = torch.float64
     eye = torch.eye(3, dtype=f64, device=device).expand(P, 3, 3)
-    system = _System(src, dst, mask, padded=not full)
     Hn, found = system.minimal(best_rows, best_rows[:, 0] >= 0)
     Hn, thr2, _, err2 = _refine(method, system, Hn, found, threshold, n)
     H = system.pixel(Hn)
@@ -994,21 +1004,6 @@ def _fit(src, dst, mask, method, threshold, confidence, max_iters, seed, chunk_b
     inliers = inliers & success[:, None]
     weights = torch.where(system.real(success[:, None].expand_as(weights)), weights, 0.0).to(dtype)
     return HomographyFit(H, inliers, weights, torch.where(success, num_inliers, 0), success, drawn)
-
-
-def _normalize_pair(src, dst, mask):
-    """Hartley-normalised ``src`` and ``dst`` (the search's coordinates) and the scale ``(P,)``
-    of ``dst``'s normalisation: :func:`normalization_transform` and :func:`apply_transform` on
-    both point sets stacked into one batch (half the ops; the same arithmetic per problem).
-    ``mask`` None: every row is real."""
-    P = src.shape[0]
-    both = torch.cat([src, dst])
-    weights = None if mask is None else mask.to(src.dtype)
-    _, centre, scale = _hartley(both, None if mask is None else torch.cat([weights, weights]))
-    # apply_transform(_similarity(centre, scale), both) written out: its product with
-    # [[s, 0], [0, s]] is x s + y 0 = x s exactly, then the same shift is added
-    normalized = both * scale[:, None, None] + (-scale[:, None] * centre)[:, None, :]
-    return normalized[:P], normalized[P:], scale[P:]
 
 
 def _lmeds_iterations(confidence: float, max_iters: int) -> int:
@@ -1091,14 +1086,18 @@ class _System:
         xy = x * y
         one = torch.ones_like(x)
         self.hom, self.dst_planar = torch.stack([x, y, one], dim=1), torch.stack([u, v], dim=1)  # for err2
-        self.qq = torch.stack([x * x, xy, x, xy, y * y, y, x, y, one], dim=1)  # (P, 9, K)
+        # the distinct entries of q q^T, q = (x, y, 1) (a third less traffic than all nine; the
+        # same sums: each is one row of the product)
+        self.qq = torch.stack([x * x, xy, y * y, x, y, one], dim=1)  # (P, 6, K)
         # normal matrix blocks: weighted sums of q q^T with the weights w, w u, w v, w (u^2 + v^2)
         self.mult = torch.stack([one, u, v, u * u + v * v], dim=-1)  # (P, K, 4)
 
-    def subset(self, ids):
-        """The view of problems ``ids`` only (for refinement steps that only some need)."""
+    def subset(self, ids, points=False):
+        """The view of problems ``ids`` only, for refinement steps that only some need: what
+        :meth:`dlt`, :meth:`err2` and :meth:`real` use (fewer copies), with ``points`` also
+        the coordinates of :meth:`minimal`."""
         sub = object.__new__(_System)
-        for name in ("mask", "real_weight", "s", "d", "cd", "sd", "Ts", "inv_sd", "qq", "mult", "hom", "dst_planar"):
+        for name in ("mask", "real_weight", "inv_sd", "qq", "mult", "hom", "dst_planar") + (("s", "d") if points else ()):
             value = getattr(self, name)
             setattr(sub, name, None if value is None else value[ids])
         sub.padded = self.padded
@@ -1113,10 +1112,10 @@ class _System:
         unit eigenvector of the normal matrix's smallest eigenvalue, by inverse iteration from
         the normalised model ``start (P, 3, 3)`` (the model being refined: close to it)."""
         P = w.shape[0]
-        # (P, 9, K) @ (P, K, 4): the 36 block sums (a quarter of the memory traffic of one
-        # product with precomputed (P, 36, K) terms)
-        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 36)
-        M = (S @ _m_map(S)).view(P, 9, 9)
+        # (P, 6, K) @ (P, K, 4): the 24 block sums (a sixth of the memory traffic of one
+        # product with precomputed (P, 24, K) terms)
+        S = (self.qq @ (self.mult * w.to(self.qq.dtype)[..., None])).reshape(P, 24)
+        M = (S @ _m_map(S)).view(P, 9, 9)  # M + shift I (:func:`_smallest_eigenvector`)
         # coordinates whose squares overflow float64 give 0 * inf = nan
         finite = torch.isfinite(M).all(dim=(-1, -2))
         M = torch.where(finite[:, None, None], M, _eye9(M))
@@ -1159,32 +1158,45 @@ _INVERSE_SHIFT = 1e-10
 
 def _smallest_eigenvector(M: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     """Unit eigenvector ``(P, 9)`` of the smallest eigenvalue of symmetric positive
-    semi-definite ``M (P, 9, 9)``, by ``_INVERSE_ITERS`` steps of inverse iteration from
-    ``start (P, 9)`` on one Cholesky factor of ``M + shift I``: each step shrinks the error by
+    semi-definite ``M (P, 9, 9)``, given shifted (``M + shift I``, :func:`_with_shift`; the
+    DLT's map folds the shift in: no ops), by ``_INVERSE_ITERS`` steps of inverse iteration from
+    ``start (P, 9)`` on one Cholesky factor of it: each step shrinks the error by
     ``lambda_1 / lambda_2``, tiny for a DLT normal matrix near its model (the noise over the
     coordinates' extent), so a few steps from the model being refined converge. A tenth of
     the time of ``torch.linalg.eigh``, which computes all nine; differentiable. Non-finite
     where the factorisation fails."""
-    shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
-    L, _ = torch.linalg.cholesky_ex(M + shift[:, None, None] * _eye9(M))
+    L, _ = torch.linalg.cholesky_ex(M)
     x = start[..., None]
     for _ in range(_INVERSE_ITERS):  # normalised once (each step scales by at most 1 / shift)
         x = torch.cholesky_solve(x, L)
     return (x / torch.linalg.vector_norm(x, dim=1, keepdim=True))[..., 0]
 
 
+def _with_shift(M: torch.Tensor) -> torch.Tensor:
+    """``M + shift I`` with ``shift = _INVERSE_SHIFT * trace(M)``, what :func:`_smallest_eigenvector` takes."""
+    shift = _INVERSE_SHIFT * M.diagonal(dim1=-2, dim2=-1).sum(-1)
+    return M + shift[:, None, None] * _eye9(M)
+
+
+#: index of the entry ``(r, c)`` of ``q q^T`` among its distinct entries ``x^2, xy, y^2, x, y, 1``
+_QQ_ENTRY = ((0, 1, 3), (1, 2, 4), (3, 4, 5))
+
+
 def _m_map_cpu() -> torch.Tensor:
-    """``(36, 81)`` map from the block sums ``S[4 i + b]`` (row ``i`` of ``q q^T`` flattened,
-    block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT normal matrix
-    ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]``: one product instead of a gather and a
-    sign multiply; every entry of ``M`` is one term of it times +-1 (exact)."""
-    m = torch.zeros(36, 9, 9, dtype=torch.float64)
+    """``(24, 81)`` map from the block sums ``S[4 i + b]`` (distinct entry ``i`` of ``q q^T``,
+    :data:`_QQ_ENTRY`, block ``b`` of the weights ``w, w u, w v, w (u^2 + v^2)``) to the 9x9 DLT
+    normal matrix ``M = [[S0, 0, -S1], [0, S0, -S2], [-S1, -S2, S3]]`` plus the shift of
+    :func:`_smallest_eigenvector` (``_INVERSE_SHIFT * trace(M)`` on the diagonal, linear in
+    ``S`` too): one product instead of a gather, a sign multiply and the shift's five ops; off
+    the diagonal every entry of ``M`` is one term of it times +-1 (exact)."""
+    m = torch.zeros(24, 9, 9, dtype=torch.float64)
     blocks = {(0, 0): (0, 1), (1, 1): (0, 1), (0, 2): (1, -1), (2, 0): (1, -1), (1, 2): (2, -1), (2, 1): (2, -1), (2, 2): (3, 1)}
     for (bi, bj), (b, sign) in blocks.items():
         for r in range(3):
             for c in range(3):
-                m[4 * (3 * r + c) + b, 3 * bi + r, 3 * bj + c] = sign
-    return m.reshape(36, 81)
+                m[4 * _QQ_ENTRY[r][c] + b, 3 * bi + r, 3 * bj + c] = sign
+    trace = m.diagonal(dim1=-2, dim2=-1).sum(-1)  # (24,) each sum's coefficient in trace(M)
+    return (m + _INVERSE_SHIFT * trace[:, None, None] * torch.eye(9, dtype=torch.float64)).reshape(24, 81)
 
 
 _M_MAP = _m_map_cpu()
@@ -1287,23 +1299,24 @@ def _refit_inliers(system, Hn, err2, found, thr2, schedule=(), repeats=None):
             if factor == 1.0 and step + 1 < len(factors):
                 live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
             continue
-        sub, pick = _live_view(system, live)
+        view = _LiveView(system, live)
+        sub, pick = view.system, view.pick
         e2, inl_now, cnt_now = pick(err2), pick(inl), pick(cnt)
         fit_on = inl_now if factor == 1.0 else sub.real(e2 <= (factor * factor) * pick(t2))
         H2, ok = sub.dlt(fit_on, pick(Hn))
         err2_new = sub.err2(H2)
         inl2 = sub.real(err2_new <= pick(t2))
         cnt2 = inl2.sum(-1)
-        better = ok & pick(found) & (cnt2 >= cnt_now)
+        better = view.gate(ok & pick(found) & (cnt2 >= cnt_now))
         inl_next = torch.where(better[:, None], inl2, inl_now)
-        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
-        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
-        inl = _put_live(inl, live, inl_next)
-        cnt = _put_live(cnt, live, torch.where(better, cnt2, cnt_now))
+        Hn = view.put(Hn, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = view.put(err2, torch.where(better[:, None], err2_new, e2))
+        inl = view.put(inl, inl_next)
+        cnt = view.put(cnt, torch.where(better, cnt2, cnt_now))
         if factor == 1.0 and step + 1 < len(factors):
             # the next re-fit at the threshold would be on the set just fitted (or just
             # rejected) for the problems whose inlier set did not change: nothing would change
-            live = _still_live(live, (inl_next != fit_on).any(-1))
+            live = view.still_live((inl_next != fit_on).any(-1))
     return Hn, err2
 
 
@@ -1314,16 +1327,45 @@ def _none_left(live) -> bool:
     return live is not None and live.numel() == 0
 
 
-def _live_view(system, live):
-    """The system and a row selector for the problems ``live`` (None: all, no gathers)."""
-    if live is None:
-        return system, lambda x: x
-    return system.subset(live), lambda x: x[live]
+#: a refinement step gathers its live problems while they are fewer than this share of the batch
+_GATHER_BELOW = 0.5
 
 
-def _put_live(full, live, part):
-    """``full`` with the rows ``live`` replaced by ``part`` (out of place: differentiable)."""
-    return part if live is None else full.index_put((live,), part)
+class _LiveView:
+    """The problems ``live`` (None: all) of a refinement step: gathered (``system``, ``pick``
+    and ``put`` select and write back their rows) while they are fewer than half the batch,
+    else the step runs on every problem and ``gate`` drops the others' updates (a gather of
+    the system's tensors costs about as much as the step's own ops on them). The same results
+    either way: problems are independent."""
+
+    def __init__(self, system, live):
+        P = system.mask.shape[0]
+        self.live = live
+        self.gathered = live is not None and live.numel() < _GATHER_BELOW * P
+        self.system = system.subset(live) if self.gathered else system
+        self.in_live = None  # (P,) bool of the live problems where the step runs on all
+        if live is not None and not self.gathered:
+            self.in_live = torch.zeros(P, dtype=torch.bool, device=live.device).index_fill_(0, live, True)
+
+    def pick(self, x):
+        """The live problems' rows of ``x`` (all of them where the step runs on all)."""
+        return x[self.live] if self.gathered else x
+
+    def put(self, full, part):
+        """``full`` with the step's rows replaced by ``part`` (out of place: differentiable)."""
+        return full.index_put((self.live,), part) if self.gathered else part
+
+    def gate(self, better):
+        """``better`` (over the step's rows), False for the problems that are not live."""
+        return better if self.in_live is None else better & self.in_live
+
+    def still_live(self, again):
+        """The live problems for which ``again`` (over the step's rows) is True, in the batch's
+        numbering (:func:`_still_live`: one host sync)."""
+        if not self.gathered and self.live is not None:
+            ids = _still_live(None, again & self.in_live)
+            return self.live if ids is None or ids.numel() == self.live.numel() else ids
+        return _still_live(self.live, again)
 
 
 def _still_live(live, again):
@@ -1371,17 +1413,18 @@ def _sigma_consensus(system, Hn, err2, found, threshold):
             if step + 1 < _IRLS_ITERS:
                 live = _still_live(live, live.new_zeros(0, dtype=torch.bool))
             continue
-        sub, pick = _live_view(system, live)
+        view = _LiveView(system, live)
+        sub, pick = view.system, view.pick
         e2, sig = pick(err2), pick(sigma)
         H2, ok = sub.dlt(pick(w), pick(Hn))
         err2_new = sub.err2(H2)
         loss2, w2 = _magsac_terms(sub, err2_new, sig)
         loss_now = pick(loss)
-        better = ok & pick(found) & (loss2 < loss_now)
-        Hn = _put_live(Hn, live, torch.where(better[:, None, None], H2, pick(Hn)))
-        err2 = _put_live(err2, live, torch.where(better[:, None], err2_new, e2))
-        loss = _put_live(loss, live, torch.where(better, loss2, loss_now))
-        w = _put_live(w, live, torch.where(better[:, None], w2, pick(w)))
+        better = view.gate(ok & pick(found) & (loss2 < loss_now))
+        Hn = view.put(Hn, torch.where(better[:, None, None], H2, pick(Hn)))
+        err2 = view.put(err2, torch.where(better[:, None], err2_new, e2))
+        loss = view.put(loss, torch.where(better, loss2, loss_now))
+        w = view.put(w, torch.where(better[:, None], w2, pick(w)))
         if step + 1 < _IRLS_ITERS:
-            live = _still_live(live, better)
+            live = view.still_live(better)
     return Hn, sigma[:, 0].square(), torch.where(found, loss, torch.full_like(loss, float("inf"))), err2

@@ -17,7 +17,6 @@ import time
 
 import numpy as np
 import torch
-
 from bench_strategies import _cv_f, stereo_pair
 
 import depthguided_torch as dg
@@ -33,7 +32,9 @@ def main(argv=None):
         p = stereo_pair(n, seed=n)
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
         k0, k1, d0, d1 = t(p["kpts0"]), t(p["kpts1"]), t(p["depth0"]), t(p["depth1"])
-        ours = lambda: dg.depth_guided_filter(k0, k1, point_depth0=d0, point_depth1=d1, strategy="epipolar_local", method="magsac++", seed=0)
+        def ours(k0=k0, k1=k1, d0=d0, d1=d1):
+            return dg.depth_guided_filter(k0, k1, point_depth0=d0, point_depth1=d1, strategy="epipolar_local", method="magsac++", seed=0)
+
         ours()
         ts, cs = [], []
         for _ in range(args.repeats):  # interleaved with OpenCV

@@ -142,8 +142,8 @@ def _pad(pairs):
     mask = torch.zeros(B, N, dtype=torch.bool)
     for b, p in enumerate(pairs):
         n = len(p["kpts0"])
-        for key in out:
-            out[key][b, :n] = p[key]
+        for key, padded in out.items():
+            padded[b, :n] = p[key]
         mask[b, :n] = True
     return out, mask
 

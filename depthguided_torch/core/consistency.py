@@ -566,13 +566,14 @@ def local_affine_residuals(
     nn = knn_indices(feats, candidates, k, queries=queries) if neighbours is None else neighbours  # (B, N, k)
     kk = nn.shape[-1]
     qb, qi = torch.nonzero(queries, as_tuple=True)  # the rows to judge, flat
+    want_plain = isinstance(compare_plain, torch.Tensor) or bool(compare_plain)
     if isinstance(compare_plain, torch.Tensor):  # the compared queries first: they fill the first slices
         compared = _take(compare_plain, qb, qi)
         order = torch.argsort((~compared).to(torch.int8), stable=True)
         qb, qi = qb[order], qi[order]
         n_plain = int(compared.sum())  # one host read
     else:
-        n_plain = len(qb) if compare_plain else 0
+        n_plain = len(qb) if want_plain else 0
     nq = _take(nn, qb, qi)  # (Q, k)
 
     def fit_rows(qb, qi, nq, plain):
@@ -612,8 +613,8 @@ def local_affine_residuals(
     inf = float("inf")
     err, spread, enough, radius, err_sq = (joined([p[j] for p in parts]) for j in range(5))
     plain_err = None
-    if isinstance(compare_plain, torch.Tensor) or compare_plain:
-        plain_err = scatter(joined([p[5] for p in parts if len(p) > 5]), inf, n_plain) if n_plain else torch.full_like(x1[..., 0], inf)
+    if want_plain:  # the slices that held compared queries carry the plain model's err
+        plain_err = scatter(joined([p[5] for p in parts if len(p) > 5]), inf, n_plain) if n_plain else torch.full((B, N), inf, dtype=x1.dtype, device=device)
     return LocalResiduals(scatter(err, inf), scatter(spread, 0.0), scatter(enough, False), scatter(radius, 0.0), nn, scatter(err_sq, inf),
                           plain_err)
 

@@ -522,7 +522,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
     cand2 = candidates.repeat(2, 1)
     halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
-    sample = _evenly_spaced(candidates, _GAIN_SAMPLE)  # where step 4 compares the two models
+    sample = _evenly_spaced(candidates, _GAIN_SAMPLE) if with_depth else None  # where step 4 compares the two models
     local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2,
                                     compare_plain=sample.repeat(2, 1) if with_depth else False)
     local = halves(local2)

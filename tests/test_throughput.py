@@ -59,7 +59,7 @@ def stereo_pair(n, outliers=0.3, seed=0, noise=0.5):
 
 
 # ----------------------------------------------------------------------------- kNN
-@pytest.mark.parametrize("kind", ["uniform", "ties", "duplicates", "density", "far"])
+@pytest.mark.parametrize("kind", ["uniform", "ties", "duplicates", "few_duplicates", "density", "far"])
 @pytest.mark.parametrize("D", [2, 3])
 def test_grid_knn_equals_brute_force(kind, D):
     g = torch.Generator().manual_seed(hash((kind, D)) % 1000)
@@ -67,9 +67,11 @@ def test_grid_knn_equals_brute_force(kind, D):
     pts = torch.rand(B, N, D, generator=g, dtype=torch.float64) * 400
     if kind == "ties":  # an integer lattice: many equal distances
         pts = torch.randint(0, 8, (B, N, D), generator=g).double() * 5
-    elif kind == "duplicates":
+    elif kind == "duplicates":  # matches sharing keypoints: the k-d tree over the distinct points
         pts[:, 100:200] = pts[:, :100]
         pts[:, 200:230] = pts[:, 5:6]
+    elif kind == "few_duplicates":  # a few: the tree over all points, the duplicates' queries exactly
+        pts[:, 40:44] = pts[:, 7:11]
     elif kind == "density":  # a dense blob in a sparse field: cells fit neither, retries
         pts[:, :150] = 200 + pts[:, :150] * 0.002
     elif kind == "far":  # a few points far from everything else: brute-force fallback
@@ -86,6 +88,9 @@ def test_grid_knn_equals_brute_force(kind, D):
         # a small budget sends the tree's undecided queries (ties beyond its proposals) to the
         # grid search instead of brute force
         assert torch.equal(knn_indices(pts, valid, k, method="tree", budget=256), ref)
+        # only the valid points asking, as the filter does: the tree can skip duplicates
+        asked = knn_indices(pts, valid, k, method="tree", queries=valid)
+        assert torch.equal(asked[valid], ref[valid]) and not asked[~valid].any()
 
 
 @pytest.mark.parametrize("method", ["tree", "grid", "brute"])

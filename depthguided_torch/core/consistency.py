@@ -195,6 +195,81 @@ def _knn_few(points, valid, k, queries):
 #: extra neighbours asked of the k-d tree beyond ``k + 1`` (the query itself may be one): room
 #: for ties and rounding at the ``k``-th distance before a query needs the exact fallback
 _TREE_SLACK = 4
+#: the share of duplicate points (matches sharing a keypoint) from which a k-d tree over the
+#: distinct points answers first: below it, the few queries that meet a duplicate go the exact
+#: path (COLMAP's generated scenes: about 30 % of the points of image 0, 0.6 % of the candidates)
+_DUPLICATE_SHARE = 0.05
+
+
+def _settled_by_tree(qi, row, dist, k, rel, margin):
+    """The queries that the k-d tree's own distances settle, and their answer: ``(settled (Q,),
+    idx (Q, k))`` from the proposals ``row``/``dist`` ``(Q, W)``, ``W >= k + 2``.
+
+    A query is settled where it comes first among its proposals and the next ``k + 1`` are
+    farther apart, one from the next, than twice the rounding of their distances (``rel`` of
+    the distance plus ``margin``): the exact distances then order them the same way (no ties)
+    and no point left out can come closer. The others go the exact path."""
+    d = dist[:, 1:]
+    near = ((d[:, 1 : k + 1] - d[:, :k]) <= 2.0 * (rel * d[:, k : k + 1] + margin)).any(1)
+    return (row[:, 0] == qi) & ~near, row[:, 1 : k + 1]
+
+
+def _duplicate_groups(pb, x):
+    """Groups of identical points of one problem: ``(gid (P,), members (P,), start (U,),
+    count (U,))`` for the points ``x (P, D)`` (float64) of problems ``pb (P,)``, given in
+    (problem, index) order: ``members`` lists the points group by group, each group in that order.
+
+    One sort on a hash of the coordinates' bits; points are grouped where they are equal and
+    next to each other in that order. A duplicate that a hash collision separates from its
+    twin stays a group of its own, whose zero distance to the twin the callers treat as a near
+    tie (never as an error)."""
+    h = pb * 0x1E3779B97F4A7C15
+    for j in range(x.shape[1]):
+        h = (h ^ x[:, j].contiguous().view(torch.int64)) * 0x100000001B3  # wraps around: a hash
+    members = torch.sort(h, stable=True).indices
+    xs, bs = x[members], pb[members]
+    new = (bs[1:] != bs[:-1]) | (xs[1:] != xs[:-1]).any(-1)
+    gid_sorted = torch.cat([torch.zeros(1, dtype=torch.long, device=pb.device), torch.cumsum(new.long(), 0)])
+    count = torch.bincount(gid_sorted)
+    gid = torch.empty_like(gid_sorted).scatter_(0, members, gid_sorted)
+    return gid, members, torch.cumsum(count, 0) - count, count
+
+
+def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
+    """kNN of every tree point through a k-d tree over the distinct points only (duplicates:
+    matches sharing a keypoint). A point's neighbours are the other members of its own group,
+    then the members of the nearest groups, each group in index order (its members tie
+    exactly). ``(settled (P,), idx (P, k))``: settled where the distinct points' tree distances
+    are apart (as in :func:`_settled_by_tree`) up to and just after the group that holds the
+    last neighbour."""
+    from scipy.spatial import cKDTree
+
+    gid, members, start, count = groups
+    U, P = count.numel(), gid.numel()
+    W = min(k + 1 + _TREE_SLACK, U)
+    tree = cKDTree(tree_x[members[start]].numpy(), leafsize=16, balanced_tree=False, compact_nodes=False)
+    # ask in the tree's order (neighbours in memory): row r is group perm[r]
+    perm = torch.from_numpy(tree.indices.astype(np.int64, copy=False))
+    dist_p, ind_p = tree.query(tree.data[tree.indices], k=W, workers=workers)
+    dist = torch.from_numpy(dist_p.reshape(U, W))
+    near_g = torch.from_numpy(np.asarray(ind_p, dtype=np.int64).reshape(U, W))
+    # every group's first k + 1 points, its own members included: slot s lies in the
+    # proposal w with cum[w - 1] <= s < cum[w]
+    cum = torch.cumsum(count[near_g], 1)
+    slots = torch.arange(k + 1).expand(U, k + 1).contiguous()
+    w = torch.searchsorted(cum, slots, right=True).clamp(max=W - 1)
+    offset = slots - torch.where(w > 0, cum.gather(1, (w - 1).clamp_min(0)), torch.zeros_like(w))
+    first = pi[members[(start[near_g.gather(1, w)] + offset).clamp(max=P - 1)]]  # (U, k + 1)
+    last = w[:, k]  # the proposal that holds the last of them
+    gap_near = (dist[:, 1:] - dist[:, :-1]) <= 2.0 * (rel * dist[:, -1:] + margin)  # (U, W - 1)
+    j = torch.arange(W - 1)
+    settled = (near_g[:, 0] == perm) & (cum[:, -1] > k) & (last + 1 < W) & ~(gap_near & (j[None] <= last[:, None])).any(1)
+    # every point: its group's list without itself (at its rank among the members)
+    row = torch.empty_like(perm).scatter_(0, perm, torch.arange(U))[gid]
+    rank = torch.empty_like(gid).scatter_(0, members, torch.arange(P)) - start[gid]
+    s = torch.arange(k)[None]
+    pos = row[:, None] * (k + 1) + s + (s >= rank[:, None]).long()
+    return settled[row], first.reshape(-1).index_select(0, pos.reshape(-1)).view(P, k)
 
 
 def _knn_tree(points, valid, k, queries, budget):
@@ -203,14 +278,20 @@ def _knn_tree(points, valid, k, queries, budget):
 
     The problems share one tree: problem ``b`` is shifted along the first axis by ``b`` times
     three diameters of all points, so a point of another problem is always farther than every
-    point of the query's own. The tree proposes the ``k + 1 + _TREE_SLACK`` nearest points;
-    their distances are recomputed exactly (:func:`_sq_dist`, in the input's dtype) and the
-    first ``k`` taken in (distance, index) order. That is the exact answer wherever the farthest
-    proposal lies beyond the ``k``-th distance (so no point left out can tie or beat it); the
-    few other queries (many equal distances: lattices, duplicates) get brute force over their
-    problem (the grid search where that exceeds ``budget``).
+    point of the query's own. The tree proposes the ``k + 1 + _TREE_SLACK`` nearest points.
+    Most queries are settled by the tree's own distances (:func:`_settled_by_tree`: the query
+    first, then neighbours farther apart than the rounding). For the others the distances are
+    recomputed exactly (:func:`_sq_dist`, in the input's dtype) and the first ``k`` taken in
+    (distance, index) order. That is the exact answer wherever the farthest proposal lies
+    beyond the ``k``-th distance (so no point left out can tie or beat it); the few other
+    queries (many equal distances: lattices) get brute force over their problem (the grid
+    search where that exceeds ``budget``).
+    Where every valid point asks and at least 5 % are duplicates (matches sharing a keypoint,
+    as in COLMAP databases), a tree over the distinct points answers first
+    (:func:`_knn_unique`), and only what it leaves open goes the way above.
     Problems with at most ``k`` valid points are solved as in the grid search.
-    ``O(N log N)`` work, ``O(N k)`` memory, a fixed number of host reads.
+    ``O(N log N)`` work, ``O(N k)`` memory, a fixed number of host reads for a given kind of
+    input.
     """
     from scipy.spatial import cKDTree
 
@@ -224,18 +305,45 @@ def _knn_tree(points, valid, k, queries, budget):
     tree_x, query_x = x[pb, pi], x[qb, qi]
     span = torch.cat([tree_x, query_x]).aminmax(dim=0)
     shift = 3.0 * float((span.max - span.min).norm()) + 1.0
+    P = pb.numel()
+    N = points.shape[1]
+    rel, margin = 16.0 * torch.finfo(points.dtype).eps, 1e-13 * (B + 1) * shift  # rounding of the exact distances, of the shift
+    workers = max(1, torch.get_num_threads())
+    flat_out = out.view(-1, out.shape[-1])
+    every = torch.equal(pb, qb) and torch.equal(pi, qi)  # every tree point asks
+    groups = _duplicate_groups(pb, tree_x) if every else None
     tree_x[:, 0] += pb.double() * shift
     query_x[:, 0] += qb.double() * shift
-    P = pb.numel()
+    if groups is not None and groups[3].numel() < (1.0 - _DUPLICATE_SHARE) * P:  # a tree over the distinct points first
+        _, members, start, count = groups
+        distinct = torch.bincount(pb[members[start]], minlength=B)
+        if bool((distinct[big] >= min(k + 1 + _TREE_SLACK, count.numel())).all()):  # proposals of the own problem only
+            settled, idx = _knn_unique(tree_x, pi, k, groups, rel, margin, workers)
+            done = torch.nonzero(settled).flatten()
+            flat_out.index_copy_(0, pb[done] * N + pi[done], idx[done])
+            rest = torch.nonzero(~settled).flatten()
+            if rest.numel() == 0:
+                return out
+            qb, qi, query_x, every = qb[rest], qi[rest], query_x[rest], False  # the others through the full tree
     want = min(k + 1 + _TREE_SLACK, P)  # at most P: every proposal is a point
     tree = cKDTree(tree_x.numpy(), leafsize=16, balanced_tree=False, compact_nodes=False)
-    dist, ind = tree.query(query_x.numpy(), k=want, workers=max(1, torch.get_num_threads()))
+    if every:  # ask in the tree's order
+        order = torch.from_numpy(tree.indices.astype(np.int64, copy=False))  # neighbours in memory, 10-20 % faster
+        qb, qi, query_x = qb[order], qi[order], tree_x[order]
+    dist, ind = tree.query(query_x.numpy(), k=want, workers=workers)
     dist = torch.from_numpy(dist.reshape(-1, want))
     ind = torch.from_numpy(np.asarray(ind, dtype=np.int64).reshape(-1, want))
     row = pi.index_select(0, ind.reshape(-1)).view_as(ind)
-    own = row != qi[:, None]
     n_valid = valid.sum(1)
-    if bool((n_valid[big] < want).any()):  # a problem this small also sees other problems' points
+    small = bool((n_valid[big] < want).any())  # a problem this small also sees other problems' points
+    if want >= k + 2 and not small:
+        settled, idx = _settled_by_tree(qi, row, dist, k, rel, margin)
+        done = torch.nonzero(settled).flatten()
+        flat_out.index_copy_(0, qb[done] * N + qi[done], idx[done])
+        rest = torch.nonzero(~settled).flatten()  # the others, exactly (no early return: a fixed number of host reads)
+        qb, qi, dist, ind, row = qb[rest], qi[rest], dist[rest], ind[rest], row[rest]
+    own = row != qi[:, None]
+    if small:
         own &= pb.index_select(0, ind.reshape(-1)).view_as(ind) == qb[:, None]
     d2 = _sq_dist_rows(points.detach(), qb, qi, row)
     d2 = d2.masked_fill_(~own, float("inf"))  # d2 is this function's own temporary
@@ -248,15 +356,14 @@ def _knn_tree(points, valid, k, queries, budget):
     # exact unless a point beyond the proposals could tie with or beat the k-th distance
     # (margins: the rounding of the exact distances in their dtype, and of the tree's shift)
     kth = val[:, k - 1].to(torch.float64).sqrt()
-    rel = 16.0 * torch.finfo(points.dtype).eps
-    exact = (dist[:, -1] > kth * (1.0 + rel) + 1e-13 * (B + 1) * shift) | (want == P)
+    exact = (dist[:, -1] > kth * (1.0 + rel) + margin) | (want == P)
     ties = torch.nonzero(tie & exact).flatten()
     if ties.numel():  # equal distances in index order: one sort on (run of equal distances, index)
         v = val[ties]
         run = torch.cumsum(torch.cat([torch.zeros_like(v[:, :1], dtype=torch.long), (v[:, 1:] != v[:, :-1]).long()], 1), 1)
         key = torch.where(own[ties], row[ties], torch.full_like(row[ties], _BIG)).gather(1, pos[ties])
         idx[ties] = torch.sort((run << 41) + key.clamp(max=2**40), dim=1).values[:, :k] & (2**41 - 1)
-    out.view(-1, out.shape[-1]).index_copy_(0, qb * out.shape[1] + qi, idx)  # out[qb, qi] = idx, one flat copy
+    flat_out.index_copy_(0, qb * out.shape[1] + qi, idx)  # out[qb, qi] = idx, one flat copy
     redo = torch.nonzero(~exact).flatten()
     if redo.numel():  # exact at any number of ties: brute force over their problems, or the grid
         rb, ri = qb[redo], qi[redo]

@@ -85,16 +85,24 @@ def _sampson_forms(device) -> torch.Tensor:
     return _FORMS_ON[device]
 
 
-def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+def _sampson_features(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+    """The 15 features ``[h0, h1, h1 (x) h0]`` of every match, ``(P, K, 15)``, in which the
+    Sampson numerator and gradient terms are linear (see :func:`_sampson_many`)."""
+    ones = torch.ones_like(x0[..., :1])
+    h0, h1 = torch.cat([x0, ones], -1), torch.cat([x1, ones], -1)
+    return torch.cat([h0, h1, (h1[..., :, None] * h0[..., None, :]).flatten(-2)], -1)
+
+
+def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, features: Optional[torch.Tensor] = None) -> torch.Tensor:
     """:func:`sampson_distance_sq` of ``F (P, C, 3, 3)``: the Sampson numerator and the four
     gradient terms are linear in the 15 features ``[h0, h1, h1 (x) h0]`` of a match, so all
     ``5 C`` forms come from one ``(5C, 15) @ (15, K)`` product per problem (a GEMM, instead of
-    ``C`` tiny ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries)."""
+    ``C`` tiny ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries).
+    ``features``: :func:`_sampson_features` of ``x0``, ``x1`` where the caller scores many
+    models on the same matches (then ``x0``, ``x1`` are not read)."""
     P, C = F.shape[:2]
-    K = x0.shape[1]
-    ones = torch.ones_like(x0[..., :1])
-    h0, h1 = torch.cat([x0, ones], -1), torch.cat([x1, ones], -1)
-    X = torch.cat([h0, h1, (h1[..., :, None] * h0[..., None, :]).flatten(-2)], -1)  # (P, K, 15)
+    X = _sampson_features(x0, x1) if features is None else features  # (P, K, 15)
+    K = X.shape[1]
     forms = _sampson_forms(F.device)
     W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1)[..., forms]  # (P, C, 5, 15)
     Y = (W.transpose(1, 2).reshape(P, 5 * C, 15) @ X.transpose(-1, -2)).view(P, 5, C, K)

@@ -261,16 +261,17 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
     """Levenberg-Marquardt on the essential manifold (rotation and unit translation, 5 dof),
     minimising the weighted squared Sampson distances in pixels; batched over pairs (and the
     five finite-difference directions of the Jacobian evaluated in one call)."""
-    from ..core.epipolar import sampson_distance_sq
+    from ..core.epipolar import _sampson_features, _sampson_many
 
     K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
     R, t = _pose_from_essential(E)
+    features = _sampson_features(x0, x1)  # every model is scored on the same matches
 
     def model(R, t):
         return _skew(t) @ R
 
     def cost_terms(R, t):  # R (P, C, 3, 3), t (P, C, 3) -> (P, C, K)
-        return sampson_distance_sq(K1i @ model(R, t) @ K0i, x0, x1) * weights[:, None]
+        return _sampson_many(K1i @ model(R, t) @ K0i, x0, x1, features) * weights[:, None]
 
     e1 = torch.tensor([1.0, 0, 0], dtype=E.dtype, device=E.device)
     e2 = torch.tensor([0, 1.0, 0], dtype=E.dtype, device=E.device)
@@ -289,8 +290,8 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
     lam = torch.full((P,), 1e-3, dtype=E.dtype, device=E.device)
     eps = 1e-7
     probes = (eps * torch.eye(5, dtype=E.dtype, device=E.device)).expand(P, 5, 5)
+    r0 = cost_terms(R[:, None], t[:, None])[:, 0].clamp_min(0).sqrt()
     for _ in range(iterations):
-        r0 = cost_terms(R[:, None], t[:, None])[:, 0].clamp_min(0).sqrt()
         cost = (r0 * r0).sum(-1)
         J = ((cost_terms(*perturb(R, t, probes)).clamp_min(0).sqrt() - r0[:, None]) / eps).transpose(-1, -2)  # (P, K, 5)
         JtJ = J.transpose(-1, -2) @ J
@@ -298,11 +299,13 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
         A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
         step = -torch.linalg.solve(A, g[..., None])[..., 0]
         R2, t2 = perturb(R, t, step[:, None])
-        cost2 = cost_terms(R2, t2)[:, 0].sum(-1)
+        terms2 = cost_terms(R2, t2)[:, 0]
+        cost2 = terms2.sum(-1)
         R2, t2 = R2[:, 0], t2[:, 0]
         better = torch.isfinite(cost2) & (cost2 < cost)
         R = torch.where(better[:, None, None], R2, R)
         t = torch.where(better[:, None], t2, t)
+        r0 = torch.where(better[:, None], terms2.clamp_min(0).sqrt(), r0)  # the residuals of (R, t)
         lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e6)
     return _project_essential(model(R, t))
 

@@ -12,6 +12,7 @@ import depthguided_torch as dg
 from depthguided_torch.core.consistency import (
     _sq_dist,
     knn_indices,
+    knn_within,
     local_affine_residuals,
     neighbour_consensus,
 )
@@ -91,6 +92,30 @@ def test_grid_knn_equals_brute_force(kind, D):
         # only the valid points asking, as the filter does: the tree can skip duplicates
         asked = knn_indices(pts, valid, k, method="tree", queries=valid)
         assert torch.equal(asked[valid], ref[valid]) and not asked[~valid].any()
+
+
+@pytest.mark.parametrize("kind", ["uniform", "duplicates", "ties"])
+def test_knn_within_reads_a_supersets_lists(kind):
+    """A subset's neighbours read from the superset's lists (the 2D mode reuses the consensus
+    search) equal the subset's own search, also where a list holds too few subset points."""
+    g = torch.Generator().manual_seed(7)
+    B, N = 3, 400
+    pts = torch.rand(B, N, 2, generator=g, dtype=torch.float64) * 300
+    if kind == "duplicates":
+        pts[:, 150:300] = pts[:, :150]
+    elif kind == "ties":
+        pts = torch.randint(0, 10, (B, N, 2), generator=g).double() * 4
+    valid = torch.rand(B, N, generator=g) < 0.9
+    valid[1, 30:] = False  # a small problem
+    for share in (0.95, 0.5, 0.1):  # from every list enough to none
+        subset = valid & (torch.rand(B, N, generator=g) < share)
+        for K, k in ((20, 12), (12, 12), (6, 12)):
+            lists = knn_indices(pts, valid, K, queries=valid)
+            read = knn_within(pts, subset, k, lists)
+            own = knn_indices(pts, subset, k, queries=subset)
+            assert read.shape == own.shape and torch.equal(read[subset], own[subset]), (kind, share, K, k)
+            assert not read[~subset].any()
+    assert torch.equal(knn_within(pts, valid, 12, None), knn_indices(pts, valid, 12, queries=valid))
 
 
 @pytest.mark.parametrize("method", ["tree", "grid", "brute"])

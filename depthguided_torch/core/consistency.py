@@ -19,7 +19,7 @@ import torch
 
 from .check import InvalidInputError, check_choice
 
-__all__ = ["knn_indices", "neighbour_consensus", "LocalResiduals", "local_affine_residuals", "local_affine_consistency"]
+__all__ = ["knn_indices", "knn_within", "neighbour_consensus", "LocalResiduals", "local_affine_residuals", "local_affine_consistency"]
 
 
 class LocalResiduals(NamedTuple):
@@ -552,7 +552,32 @@ def knn_indices(points: torch.Tensor, valid: torch.Tensor, k: int, *,
     return _knn_grid(points, valid, k, queries, budget)
 
 
-def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Tensor, k: int = 20) -> torch.Tensor:
+def knn_within(points: torch.Tensor, subset: torch.Tensor, k: int, neighbours: torch.Tensor, **knn_options) -> torch.Tensor:
+    """``knn_indices(points, subset, k, queries=subset)`` read from ``neighbours``, the exact
+    lists of a superset (``knn_indices(points, valid, K, queries=valid)`` with ``valid``
+    containing ``subset`` and ``K >= k``): a list restricted to the subset keeps its order, and
+    every subset point left out of it is farther than all of it, so a query with at least ``k``
+    subset points in its list reads its answer there. The other queries get a search of their
+    own (``knn_options`` as for :func:`knn_indices`). Rows outside ``subset`` get index 0.
+
+    Returns:
+        ``(B, N, min(k, max(N - 1, 1)))`` long, equal to the search's answer.
+    """
+    if neighbours is None:
+        return knn_indices(points, subset, k, queries=subset, **knn_options)
+    B, N, K = neighbours.shape
+    kk = min(k, max(N - 1, 1))
+    if N < 2 or kk > K:
+        return knn_indices(points, subset, k, queries=subset, **knn_options)
+    inside = torch.gather(subset, 1, neighbours.reshape(B, -1)).view(B, N, K)
+    read = subset & (inside.sum(-1) >= kk)
+    first = torch.sort((~inside).to(torch.int8), dim=-1, stable=True).indices[..., :kk]  # the subset's, in order
+    own = knn_indices(points, subset, k, queries=subset & ~read, **knn_options)  # (the rest; no host read on how many)
+    return torch.where(read[..., None], neighbours.gather(-1, first), own)
+
+
+def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Tensor, k: int = 20, *,
+                        return_neighbours: bool = False):
     """Shared neighbours of every match: ``|kNN_0(i) & kNN_1(i)|``.
 
     ``kNN_0(i)`` are the ``k`` matches nearest to match ``i`` in image 0, ``kNN_1(i)`` those
@@ -562,12 +587,14 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     real rows are computed (padding costs nothing).
 
     Returns:
-        ``(B, N)`` long (0 on padding).
+        ``(B, N)`` long (0 on padding); with ``return_neighbours``, also the neighbour lists
+        ``(2B, N, k')``: ``knn_indices(cat([kpts0, kpts1]).double(), mask.repeat(2, 1), k,
+        queries=mask.repeat(2, 1))`` (``None`` for ``N < 2``), for :func:`knn_within`.
     """
     B, N, _ = kpts0.shape
     shared = torch.zeros(B, N, dtype=torch.long, device=kpts0.device)
     if N < 2:
-        return shared
+        return (shared, None) if return_neighbours else shared
     both = knn_indices(torch.cat([kpts0, kpts1], 0).double(), mask.repeat(2, 1), k, queries=mask.repeat(2, 1))  # one call
     n0, n1 = both[:B], both[B:]
     qb, qi = torch.nonzero(mask, as_tuple=True)
@@ -575,7 +602,7 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     valid0 = _take(mask, qb, a)
     # a row's neighbours are distinct, so membership of a's valid entries in b counts the shared ones
     shared[qb, qi] = ((a[:, :, None] == b[:, None, :]).any(-1) & valid0).sum(-1)
-    return shared
+    return (shared, both) if return_neighbours else shared
 
 
 def _affine_fit(A: torch.Tensor, AY: torch.Tensor, w: torch.Tensor, ridge: float = 1.0) -> torch.Tensor:

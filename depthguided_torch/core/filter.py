@@ -453,7 +453,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     ``homographies``, ``cluster_ids``, ...); the kept matches are decided by steps 1-5 either way.
     ``weights`` are soft scores of steps 2 and 3 (see :class:`FilterResult`).
     """
-    from .consistency import local_affine_residuals, neighbour_consensus
+    from .consistency import knn_within, local_affine_residuals, neighbour_consensus
     from .epipolar import fit_fundamentals, sampson_distance_sq
     from .geometry import transfer_error_sq
 
@@ -472,7 +472,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
                   chunk_budget=conf["chunk_budget"])
 
     # 1. seeds, and the global models fitted on all matches and on the seeds
-    shared = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"])
+    shared, consensus_nn = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"], return_neighbours=True)
     seeds = mask & (shared >= conf["seed_shared"])
     seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
@@ -523,7 +523,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     cand2 = candidates.repeat(2, 1)
     halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
     sample = _evenly_spaced(candidates, _GAIN_SAMPLE) if with_depth else None  # where step 4 compares the two models
-    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2,
+    # without depth both views search the images' own coordinates, as the consensus did over
+    # all matches: the candidates' neighbours are read from its lists where they hold enough
+    local_nn = None if with_depth else knn_within(cat(2), cand2, k, consensus_nn)
+    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2, neighbours=local_nn,
                                     compare_plain=sample.repeat(2, 1) if with_depth else False)
     local = halves(local2)
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;

@@ -639,8 +639,11 @@ def _kept_median(res: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 
 #: (query, neighbour) rows per slice of the local fits at most on the CPU (cache-sized
-#: temporaries; other devices fit all queries at once)
-_LOCAL_ELEMENTS = 2**15
+#: temporaries; other devices fit all queries at once). Measured on the ragged batch of 32
+#: pairs (2 threads, then 1): the local fits took 506 / 670 ms in slices of 2^15, 427 / 556 in
+#: slices of 2^16, 414 / 579 in 2^17, 445 / 722 in 2^18; single pairs of 5k and 20k matches
+#: alike within noise
+_LOCAL_ELEMENTS = 2**16
 
 
 def _local_fit(n0: torch.Tensor, n1: torch.Tensor, nvalid: torch.Tensor, x1_q: torch.Tensor):

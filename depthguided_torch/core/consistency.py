@@ -173,16 +173,16 @@ def _block_offsets(D: int, device) -> torch.Tensor:
     return _OFFSETS[key]
 
 
-def _knn_few(points, valid, k, queries):
+def _knn_few(points, valid, k, queries, want_order: bool = False):
     """The answer for problems with at most ``k`` valid points (their valid points, then the
     first rows, see :func:`knn_indices`), and zeros elsewhere: ``(out, big, order_v)`` with
     ``big`` ``(B,)`` the problems left to solve and ``order_v`` every problem's rows, valid
-    first, by index."""
+    first, by index (``None`` unless ``want_order`` or such problems ask)."""
     B, N, _ = points.shape
     out = torch.zeros(B, N, k, dtype=torch.long, device=points.device)
     big = valid.sum(1) > k
-    order_v = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)
     qb, qi = torch.nonzero((~big)[:, None] & queries, as_tuple=True)
+    order_v = torch.argsort((~valid).to(torch.int8), dim=1, stable=True) if want_order or qb.numel() else None
     if qb.numel():
         C = min(N, 2 * k + 2)
         cc = torch.sort(order_v[:, :C], dim=1).values[qb]  # index order, so that index ties match
@@ -390,7 +390,7 @@ def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=
     """
     B, N, D = points.shape
     device, dtype = points.device, points.dtype
-    out, big_pairs, order_v = _knn_few(points, valid, k, queries)
+    out, big_pairs, order_v = _knn_few(points, valid, k, queries, want_order=True)
     n_valid = valid.sum(1)
     x64 = points.to(torch.float64)
 

@@ -8,6 +8,10 @@ relative) and imported beside this one. Every call of the two is checked for equ
     git worktree add /tmp/old <commit> --detach
     python benchmarks/bench_ab.py --ref /tmp/old --repeats 12
 
+``--verify-images N`` adds ``verify_colmap_database`` on a pycolmap-generated scene of N images
+(2D mode and exact depth; needs the ``[sfm]`` extra), each call on a fresh copy of its database,
+checked for the same kept matches.
+
 Prints one row per case (medians, paired ratio new / old) and writes JSON.
 """
 import argparse
@@ -53,11 +57,42 @@ def _ragged(n_pairs: int):
     return (k0, k1, d0, d1, mask), [_tensors(p) for p in pairs]
 
 
+def _verify_cases(images: int):
+    """``verify_colmap_database`` on copies of one generated database (0.7 px noise), 2D and with
+    exact depth; each returns the kept matches of every pair."""
+    import pycolmap
+
+    from depthguided_torch.evaluation.colmap_scenes import (
+        exact_depth,
+        synthetic_database,
+    )
+
+    folder = tempfile.mkdtemp(prefix="bench_ab_verify_")
+    base = os.path.join(folder, "base.db")
+    rec = synthetic_database(base, images=images, points=900, inlier_ratio=0.55, noise=0.7, seed=1)
+    depth = exact_depth(rec)
+    copies = iter(range(10**9))
+
+    def verify(m, point_depth):
+        path = os.path.join(folder, f"{next(copies)}.db")
+        shutil.copy(base, path)
+        m.verify_colmap_database(path, strategy="epipolar_local", method="magsac++", threshold=3.0, batch_size=16,
+                                 progress=False, point_depth=point_depth)
+        with pycolmap.Database.open(path) as db:
+            ids, geometries = db.read_two_view_geometries()
+        os.remove(path)
+        return [torch.from_numpy(np.asarray(g.inlier_matches)) for _, g in sorted(zip(ids, geometries), key=lambda t: t[0])]
+
+    return {f"verify {images} images 2D": lambda m: verify(m, None),
+            f"verify {images} images depth": lambda m: verify(m, lambda name, kpts, wh: depth[name])}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ref", required=True, help="a checkout of the older commit")
     ap.add_argument("--sizes", default="1000,5000,20000")
     ap.add_argument("--ragged", type=int, default=32, help="pairs of 100-2000 matches in one call and one call each (0: none)")
+    ap.add_argument("--verify-images", type=int, default=0, help="a pycolmap scene of this many images for verify (0: none)")
     ap.add_argument("--repeats", type=int, default=12)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_ab.json"))
@@ -78,6 +113,9 @@ def main(argv=None):
             k0, k1, mask=mask, point_depth0=d0, point_depth1=d1, strategy="epipolar_local", method="magsac++", seed=0).inliers
         cases[f"ragged-{args.ragged} each"] = lambda m: [m.depth_guided_filter(
             a, b, point_depth0=x, point_depth1=y, strategy="epipolar_local", method="magsac++", seed=0).inliers for a, b, x, y in per]
+
+    if args.verify_images:
+        cases.update(_verify_cases(args.verify_images))
 
     rows = []
     print(f"{'case':>22} | {'new ms':>9} {'old ms':>9} | {'paired new/old':>14} | same masks")

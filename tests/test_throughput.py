@@ -107,6 +107,7 @@ def test_knn_within_reads_a_supersets_lists(kind):
         pts = torch.randint(0, 10, (B, N, 2), generator=g).double() * 4
     valid = torch.rand(B, N, generator=g) < 0.9
     valid[1, 30:] = False  # a small problem
+    valid[2, 14:] = False  # one with fewer valid points than a list holds: its lists end in filler rows
     for share in (0.95, 0.5, 0.1):  # from every list enough to none
         subset = valid & (torch.rand(B, N, generator=g) < share)
         for K, k in ((20, 12), (12, 12), (6, 12)):

@@ -570,6 +570,7 @@ def knn_within(points: torch.Tensor, subset: torch.Tensor, k: int, neighbours: t
     if N < 2 or kk > K:
         return knn_indices(points, subset, k, queries=subset, **knn_options)
     inside = torch.gather(subset, 1, neighbours.reshape(B, -1)).view(B, N, K)
+    inside &= neighbours != torch.arange(N, device=neighbours.device)[None, :, None]  # a short list's filler may be the point itself
     read = subset & (inside.sum(-1) >= kk)
     first = torch.sort((~inside).to(torch.int8), dim=-1, stable=True).indices[..., :kk]  # the subset's, in order
     own = knn_indices(points, subset, k, queries=subset & ~read, **knn_options)  # (the rest; no host read on how many)

@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 import torch
-from bench_strategies import stereo_pair
+from bench_strategies import padded_batch, ragged_pairs, stereo_pair
 
 import depthguided_torch as dg
 
@@ -44,17 +44,8 @@ def _tensors(p):
 
 
 def _ragged(n_pairs: int):
-    rng = np.random.default_rng(7)
-    pairs = [stereo_pair(int(n), seed=100 + i) for i, n in enumerate(rng.integers(100, 2001, n_pairs))]
-    N = max(len(p["kpts0"]) for p in pairs)
-    k0, k1 = torch.zeros(n_pairs, N, 2), torch.zeros(n_pairs, N, 2)
-    d0, d1 = torch.zeros(n_pairs, N), torch.zeros(n_pairs, N)
-    mask = torch.zeros(n_pairs, N, dtype=torch.bool)
-    for b, p in enumerate(pairs):
-        n = len(p["kpts0"])
-        k0[b, :n], k1[b, :n], d0[b, :n], d1[b, :n] = _tensors(p)
-        mask[b, :n] = True
-    return (k0, k1, d0, d1, mask), [_tensors(p) for p in pairs]
+    pairs = ragged_pairs(n_pairs)
+    return padded_batch(pairs), [_tensors(p) for p in pairs]
 
 
 def _verify_cases(images: int):

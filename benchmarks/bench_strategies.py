@@ -131,10 +131,16 @@ def single_case(name, pair, device, repeats, use_maps=False):
     return rows
 
 
-def ragged_case(pairs, device, repeats, name=None):
-    B = len(pairs)
-    name = name or f"ragged-{B}"
-    N = max(len(p["kpts0"]) for p in pairs)
+def ragged_pairs(count: int):
+    """The ragged batch's stereo pairs: ``count`` pairs of 100-2000 matches (fixed seeds)."""
+    sizes = np.random.default_rng(7).integers(100, 2001, count)
+    return [stereo_pair(int(n), seed=100 + i) for i, n in enumerate(sizes)]
+
+
+def padded_batch(pairs):
+    """``(kpts0, kpts1, depth0, depth1, mask)`` of ``pairs``, padded to the largest: ``(B, N, 2)``,
+    ``(B, N)`` and the ``(B, N)`` mask of the real rows."""
+    B, N = len(pairs), max(len(p["kpts0"]) for p in pairs)
     k0, k1 = torch.zeros(B, N, 2), torch.zeros(B, N, 2)
     d0, d1 = torch.zeros(B, N), torch.zeros(B, N)
     mask = torch.zeros(B, N, dtype=torch.bool)
@@ -143,7 +149,13 @@ def ragged_case(pairs, device, repeats, name=None):
         k0[b, :n], k1[b, :n] = torch.from_numpy(p["kpts0"]), torch.from_numpy(p["kpts1"])
         d0[b, :n], d1[b, :n] = torch.from_numpy(p["depth0"]), torch.from_numpy(p["depth1"])
         mask[b, :n] = True
-    k0, k1, d0, d1, mask = (x.to(device) for x in (k0, k1, d0, d1, mask))
+    return k0, k1, d0, d1, mask
+
+
+def ragged_case(pairs, device, repeats, name=None):
+    B = len(pairs)
+    name = name or f"ragged-{B}"
+    k0, k1, d0, d1, mask = (x.to(device) for x in padded_batch(pairs))
     per = [tuple(torch.from_numpy(p[k]).to(device) for k in ("kpts0", "kpts1", "depth0", "depth1")) for p in pairs]
     truth = np.concatenate([p["truth"] for p in pairs])
     fns = {}
@@ -215,9 +227,7 @@ def main(argv=None):
         show(single_case(f"stereo-{n // 1000}k" if n % 1000 == 0 else f"stereo-{n}", stereo_pair(n, seed=n), device,
                          args.repeats if n <= 5000 else max(1, args.repeats // 2)))
     if args.ragged:
-        rng = np.random.default_rng(7)
-        sizes = rng.integers(100, 2001, args.ragged)
-        show(ragged_case([stereo_pair(int(n), seed=100 + i) for i, n in enumerate(sizes)], device, max(1, args.repeats // 2)))
+        show(ragged_case(ragged_pairs(args.ragged), device, max(1, args.repeats // 2)))
     if args.batch:
         n = args.batch_matches
         show(ragged_case([stereo_pair(n, seed=300 + i) for i in range(args.batch)], device, max(1, args.repeats // 2),

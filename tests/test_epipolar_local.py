@@ -222,3 +222,24 @@ def test_epipolar_local_degenerate_input_is_well_formed(n):
     d = torch.rand(2, 40)
     r = dg.depth_guided_filter(kb0, kb0 + 5.0, mask=mask, point_depth0=d, point_depth1=d, strategy="epipolar_local", seed=0)
     assert r.inliers.shape == (2, 40) and not r.inliers[1].any() and r.inliers[0].sum() >= 38
+
+
+@pytest.mark.parametrize("strategy", ["epipolar_local", "paper"])
+def test_filter_without_gradients_runs_in_inference_mode_and_returns_normal_tensors(strategy):
+    # nothing to differentiate: the filter runs in inference mode, with the arithmetic of the
+    # differentiable run (equal masks and weights) and normal tensors out, usable by autograd
+    s = two_plane_scene(seed=5)
+    kw = dict(depth0=s["depth0"], depth1=s["depth1"], seed=0, strategy=strategy)
+    plain = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw)
+    k0 = s["kpts0"].clone().requires_grad_(True)
+    tracked = dg.depth_guided_filter(k0, s["kpts1"], **kw)
+    assert tracked.weights.requires_grad and not plain.weights.requires_grad
+    assert torch.equal(plain.inliers, tracked.inliers)
+    assert torch.equal(plain.weights, tracked.weights.detach())
+    for name in ("inliers", "weights", "labels0", "homographies", "num_clusters"):
+        assert not getattr(plain, name).is_inference(), name
+    scale = torch.ones((), requires_grad=True)
+    (plain.weights * scale).sum().backward()  # an inference tensor would refuse to be saved
+    assert scale.grad is not None and float(scale.grad) == pytest.approx(float(plain.weights.sum()))
+    with torch.inference_mode():  # a caller's own inference mode is kept
+        assert dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw).weights.is_inference()

@@ -169,7 +169,8 @@ def _block_offsets(D: int, device) -> torch.Tensor:
     if key not in _OFFSETS:
         import itertools
 
-        _OFFSETS[key] = torch.tensor(list(itertools.product((-1, 0, 1), repeat=D)), dtype=torch.long, device=device)
+        with torch.inference_mode(False):  # a normal tensor: also indexes differentiable inputs
+            _OFFSETS[key] = torch.tensor(list(itertools.product((-1, 0, 1), repeat=D)), dtype=torch.long, device=device)
     return _OFFSETS[key]
 
 

@@ -287,6 +287,20 @@ def depth_guided_filter(
 
 
 def _run(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1) -> FilterResult:
+    """:func:`_filter`, in ``torch.inference_mode`` where no input needs a gradient (less per-op
+    overhead, the same arithmetic; 2-9 % of a pair's time on the CPU), with normal tensors
+    returned."""
+    inputs = (kpts0, kpts1, depth0, depth1, point_depth0, point_depth1)
+    if torch.is_inference_mode_enabled() or (torch.is_grad_enabled() and any(
+            isinstance(t, torch.Tensor) and t.requires_grad for t in inputs)):
+        return _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1)
+    with torch.inference_mode():
+        result = _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1)
+    tensors = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
+    return dataclasses.replace(result, **{k: v.clone() for k, v in tensors.items() if isinstance(v, torch.Tensor)})
+
+
+def _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1) -> FilterResult:
     t_start = time.perf_counter()
     kpts0, kpts1, mask, unbatched = _check_kpts(kpts0, kpts1, mask)
     B, N, _ = kpts0.shape

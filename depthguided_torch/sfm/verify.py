@@ -447,6 +447,7 @@ def _global_models(out, x0, x1, kept, threshold: float, conf):
     return F, H, f_ok, h_ok, f_in, h_in
 
 
+@torch.inference_mode()  # nothing is differentiated: less per-op overhead, the same arithmetic
 def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -> list[PairVerification]:
     B = len(group)
     counts = [len(q["matches"]) for q in group]

@@ -278,13 +278,22 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     return Fc, count[:, :C]
 
 
+def _scored_per_problem(C: int, K: int, chunk: int) -> int:
+    """(hypothesis, row) scores per problem of :func:`_score_hypotheses` for ``C`` hypotheses on
+    ``K`` rows: all of them, or with preemptive scoring ``_PRESCORE_ROWS`` rows for every
+    hypothesis and all rows for the ``_PRESCORE_KEEP`` best of each chunk."""
+    if K <= 2 * _PRESCORE_ROWS or chunk <= _PRESCORE_KEEP:
+        return C * K
+    return C * _PRESCORE_ROWS + -(-C // chunk) * _PRESCORE_KEEP * K
+
+
 def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
     """:func:`_score_hypotheses` of the problems ``ids`` in slices of about ``_SCORE_ELEMENTS``
     (problem, hypothesis, row) scores on the CPU (cache-sized temporaries), ``_SCORE_ELEMENTS_DEVICE``
     elsewhere; every problem's numbers are its own either way."""
     K = src_c.shape[1]
     budget = _SCORE_ELEMENTS if ids.device.type == "cpu" else _SCORE_ELEMENTS_DEVICE
-    step = max(1, budget // (C * K))
+    step = max(1, budget // _scored_per_problem(C, K, chunk))
     parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
              for a in range(0, ids.numel(), step)]
     return parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))

@@ -3,6 +3,7 @@ the 8-point sampler's skip of taken rows, the tie order of the kNN selection, th
 axis-by-axis distances, the local fits' medians and merged normal equations, and the
 cache-sized slices of the fundamental-matrix scoring and of the local fits."""
 
+import pytest
 import torch
 
 import depthguided_torch.core.consistency as consistency
@@ -129,8 +130,10 @@ def test_evenly_spaced_sample_keeps_small_rows_whole():
     assert (got <= where).all() and (_evenly_spaced(where, 7).sum(-1) <= 7).all()
 
 
-def test_sliced_fundamental_scoring_equals_one_pass(monkeypatch):
-    k0, k1, _, mask = _scene(B=5, N=400, seed=1)
+@pytest.mark.parametrize("N", [400, 1200])  # 1200: preemptive scoring, several problems a slice by default
+def test_sliced_fundamental_scoring_equals_one_pass(monkeypatch, N):
+    assert epipolar._scored_per_problem(64, N, 64) == (64 * N if N <= 512 else 64 * 256 + 4 * N)
+    k0, k1, _, mask = _scene(B=5, N=N, seed=1)
     whole = epipolar.fit_fundamentals(k0.float(), k1.float(), mask, threshold=1.5, seed=3)
     monkeypatch.setattr(epipolar, "_SCORE_ELEMENTS", 1)  # one problem per slice
     sliced = epipolar.fit_fundamentals(k0.float(), k1.float(), mask, threshold=1.5, seed=3)

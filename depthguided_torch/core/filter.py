@@ -288,7 +288,7 @@ def depth_guided_filter(
 
 def _run(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1) -> FilterResult:
     """:func:`_filter`, in ``torch.inference_mode`` where no input needs a gradient (less per-op
-    overhead, the same arithmetic; 2-9 % of a pair's time on the CPU), with normal tensors
+    overhead, the same arithmetic; up to 9 % of a pair's time on the CPU), with normal tensors
     returned."""
     inputs = (kpts0, kpts1, depth0, depth1, point_depth0, point_depth1)
     if torch.is_inference_mode_enabled() or (torch.is_grad_enabled() and any(

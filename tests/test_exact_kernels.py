@@ -62,12 +62,12 @@ def test_select_k_orders_ties_by_index():
     assert torch.equal(idx, cand.gather(1, by_idx).gather(1, ref.indices[:, :k]))
 
 
-def _scene(B=3, N=600, seed=0):
+def _scene(B=3, N=600, seed=0, outliers=0.3):
     g = torch.Generator().manual_seed(seed)
     k0 = torch.rand(B, N, 2, generator=g, dtype=torch.float64) * 600
     d = torch.rand(B, N, 1, generator=g, dtype=torch.float64) * 50
     k1 = k0 * 1.02 + 5.0 + 30.0 / (d + 10) + torch.randn(B, N, 2, generator=g, dtype=torch.float64)
-    wrong = torch.rand(B, N, generator=g) < 0.3
+    wrong = torch.rand(B, N, generator=g) < outliers
     k1 = torch.where(wrong[..., None], torch.rand(B, N, 2, generator=g, dtype=torch.float64) * 600, k1)
     mask = torch.rand(B, N, generator=g) < 0.9
     return k0, k1, d, mask
@@ -201,3 +201,18 @@ def test_kept_median_equals_nanmedian():
     w[5:10] = 0.0  # nothing kept: 0
     ref = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0)
     assert torch.equal(_kept_median(res, w), ref)
+
+
+def test_fundamental_fit_of_a_problem_does_not_depend_on_its_batch():
+    """A problem of 300 rows (scored on every row) batched with one of 590 (prescored) gets the
+    result it gets alone: in their block, 590 wide, the small one is prescored on all its rows
+    (with 256 of them, as before, this scene's 300-row problem got another F)."""
+    assert [(ids.tolist(), w, mixed) for ids, w, mixed in epipolar._plan_blocks(torch.tensor([300, 590, 1100]))] == [([0, 1], 590, True), ([2], 1100, False)]
+    k0, k1, _, _ = _scene(B=2, N=590, seed=23, outliers=0.8)
+    mask = torch.ones(2, 590, dtype=torch.bool)
+    mask[0, 300:] = False
+    both = epipolar.fit_fundamentals(k0.float(), k1.float(), mask, threshold=1.5, seed=2)
+    for p, n in ((0, 300), (1, 590)):
+        alone = epipolar.fit_fundamentals(k0[p:p + 1, :n].float(), k1[p:p + 1, :n].float(), threshold=1.5, seed=2)
+        assert torch.equal(alone.F[0], both.F[p]) and torch.equal(alone.inliers[0], both.inliers[p, :n])
+        assert torch.equal(alone.success[0], both.success[p])

@@ -186,16 +186,16 @@ def fit_fundamentals(
     n_cpu = mask.sum(-1).cpu()  # one host sync: the block plan
     blocks = _plan_blocks(n_cpu)
     if len(blocks) == 1 and len(blocks[0][0]) == P and blocks[0][1] == K:
-        return _fit_block(src, dst, mask, **kw)
+        return _fit_block(src, dst, mask, **kw, mixed=blocks[0][2])
     F = torch.zeros(P, 3, 3, dtype=dtype, device=device)
     inl = torch.zeros(P, K, dtype=torch.bool, device=device)
     success = torch.zeros(P, dtype=torch.bool, device=device)
     order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)  # real rows first, in order
-    for ids, width in blocks:
+    for ids, width, mixed in blocks:
         ids = ids.to(device)
         rows = order[ids, :width]
         at = (ids[:, None].expand_as(rows), rows)
-        part = _fit_block(src[at], dst[at], mask[at], **kw)
+        part = _fit_block(src[at], dst[at], mask[at], **kw, mixed=mixed)
         F = F.index_put((ids,), part.F.to(dtype))
         inl[at] = part.inliers
         success[ids] = part.success
@@ -203,7 +203,10 @@ def fit_fundamentals(
 
 
 def _plan_blocks(n_cpu: torch.Tensor):
-    """Problems with at least 8 rows in blocks of similar size: ``(ids, width)`` (host tensors)."""
+    """Problems with at least 8 rows in blocks of similar size: ``(ids, width, mixed)`` (host
+    tensors; ``mixed``: the block is preemptively scored, ``width > 2 * _PRESCORE_ROWS``, and
+    also holds problems of at most that many rows, which :func:`_score_hypotheses` then scores
+    as they are scored alone)."""
     ids = torch.nonzero(n_cpu >= 8)[:, 0]
     if ids.numel() == 0:
         return []
@@ -214,7 +217,8 @@ def _plan_blocks(n_cpu: torch.Tensor):
     _, per = torch.unique_consecutive(cls, return_counts=True)
     blocks, start = [], 0
     for c in per.tolist():
-        blocks.append((order[start : start + c], int(sizes[start + c - 1])))
+        width = int(sizes[start + c - 1])
+        blocks.append((order[start : start + c], width, int(sizes[start]) <= 2 * _PRESCORE_ROWS < width))
         start += c
     return blocks
 
@@ -240,11 +244,13 @@ def _inlier_counts(Fp, src, dst, rows, thr2):
     return torch.count_nonzero((err <= thr2[:, None, None]) & rows[:, None], dim=-1)
 
 
-def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
+def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed=False):
     """Hypotheses ``done .. done + C - 1`` of the problems ``act`` (``C / chunk`` chunks of
     ``chunk`` from ``done``): normalised ``F (A, C, 3, 3)`` and their inlier counts ``(A, C)``
     (-1 for a non-finite model, and for the hypotheses that preemptive scoring drops: it keeps
-    the best ``_PRESCORE_KEEP`` of every chunk)."""
+    the best ``_PRESCORE_KEEP`` of every chunk). ``mixed``: the block (wider than
+    ``2 * _PRESCORE_ROWS``) also holds problems of at most that many rows, which are scored on
+    all of them as alone (see :func:`_prescore_rows`)."""
     A, K = len(act), src_c.shape[1]
     idx = _sample_indices(seed, n[act], done, C, m=8, salt=0x68E31DA4)
 
@@ -259,11 +265,10 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     if K <= 2 * _PRESCORE_ROWS or chunk <= _PRESCORE_KEEP:
         count = _inlier_counts(Fp, src_a, dst_a, rows_a, thr2_a)
         return Fc, torch.where(finite, count, torch.full_like(count, -1))
-    m, t = _PRESCORE_ROWS, _PRESCORE_KEEP
-    j = torch.arange(m, device=act.device, dtype=torch.float64)
-    sub = ((j[None] + 0.5) * n[act, None].double() / m).long().clamp(max=K - 1)  # (A, m) real rows, spread evenly
+    t = _PRESCORE_KEEP
+    sub, sub_rows = _prescore_rows(n[act], rows_a, mixed)
     take = lambda x: x.gather(1, sub[..., None].expand(-1, -1, x.shape[-1]))
-    pre = _inlier_counts(Fp, take(src_a), take(dst_a), rows_a.gather(1, sub), thr2_a)
+    pre = _inlier_counts(Fp, take(src_a), take(dst_a), sub_rows, thr2_a)
     pre = torch.where(finite, pre, torch.full_like(pre, -1))
     nch = -(-C // chunk)
     pad = nch * chunk - C  # the last chunk may be short (max_iters): pads rank last and are dropped
@@ -278,23 +283,40 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     return Fc, count[:, :C]
 
 
-def _scored_per_problem(C: int, K: int, chunk: int) -> int:
+def _prescore_rows(n, rows, mixed):
+    """The rows ``(A, m)`` on which preemptive scoring scores every hypothesis, and which of them
+    count: ``_PRESCORE_ROWS`` real rows spread evenly; in a ``mixed`` block (``m`` twice that) a
+    problem of at most ``2 * _PRESCORE_ROWS`` rows takes all of them instead. Its prescores are
+    then its exact counts, and the best of each chunk (all that the search reads of a chunk) is
+    among the ``_PRESCORE_KEEP`` it keeps: the result it gets alone, fully scored."""
+    K, m = rows.shape[1], _PRESCORE_ROWS
+    j = torch.arange(2 * m if mixed else m, device=n.device)
+    sub = ((j[None].double() + 0.5) * n[:, None].double() / m).long().clamp(max=K - 1)  # spread evenly
+    if not mixed:
+        return sub, rows.gather(1, sub)
+    small = (n <= 2 * m)[:, None]
+    sub = torch.where(small, j[None], sub)
+    return sub, rows.gather(1, sub) & (small | (j[None] < m))
+
+
+def _scored_per_problem(C: int, K: int, chunk: int, mixed: bool = False) -> int:
     """(hypothesis, row) scores per problem of :func:`_score_hypotheses` for ``C`` hypotheses on
-    ``K`` rows: all of them, or with preemptive scoring ``_PRESCORE_ROWS`` rows for every
-    hypothesis and all rows for the ``_PRESCORE_KEEP`` best of each chunk."""
+    ``K`` rows: all of them, or with preemptive scoring ``_PRESCORE_ROWS`` rows (twice as many
+    in a ``mixed`` block) for every hypothesis and all rows for the ``_PRESCORE_KEEP`` best of
+    each chunk."""
     if K <= 2 * _PRESCORE_ROWS or chunk <= _PRESCORE_KEEP:
         return C * K
-    return C * _PRESCORE_ROWS + -(-C // chunk) * _PRESCORE_KEEP * K
+    return C * _PRESCORE_ROWS * (2 if mixed else 1) + -(-C // chunk) * _PRESCORE_KEEP * K
 
 
-def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype):
+def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed=False):
     """:func:`_score_hypotheses` of the problems ``ids`` in slices of about ``_SCORE_ELEMENTS``
     (problem, hypothesis, row) scores on the CPU (cache-sized temporaries), ``_SCORE_ELEMENTS_DEVICE``
     elsewhere; every problem's numbers are its own either way."""
     K = src_c.shape[1]
     budget = _SCORE_ELEMENTS if ids.device.type == "cpu" else _SCORE_ELEMENTS_DEVICE
-    step = max(1, budget // _scored_per_problem(C, K, chunk))
-    parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
+    step = max(1, budget // _scored_per_problem(C, K, chunk, mixed))
+    parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed)
              for a in range(0, ids.numel(), step)]
     return parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
 
@@ -333,7 +355,7 @@ def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of):
     return final, torch.where(improved[:, None, None], F_new, best_F)
 
 
-def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk) -> FundamentalFit:
+def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk, mixed=False) -> FundamentalFit:
     P, K, _ = src.shape
     device = src.device
     dtype = torch.float64 if src.dtype == torch.float64 else torch.float32
@@ -351,7 +373,7 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk)
     to_pixels = lambda Fn, a: T1[a].transpose(-1, -2)[:, None] @ Fn @ T0[a][:, None]
     best_F = torch.zeros(P, 3, 3, dtype=torch.float64, device=device)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
-    score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype)
+    score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed)
     bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
     everyone = torch.arange(P, device=device)
 

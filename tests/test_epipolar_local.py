@@ -229,7 +229,7 @@ def test_filter_without_gradients_runs_in_inference_mode_and_returns_normal_tens
     # nothing to differentiate: the filter runs in inference mode, with the arithmetic of the
     # differentiable run (equal masks and weights) and normal tensors out, usable by autograd
     s = two_plane_scene(seed=5)
-    kw = dict(depth0=s["depth0"], depth1=s["depth1"], seed=0, strategy=strategy)
+    kw = {"depth0": s["depth0"], "depth1": s["depth1"], "seed": 0, "strategy": strategy}
     plain = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw)
     k0 = s["kpts0"].clone().requires_grad_(True)
     tracked = dg.depth_guided_filter(k0, s["kpts1"], **kw)

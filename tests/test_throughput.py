@@ -56,7 +56,7 @@ def stereo_pair(n, outliers=0.3, seed=0, noise=0.5):
     d1[n_true:] = X1[2, other]
     truth = np.arange(n) < n_true
     t = lambda x: torch.tensor(x, dtype=torch.float32)
-    return dict(kpts0=t(k0), kpts1=t(k1), depth0=t(d0), depth1=t(d1), truth=truth)
+    return {"kpts0": t(k0), "kpts1": t(k1), "depth0": t(d0), "depth1": t(d1), "truth": truth}
 
 
 # ----------------------------------------------------------------------------- kNN

@@ -13,7 +13,9 @@ Verifiers (side by side, one run):
 * ``dg.verify_colmap_database`` with ``strategy="epipolar_local"`` (MAGSAC++, 3 px) in 2D mode;
 * the same with exact depth per keypoint (the depth of its 3D point in its camera; NaN for the
   generator's keypoints without a 3D point), through ``point_depth=``;
-* the paper's recipe (``strategy="paper"``, MAGSAC++) with the same exact depth.
+* the paper's recipe (``strategy="paper"``, MAGSAC++) with the same exact depth;
+* the two epipolar_local rows again with ``processes=--processes`` (default 2: a pool of CPU
+  processes, one torch thread each; pycolmap uses every core too).
 
 Figures per verifier: wall time of the verification call (reading the database, verifying,
 writing the two-view geometries); inlier precision and recall over all pairs against the true
@@ -61,6 +63,8 @@ OURS = {
     "epipolar_local exact depth": {"strategy": "epipolar_local", "depth": True},
     "paper exact depth": {"strategy": "paper", "depth": True},
 }
+#: the rows run again in a pool of CPU processes (``--processes``, default 2 = this machine's cores)
+IN_PROCESSES = ("epipolar_local 2D", "epipolar_local exact depth")
 COLMAP = "pycolmap.verify_matches"
 
 
@@ -137,7 +141,10 @@ def run_level(noise: float, args, work: str) -> dict:
     with open(pairs_txt, "w") as f:
         f.writelines(f"{a} {b}\n" for i, a in enumerate(names) for b in names[i + 1:])
     rows = {}
-    for label in [COLMAP, *OURS]:
+    runs = {label: (OURS.get(label), 1) for label in [COLMAP, *OURS]}
+    if args.processes > 1:
+        runs.update({f"{label}, {args.processes} processes": (OURS[label], args.processes) for label in IN_PROCESSES})
+    for label, (spec, processes) in runs.items():
         folder = os.path.join(work, f"{noise}_{label.replace(' ', '_').replace('.', '_')}")
         os.makedirs(folder)
         path = os.path.join(folder, "db.db")
@@ -147,10 +154,9 @@ def run_level(noise: float, args, work: str) -> dict:
             pycolmap.verify_matches(path, pairs_txt)
             extra = {}
         else:
-            spec = OURS[label]
             s = dg.verify_colmap_database(
                 path, strategy=spec["strategy"], method="magsac++", threshold=3.0, device=args.device, batch_size=args.batch_size,
-                point_depth=(lambda name, kpts, wh: depth[name]) if spec["depth"] else None, progress=False)
+                point_depth=(lambda name, kpts, wh: depth[name]) if spec["depth"] else None, progress=False, processes=processes)
             extra = {"configs": s.configs, "degenerate": s.degenerate}
         seconds = time.perf_counter() - t
         row = {"verify_s": seconds, **precision_recall(path, rec), **extra}
@@ -192,6 +198,7 @@ def main(argv=None) -> int:
     p.add_argument("--noise", type=float, nargs="+", default=[0.3, 0.7, 1.2])
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--processes", type=int, default=2, help="also run the epipolar_local rows in this many CPU processes (1: not)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_verify.json"))
     args = p.parse_args(argv)

@@ -19,6 +19,8 @@ def add_sfm_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth-family", default="auto", help="depth-anything-v2, midas, depth-pro or auto")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--batch-size", type=int, default=16, help="pairs per batch")
+    p.add_argument("--processes", type=int, default=1,
+                   help="CPU processes verifying batches side by side, one per core (default 1; more than 1 runs on the CPU)")
     p.add_argument("--min-num-inliers", type=int, default=15, help="fewer kept matches make a pair DEGENERATE")
     p.add_argument("--overwrite", action="store_true", help="re-verify pairs verified before (default: keep them)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -32,6 +34,8 @@ def sfm_options_from_args(args) -> dict:
         raise CLIError("give --depth-dir or --depth-model, not both")
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be at least 1, got {args.batch_size}")
+    if args.processes < 1:
+        raise CLIError(f"--processes must be at least 1, got {args.processes}")
     if args.min_num_inliers < 0:
         raise CLIError(f"--min-num-inliers must be at least 0, got {args.min_num_inliers}")
     filter_conf = {"depth_range": args.depth_range, "min_samples": args.min_samples, "local": args.local}
@@ -39,7 +43,7 @@ def sfm_options_from_args(args) -> dict:
         filter_conf["eps"] = args.eps
     return {"depth_dir": args.depth_dir, "depth_model": args.depth_model, "depth_family": args.depth_family,
                 "strategy": args.strategy, "method": args.method, "threshold": args.threshold, "device": args.device,
-                "batch_size": args.batch_size, "min_num_inliers": args.min_num_inliers, "overwrite": args.overwrite,
+                "batch_size": args.batch_size, "processes": args.processes, "min_num_inliers": args.min_num_inliers, "overwrite": args.overwrite,
                 "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
 
 
@@ -70,6 +74,8 @@ def run(args) -> int:
     if args.depth_model is not None and args.image_dir is None:
         raise CLIError("--depth-model needs --image-dir (the folder of the images it runs on)")
     on_ray = wants_ray(args)
+    if on_ray and args.processes != 1:
+        raise CLIError("--processes runs a local pool; on Ray, --workers sets how many verify side by side")
     if on_ray and args.database is not None:
         raise CLIError("--ray and --ray-address run hloc mode (--features/--matches/--pairs/--out); "
                        "a COLMAP database takes one writer: verify it without Ray")

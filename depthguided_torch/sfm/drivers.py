@@ -1,7 +1,8 @@
 """The two verification drivers: a COLMAP database in place, and hloc match files to a new file.
 
-Both read the pairs, verify them in batches with :func:`.verify.verify_pairs` (on the device),
-and write the results; both resume: work already done is kept unless ``overwrite=True``.
+Both read the pairs, verify them in batches with :func:`.verify.verify_pairs` (on the device, or
+in a pool of CPU processes with ``processes > 1``: :mod:`.processes`), and write the results;
+both resume: work already done is kept unless ``overwrite=True``.
 
 - :func:`verify_colmap_database` writes one ``pycolmap.TwoViewGeometry`` per pair. Pairs that
   already have one are skipped (resume) unless ``overwrite``. Each batch is written in one
@@ -17,15 +18,21 @@ from __future__ import annotations
 
 import os
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import MissingKeypointsError, MissingMatchesError, SfmInputError, UnknownImageError
+from .errors import (
+    MissingKeypointsError,
+    MissingMatchesError,
+    SfmInputError,
+    UnknownImageError,
+)
 from .options import VerifyOptions, check_depth_choice
-from .verify import CONFIGS, PairInput, resolve_device, verify_pairs
+from .processes import processes_device, verified_batches
+from .verify import CONFIGS, PairInput, resolve_device
 
 __all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "progress_bar",
            "verify_colmap_database", "verify_hloc"]
@@ -235,7 +242,8 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             (width, height)) -> (N,)`` depth per keypoint), ``depth_family``; the filter's
             ``strategy`` (``"epipolar_local"``), ``method`` (``"magsac++"``), ``threshold`` (3 px),
             ``seed`` (0), ``filter_conf``; ``device`` (None: CUDA when available); ``batch_size``
-            (16 pairs); ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``,
+            (16 pairs); ``processes`` (1: in this process; more: a pool of CPU processes verifying
+            batches side by side, bit-identical results, see :mod:`.processes`); ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``,
             written with no inliers); ``overwrite`` (re-verify pairs that already have a two-view
             geometry; default: skip them); ``progress`` (a tqdm bar). Unknown options are errors.
 
@@ -254,7 +262,7 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
 
     opts = VerifyOptions.parse(options, "verify_colmap_database")
     t0 = time.perf_counter()
-    dev = resolve_device(opts.device)
+    dev = processes_device(opts.processes, opts.device)
     depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
     db = colmap_db.open_database(database)
     summary = VerifySummary(out=os.fspath(database))
@@ -300,14 +308,17 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
         cache = ImageCache(load, depth)
         bar = progress_bar(len(todo), opts.progress, "verifying")
         try:
-            for batch in _batches(todo, [matched[k] for k in todo], opts.batch_size):
+            def read(batch):
                 inputs = []
                 for a, b in batch:
                     ia, ib = by_id[a], by_id[b]
                     (k0, d0), (k1, d1) = cache(ia.name), cache(ib.name)
                     m = np.asarray(db.read_matches(a, b), dtype=np.int64).reshape(-1, 2)
                     inputs.append(PairInput(k0, k1, m, d0, d1, K[ia.camera_id], K[ib.camera_id], name=f"{ia.name} {ib.name}"))
-                results = verify_pairs(inputs, device=dev, **opts.verify_kwargs())
+                return inputs
+
+            batches = _batches(todo, [matched[k] for k in todo], opts.batch_size)
+            for batch, results in verified_batches(batches, read, device=dev, processes=opts.processes, **opts.verify_kwargs()):
                 records = [colmap_db.GeometryRecord(a, b, r.config, r.inlier_matches, r.F, r.E, r.H)
                            for (a, b), r in zip(batch, results)]
                 colmap_db.write_geometries(db, records, overwrite=opts.overwrite)
@@ -349,7 +360,7 @@ def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
 
     opts = VerifyOptions.parse(options, "verify_hloc")
     t0 = time.perf_counter()
-    dev = resolve_device(opts.device)
+    dev = processes_device(opts.processes, opts.device)
     out = os.fspath(out)
     plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size, depth_dir=opts.depth_dir)
     depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
@@ -361,14 +372,19 @@ def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
         bar = progress_bar(len(plan.todo), opts.progress, "verifying")
         try:
             with hloc_io.MatchesWriter(out, keep_from=out if plan.keep else None, keep=plan.keep) as writer:
-                for batch in plan.batches:
-                    inputs, groups = [], []
+                groups = deque()  # the match groups of the batches read and not yet written, in order
+
+                def read(batch):
+                    inputs, hms = [], []
                     for key, first, second in batch:
                         (k0, d0), (k1, d1) = cache(first), cache(second)
-                        groups.append(hloc_io.read_group(mfile, key, first, second))
-                        inputs.append(PairInput(k0, k1, groups[-1].index_pairs(), d0, d1, name=f"{first} {second}"))
-                    results = verify_pairs(inputs, device=dev, **opts.verify_kwargs())
-                    for hm, r in zip(groups, results):
+                        hms.append(hloc_io.read_group(mfile, key, first, second))
+                        inputs.append(PairInput(k0, k1, hms[-1].index_pairs(), d0, d1, name=f"{first} {second}"))
+                    groups.append(hms)
+                    return inputs
+
+                for batch, results in verified_batches(plan.batches, read, device=dev, processes=opts.processes, **opts.verify_kwargs()):
+                    for hm, r in zip(groups.popleft(), results):
                         writer.add(hm.group, *hloc_io.filtered_matches(hm, r.inlier_mask))
                     summary.add(results)
                     if bar is not None:

@@ -47,8 +47,9 @@ class VerifyOptions:
     threshold: float = 3.0  # px: the filter's threshold, and the inlier threshold of F / E / H
     seed: int | None = 0  # the filter's seed (an int: reproducible results)
     filter_conf: dict | None = None  # further filter options (depthguided_torch.default_conf; not strategy, method, threshold, seed)
-    device: Any = None  # where the filter runs: None = CUDA when available, else the CPU
+    device: Any = None  # where the filter runs: None = CUDA when available, else the CPU (the CPU with processes > 1)
     batch_size: int = 16  # pairs per batch
+    processes: int = 1  # CPU processes verifying batches side by side (> 1: a local pool, the CPU only; see .processes)
     min_num_inliers: int = 15  # fewer kept matches make a pair DEGENERATE (COLMAP's default)
     overwrite: bool = False  # re-verify pairs verified before (default: keep them; resume)
     progress: bool = True  # show a progress bar (tqdm)
@@ -59,6 +60,7 @@ class VerifyOptions:
 
         check_depth_choice(self.depth_dir, self.depth_model, self.point_depth)
         check_positive("batch_size", self.batch_size, integer=True)
+        check_positive("processes", self.processes, integer=True)
         check_positive("min_num_inliers", self.min_num_inliers, integer=True, allow_zero=True)
         for key in ("overwrite", "progress"):
             if not isinstance(getattr(self, key), bool):

@@ -1,0 +1,96 @@
+"""Verifying a run's batches in this process or in a pool of local CPU processes.
+
+The verification of a pair spends most of its time in small torch ops and in their Python
+overhead, which one process's intra-op threads barely share: on this project's 2-core CPU,
+``verify_colmap_database`` with 2 torch threads took 0.66-0.75x the time of one thread, 2
+processes of one thread each 0.50-0.55x (docs/sfm.md).
+
+:func:`verified_batches` is the one loop of the drivers: the caller reads each batch's
+:class:`~.verify.PairInput` list (``build``, in this process: only it touches the database or the
+HDF5 files) and writes the results; the workers only run :func:`~.verify.verify_pairs`, the pure
+per-batch function, so a batch's results are the in-process run's, bit for bit (a pair's
+verification does not depend on the torch thread count). Batches come back in order; a few are
+read ahead so that the workers never wait for the reader. An error in a worker is raised here,
+for its batch, after the batches before it were yielded (so they are written).
+
+Workers are forked on Linux (they start in milliseconds: no re-import of torch; they leave with
+``os._exit``, so the parent's open database and HDF5 files are never touched by them), spawned
+elsewhere, and run on the CPU only: CUDA cannot be used in a forked process, and one GPU is fed
+better by one process's batches.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import sys
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+
+import torch
+
+from .errors import SfmInputError
+from .verify import PairInput, PairVerification, resolve_device, verify_pairs
+
+__all__ = ["processes_device", "verified_batches"]
+
+#: batches read ahead per worker (each is read while the workers verify the ones before)
+_AHEAD = 2
+
+
+def processes_device(processes: int, device) -> torch.device:
+    """Where a run of ``processes`` verifies: ``device`` (None: CUDA when available) with one
+    process; the CPU with more (None then means the CPU; another device is an error)."""
+    if processes > 1 and device is None:
+        return torch.device("cpu")
+    if processes > 1 and str(device).split(":")[0] != "cpu":
+        raise SfmInputError(f"processes > 1 verifies on the CPU (one process per core); got processes={processes} "
+                            f"with device {str(device)!r}: pass device='cpu', or processes=1 to use the GPU")
+    return resolve_device(device)
+
+
+def verified_batches(batches: Iterable, build: Callable[[object], Sequence[PairInput]], *, device, processes: int = 1,
+                     **verify_kwargs) -> Iterator[tuple[object, list]]:
+    """``(batch, results)`` for every batch, in order: ``results`` is
+    ``verify_pairs(build(batch), device=device, **verify_kwargs)``, computed here
+    (``processes=1``) or in a pool of ``processes`` CPU workers with
+    ``max(1, torch.get_num_threads() // processes)`` torch threads each."""
+    if processes == 1:
+        for batch in batches:
+            yield batch, verify_pairs(build(batch), device=device, **verify_kwargs)
+        return
+    method = "fork" if sys.platform.startswith("linux") else "spawn"
+    threads = max(1, torch.get_num_threads() // processes)
+    pending: deque = deque()
+    todo = iter(batches)
+    _END = object()
+    pool = multiprocessing.get_context(method).Pool(processes, initializer=_start_worker, initargs=(threads,))
+    try:
+
+        def submit() -> None:
+            batch = next(todo, _END)
+            if batch is not _END:
+                pending.append((batch, pool.apply_async(_verify, (build(batch), verify_kwargs))))
+
+        for _ in range(_AHEAD * processes):
+            submit()
+        while pending:
+            batch, job = pending.popleft()
+            results = job.get()
+            submit()  # keep the workers busy while the caller writes
+            yield batch, results
+        pool.close()  # all done: the workers exit on their own
+    finally:
+        pool.terminate()  # an error, or the caller stopped early: stop the workers (no-op after close)
+        pool.join()
+
+
+def _start_worker(threads: int) -> None:
+    # a forked worker inherits the parent's signal handlers (pycolmap's glog prints a stack
+    # trace on SIGTERM); the pool stops its workers with SIGTERM when a run ends early
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    torch.set_num_threads(threads)
+
+
+def _verify(inputs: Sequence[PairInput], verify_kwargs: dict) -> list[PairVerification]:
+    return verify_pairs(inputs, device="cpu", **verify_kwargs)

@@ -1,0 +1,98 @@
+"""Verification in a pool of CPU processes (``processes > 1``): the in-process run's results, bit
+for bit, in both driver modes; errors in a worker reach the caller; the options' rules."""
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+h5py = pytest.importorskip("h5py")
+
+from sfm_scenes import geometries, synthetic_database
+from test_sfm_hloc import _group, _hloc_files, _keys
+
+import depthguided_torch as dg
+from depthguided_torch.cli import main as cli_main
+from depthguided_torch.sfm.errors import BadMatchesError, SfmInputError
+from depthguided_torch.sfm.processes import processes_device, verified_batches
+from depthguided_torch.sfm.verify import PairInput
+
+OPTS = {"progress": False, "batch_size": 3}
+
+
+def _same_geometries(a, b):
+    ga, gb = geometries(a), geometries(b)
+    assert set(ga) == set(gb) and ga
+    for key, t in ga.items():
+        u = gb[key]
+        assert int(t.config) == int(u.config)
+        np.testing.assert_array_equal(np.asarray(t.inlier_matches), np.asarray(u.inlier_matches))
+        for m in ("F", "E", "H"):
+            np.testing.assert_array_equal(np.asarray(getattr(t, m)), np.asarray(getattr(u, m)))
+
+
+@pytest.mark.slow
+def test_database_verified_in_processes_equals_the_in_process_run(tmp_path):
+    one, two = tmp_path / "one.db", tmp_path / "two.db"
+    synthetic_database(one, images=5, points=150)
+    two.write_bytes(one.read_bytes())
+    s1 = dg.verify_colmap_database(one, device="cpu", **OPTS)
+    s2 = dg.verify_colmap_database(two, processes=2, **OPTS)  # device None: the CPU with processes > 1
+    assert (s2.pairs, s2.verified, s2.skipped) == (s1.pairs, s1.verified, s1.skipped) == (10, 10, 0)
+    assert s2.configs == s1.configs
+    _same_geometries(one, two)
+    # resume works the same way: nothing left to do
+    again = dg.verify_colmap_database(two, processes=2, **OPTS)
+    assert (again.verified, again.skipped) == (0, 10)
+
+
+@pytest.mark.slow
+def test_hloc_verified_in_processes_equals_the_in_process_run(tmp_path):
+    features, matches, pairs, *_ = _hloc_files(tmp_path, images=4, points=100)
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    dg.verify_hloc(features, matches, pairs, one, device="cpu", **OPTS)
+    dg.verify_hloc(features, matches, pairs, two, device="cpu", processes=2, **OPTS)
+    assert _keys(one) == _keys(two) and _keys(one)
+    for key in _keys(one):
+        for x, y in zip(_group(one, key), _group(two, key)):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+
+
+def test_an_error_in_a_worker_is_raised_for_its_batch_after_the_batches_before_it():
+    rng = np.random.default_rng(0)
+    k = rng.uniform(0, 100, (30, 2))
+    good = PairInput(k, k + 1.0, np.stack([np.arange(30), np.arange(30)], 1))
+    bad = PairInput(k, k, np.array([[0, 99]]))  # index 99 is not a keypoint of the second image
+    batches = [[good], [bad], [good]]
+    seen = []
+    with pytest.raises(BadMatchesError):
+        for batch, results in verified_batches(batches, lambda b: b, device="cpu", processes=2, seed=0):
+            seen.append((batch, results))
+    assert len(seen) == 1 and seen[0][0] == [good] and len(seen[0][1]) == 1
+    # the in-process run gives the same first result
+    (_, local), = [next(verified_batches(batches[:1], lambda b: b, device="cpu", seed=0))]
+    np.testing.assert_array_equal(local[0].inlier_matches, seen[0][1][0].inlier_matches)
+
+
+def test_processes_rules():
+    assert processes_device(2, None).type == "cpu"
+    assert processes_device(3, "cpu").type == "cpu"
+    with pytest.raises(SfmInputError, match="processes > 1 verifies on the CPU"):
+        processes_device(2, "cuda")
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="processes"):
+            dg.verify_colmap_database("nowhere.db", processes=bad, progress=False)
+    from depthguided_torch.distributed.ray_verify import verify_hloc_on_ray
+
+    with pytest.raises(SfmInputError, match="on Ray the workers"):  # before any file or Ray work
+        verify_hloc_on_ray("f.h5", "m.h5", "p.txt", "o.h5", processes=2)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["verify", "x.db", "--processes", "0"], "--processes must be at least 1"),
+    (["verify", "--features", "f.h5", "--matches", "m.h5", "--pairs", "p.txt", "--out", "o.h5", "--processes", "2", "--ray"],
+     "--processes runs a local pool"),
+])
+def test_cli_refuses_bad_processes(args, message, capsys):
+    assert cli_main(args) == 2
+    assert message in capsys.readouterr().err

@@ -53,18 +53,18 @@ def verified_batches(batches: Iterable, build: Callable[[object], Sequence[PairI
                      **verify_kwargs) -> Iterator[tuple[object, list]]:
     """``(batch, results)`` for every batch, in order: ``results`` is
     ``verify_pairs(build(batch), device=device, **verify_kwargs)``, computed here
-    (``processes=1``) or in a pool of ``processes`` CPU workers with
-    ``max(1, torch.get_num_threads() // processes)`` torch threads each."""
+    (``processes=1``) or in a pool of ``processes`` CPU workers of one torch thread each (as
+    PyTorch's DataLoader workers: GNU OpenMP's thread pool does not survive a fork, and one
+    thread per process is what uses the cores best here)."""
     if processes == 1:
         for batch in batches:
             yield batch, verify_pairs(build(batch), device=device, **verify_kwargs)
         return
     method = "fork" if sys.platform.startswith("linux") else "spawn"
-    threads = max(1, torch.get_num_threads() // processes)
     pending: deque = deque()
     todo = iter(batches)
     _END = object()
-    pool = multiprocessing.get_context(method).Pool(processes, initializer=_start_worker, initargs=(threads,))
+    pool = multiprocessing.get_context(method).Pool(processes, initializer=_start_worker)
     try:
 
         def submit() -> None:
@@ -85,11 +85,11 @@ def verified_batches(batches: Iterable, build: Callable[[object], Sequence[PairI
         pool.join()
 
 
-def _start_worker(threads: int) -> None:
+def _start_worker() -> None:
     # a forked worker inherits the parent's signal handlers (pycolmap's glog prints a stack
     # trace on SIGTERM); the pool stops its workers with SIGTERM when a run ends early
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    torch.set_num_threads(threads)
+    torch.set_num_threads(1)
 
 
 def _verify(inputs: Sequence[PairInput], verify_kwargs: dict) -> list[PairVerification]:

@@ -9,6 +9,7 @@ import torch
 from scenes import two_plane_scene
 
 import depthguided_torch as dg
+from depthguided_torch.core import kdtree
 from depthguided_torch.core.consistency import (
     _sq_dist,
     knn_indices,
@@ -60,9 +61,18 @@ def stereo_pair(n, outliers=0.3, seed=0, noise=0.5):
 
 
 # ----------------------------------------------------------------------------- kNN
+@pytest.fixture(params=kdtree.BACKENDS)
+def tree_backend(request, monkeypatch):
+    """Each k-d tree backend in turn (pykdtree skipped where it is not installed)."""
+    if request.param == "pykdtree":
+        pytest.importorskip("pykdtree")
+    monkeypatch.setattr(kdtree, "FORCED_BACKEND", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("kind", ["uniform", "ties", "duplicates", "few_duplicates", "density", "far"])
 @pytest.mark.parametrize("D", [2, 3])
-def test_grid_knn_equals_brute_force(kind, D):
+def test_grid_knn_equals_brute_force(kind, D, tree_backend):
     g = torch.Generator().manual_seed(hash((kind, D)) % 1000)
     B, N = 3, 300
     pts = torch.rand(B, N, D, generator=g, dtype=torch.float64) * 400
@@ -95,7 +105,7 @@ def test_grid_knn_equals_brute_force(kind, D):
 
 
 @pytest.mark.parametrize("kind", ["uniform", "duplicates", "ties"])
-def test_knn_within_reads_a_supersets_lists(kind):
+def test_knn_within_reads_a_supersets_lists(kind, tree_backend):
     """A subset's neighbours read from the superset's lists (the 2D mode reuses the consensus
     search) equal the subset's own search, also where a list holds too few subset points."""
     g = torch.Generator().manual_seed(7)

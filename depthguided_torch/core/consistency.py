@@ -14,10 +14,10 @@ from __future__ import annotations
 
 from typing import NamedTuple, Optional, Union
 
-import numpy as np
 import torch
 
 from .check import InvalidInputError, check_choice
+from .kdtree import KDTree
 
 __all__ = ["knn_indices", "knn_within", "neighbour_consensus", "LocalResiduals", "local_affine_residuals", "local_affine_consistency"]
 
@@ -243,17 +243,14 @@ def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
     exactly). ``(settled (P,), idx (P, k))``: settled where the distinct points' tree distances
     are apart (as in :func:`_settled_by_tree`) up to and just after the group that holds the
     last neighbour."""
-    from scipy.spatial import cKDTree
-
     gid, members, start, count = groups
     U, P = count.numel(), gid.numel()
     W = min(k + 1 + _TREE_SLACK, U)
-    tree = cKDTree(tree_x[members[start]].numpy(), leafsize=16, balanced_tree=False, compact_nodes=False)
+    distinct = tree_x[members[start]]
+    tree = KDTree(distinct, workers)
     # ask in the tree's order (neighbours in memory): row r is group perm[r]
-    perm = torch.from_numpy(tree.indices.astype(np.int64, copy=False))
-    dist_p, ind_p = tree.query(tree.data[tree.indices], k=W, workers=workers)
-    dist = torch.from_numpy(dist_p.reshape(U, W))
-    near_g = torch.from_numpy(np.asarray(ind_p, dtype=np.int64).reshape(U, W))
+    perm = tree.order
+    dist, near_g = tree.query(distinct[perm], W)
     # every group's first k + 1 points, its own members included: slot s lies in the
     # proposal w with cum[w - 1] <= s < cum[w]
     cum = torch.cumsum(count[near_g], 1)
@@ -274,8 +271,8 @@ def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
 
 
 def _knn_tree(points, valid, k, queries, budget):
-    """Exact kNN with one k-d tree (``scipy.spatial.cKDTree``) over the valid points of all
-    problems, on the CPU.
+    """Exact kNN with one k-d tree (:class:`~.kdtree.KDTree`: pykdtree or scipy's) over the
+    valid points of all problems, on the CPU.
 
     The problems share one tree: problem ``b`` is shifted along the first axis by ``b`` times
     three diameters of all points, so a point of another problem is always farther than every
@@ -294,8 +291,6 @@ def _knn_tree(points, valid, k, queries, budget):
     ``O(N log N)`` work, ``O(N k)`` memory, a fixed number of host reads for a given kind of
     input.
     """
-    from scipy.spatial import cKDTree
-
     B = points.shape[0]
     out, big, _ = _knn_few(points, valid, k, queries)
     pb, pi = torch.nonzero(big[:, None] & valid, as_tuple=True)  # the tree's points
@@ -327,13 +322,11 @@ def _knn_tree(points, valid, k, queries, budget):
                 return out
             qb, qi, query_x, every = qb[rest], qi[rest], query_x[rest], False  # the others through the full tree
     want = min(k + 1 + _TREE_SLACK, P)  # at most P: every proposal is a point
-    tree = cKDTree(tree_x.numpy(), leafsize=16, balanced_tree=False, compact_nodes=False)
+    tree = KDTree(tree_x, workers)
     if every:  # ask in the tree's order
-        order = torch.from_numpy(tree.indices.astype(np.int64, copy=False))  # neighbours in memory, 10-20 % faster
+        order = tree.order  # neighbours in memory, 10-25 % faster
         qb, qi, query_x = qb[order], qi[order], tree_x[order]
-    dist, ind = tree.query(query_x.numpy(), k=want, workers=workers)
-    dist = torch.from_numpy(dist.reshape(-1, want))
-    ind = torch.from_numpy(np.asarray(ind, dtype=np.int64).reshape(-1, want))
+    dist, ind = tree.query(query_x, want)
     row = pi.index_select(0, ind.reshape(-1)).view_as(ind)
     n_valid = valid.sum(1)
     small = bool((n_valid[big] < want).any())  # a problem this small also sees other problems' points

@@ -7,11 +7,11 @@ the query order, and the filter's results with each."""
 import numpy as np
 import pytest
 import torch
+from test_throughput import stereo_pair
 
 import depthguided_torch as dg
 from depthguided_torch.core import kdtree
 from depthguided_torch.core.check import InvalidInputError
-from test_throughput import stereo_pair
 
 
 def test_backend_choice(monkeypatch):

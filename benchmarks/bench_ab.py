@@ -28,6 +28,7 @@ import torch
 from bench_strategies import padded_batch, ragged_pairs, stereo_pair
 
 import depthguided_torch as dg
+from depthguided_torch.core import kdtree
 
 
 def _import_copy(checkout: str, name: str = "dg_ref"):
@@ -129,7 +130,8 @@ def main(argv=None):
         one, each = by[f"ragged-{args.ragged} one call"], by[f"ragged-{args.ragged} each"]
         print(f"one call / one call each: new {one['new_ms'] / each['new_ms']:.3f}, old {one['old_ms'] / each['old_ms']:.3f}")
     meta = {"command": "python benchmarks/bench_ab.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "repeats": args.repeats}
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "repeats": args.repeats,
+            "kdtree": kdtree.backend()}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"meta": meta, "results": rows}, f, indent=1)

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 import depthguided_torch as dg
+from depthguided_torch.core import kdtree
 
 CONTENDERS = ("el-magsac++", "el-ransac", "paper-magsac++")
 
@@ -237,7 +238,7 @@ def main(argv=None):
         "torch": torch.__version__, "opencv": cv2.__version__, "numpy": np.__version__, "device": str(device),
         "cpu_threads": torch.get_num_threads(), "machine": platform.machine(), "cpus": os.cpu_count(),
         "gpu": torch.cuda.get_device_name(0) if device.type == "cuda" else None, "repeats": args.repeats,
-        "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None,
+        "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None, "kdtree": kdtree.backend(),
         "command": "python benchmarks/bench_strategies.py " + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     os.makedirs(os.path.dirname(args.out), exist_ok=True)

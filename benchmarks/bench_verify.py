@@ -51,6 +51,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import depthguided_torch as dg
+from depthguided_torch.core import kdtree
 from depthguided_torch.evaluation.colmap_scenes import (
     exact_depth,
     point3D_ids,
@@ -218,7 +219,7 @@ def main(argv=None) -> int:
         "command": " ".join(["python", "benchmarks/bench_verify.py", *(argv if argv is not None else sys.argv[1:])]),
         "quick": args.quick, "images": args.images, "points": args.points, "inlier_ratio": args.inlier_ratio,
         "device": args.device, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),
-        "load_average": os.getloadavg(), "machine": platform.platform(), "levels": levels, "table": text,
+        "load_average": os.getloadavg(), "machine": platform.platform(), "kdtree": kdtree.backend(), "levels": levels, "table": text,
     }
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

@@ -9,7 +9,6 @@ import torch
 from scenes import two_plane_scene
 
 import depthguided_torch as dg
-from depthguided_torch.core import kdtree
 from depthguided_torch.core.consistency import (
     _sq_dist,
     knn_indices,
@@ -61,15 +60,6 @@ def stereo_pair(n, outliers=0.3, seed=0, noise=0.5):
 
 
 # ----------------------------------------------------------------------------- kNN
-@pytest.fixture(params=kdtree.BACKENDS)
-def tree_backend(request, monkeypatch):
-    """Each k-d tree backend in turn (pykdtree skipped where it is not installed)."""
-    if request.param == "pykdtree":
-        pytest.importorskip("pykdtree")
-    monkeypatch.setattr(kdtree, "FORCED_BACKEND", request.param)
-    return request.param
-
-
 @pytest.mark.parametrize("kind", ["uniform", "ties", "duplicates", "few_duplicates", "density", "far"])
 @pytest.mark.parametrize("D", [2, 3])
 def test_grid_knn_equals_brute_force(kind, D, tree_backend):

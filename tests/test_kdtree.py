@@ -33,7 +33,7 @@ def test_backend_choice(monkeypatch):
 def test_morton_order_is_a_permutation_that_keeps_neighbours_together(D):
     g = torch.Generator().manual_seed(D)
     x = torch.rand(4000, D, generator=g, dtype=torch.float64)
-    order = kdtree._morton_order(x)
+    order = torch.from_numpy(kdtree._morton_order(x.numpy()))
     assert torch.equal(torch.sort(order).values, torch.arange(4000))
     y = x[:, :3]  # the order follows the first three coordinates
     step = (y[order[1:]] - y[order[:-1]]).norm(dim=-1).mean()
@@ -42,8 +42,8 @@ def test_morton_order_is_a_permutation_that_keeps_neighbours_together(D):
     # degenerate extents: all points equal along an axis, or one point
     flat = x.clone()
     flat[:, 0] = 3.0
-    assert torch.equal(torch.sort(kdtree._morton_order(flat)).values, torch.arange(4000))
-    assert kdtree._morton_order(x[:1]).tolist() == [0]
+    assert np.array_equal(np.sort(kdtree._morton_order(flat.numpy())), np.arange(4000))
+    assert kdtree._morton_order(x[:1].numpy()).tolist() == [0]
 
 
 def test_query_shapes_and_order(monkeypatch):

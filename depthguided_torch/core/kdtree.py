@@ -59,7 +59,7 @@ class KDTree:
             from pykdtree.kdtree import KDTree as _Tree
 
             self._tree = _Tree(self._x, leafsize=16)
-            self.order = _morton_order(points)
+            self.order = torch.from_numpy(_morton_order(self._x))
         else:
             from scipy.spatial import cKDTree
 
@@ -78,17 +78,17 @@ class KDTree:
                 torch.from_numpy(np.asarray(idx, dtype=np.int64).reshape(-1, k)))
 
 
-def _morton_order(points: torch.Tensor) -> torch.Tensor:
+def _morton_order(points: np.ndarray) -> np.ndarray:
     """The rows of ``points (n, D)`` sorted along a Morton (Z-order) curve: each coordinate
     quantised over the points' extent to 31 bits (2D) or 21 (3D), the bits interleaved (more
     dimensions: the first three; one: plain order). numpy on the host: a few microseconds."""
-    x = points.numpy()[:, :3]
+    x = points[:, :3]
     D = x.shape[1]
     bits = {1: 62, 2: 31, 3: 21}[D]
     lo, hi = x.min(0), x.max(0)
     q = ((x - lo) / np.maximum(hi - lo, 1e-300) * float(2**bits - 1)).astype(np.uint64)
     code = q[:, 0] if D == 1 else np.bitwise_or.reduce([_spread(q[:, j], D) << np.uint64(j) for j in range(D)])
-    return torch.from_numpy(np.argsort(code, kind="stable"))
+    return np.argsort(code, kind="stable")
 
 
 #: the magic numbers that spread 31 bits two apart / 21 bits three apart (shift, mask)

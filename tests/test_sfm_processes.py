@@ -1,6 +1,9 @@
 """Verification in a pool of CPU processes (``processes > 1``): the in-process run's results, bit
 for bit, in both driver modes; errors in a worker reach the caller; the options' rules."""
 
+import os
+from concurrent.futures.process import BrokenProcessPool
+
 import numpy as np
 import pytest
 
@@ -72,6 +75,39 @@ def test_an_error_in_a_worker_is_raised_for_its_batch_after_the_batches_before_i
     # the in-process run gives the same first result
     (_, local), = [next(verified_batches(batches[:1], lambda b: b, device="cpu", seed=0))]
     np.testing.assert_array_equal(local[0].inlier_matches, seen[0][1][0].inlier_matches)
+
+
+@pytest.mark.slow
+def test_spawned_workers_give_the_same_results(monkeypatch):
+    """The start method of macOS and Windows (each worker imports the package afresh)."""
+    from depthguided_torch.sfm import processes
+
+    monkeypatch.setattr(processes, "start_method", lambda: "spawn")
+    rng = np.random.default_rng(1)
+    k = rng.uniform(0, 200, (60, 2))
+    pairs = [PairInput(k, k + rng.normal(0, 0.3, (60, 2)) + [5.0, 1.0], np.stack([np.arange(60)] * 2, 1)) for _ in range(3)]
+    batches = [pairs[:2], pairs[2:]]
+    here = [r for _, rs in verified_batches(batches, lambda b: b, device="cpu", seed=0) for r in rs]
+    there = [r for _, rs in verified_batches(batches, lambda b: b, device="cpu", processes=2, seed=0) for r in rs]
+    assert len(here) == len(there) == 3
+    for a, b in zip(here, there):
+        assert a.config == b.config and a.num_inliers == b.num_inliers > 0
+        np.testing.assert_array_equal(a.inlier_matches, b.inlier_matches)
+        np.testing.assert_array_equal(np.asarray(a.F), np.asarray(b.F))
+
+
+def _die(inputs, verify_kwargs):
+    os._exit(3)  # a worker killed mid-batch (out of memory, a crash)
+
+
+def test_a_dead_worker_stops_the_run_with_an_error(monkeypatch):
+    from depthguided_torch.sfm import processes
+
+    monkeypatch.setattr(processes, "_verify", _die)
+    k = np.random.default_rng(2).uniform(0, 100, (30, 2))
+    batches = [[PairInput(k, k + 1.0, np.stack([np.arange(30)] * 2, 1))]] * 3
+    with pytest.raises(BrokenProcessPool):
+        list(verified_batches(batches, lambda b: b, device="cpu", processes=2, seed=0))
 
 
 def test_processes_rules():

@@ -11,7 +11,9 @@ HDF5 files) and writes the results; the workers only run :func:`~.verify.verify_
 per-batch function, so a batch's results are the in-process run's, bit for bit (a pair's
 verification does not depend on the torch thread count). Batches come back in order; a few are
 read ahead so that the workers never wait for the reader. An error in a worker is raised here,
-for its batch, after the batches before it were yielded (so they are written).
+for its batch, after the batches before it were yielded (so they are written); a worker that
+dies (killed, out of memory, or a spawned worker that cannot import the caller's main module)
+raises ``BrokenProcessPool`` the same way, never a wait.
 
 Workers are forked on Linux (they start in milliseconds: no re-import of torch; they leave with
 ``os._exit``, so the parent's open database and HDF5 files are never touched by them), spawned
@@ -22,10 +24,10 @@ better by one process's batches.
 from __future__ import annotations
 
 import multiprocessing
-import signal
 import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 
 import torch
 
@@ -60,35 +62,38 @@ def verified_batches(batches: Iterable, build: Callable[[object], Sequence[PairI
         for batch in batches:
             yield batch, verify_pairs(build(batch), device=device, **verify_kwargs)
         return
-    method = "fork" if sys.platform.startswith("linux") else "spawn"
     pending: deque = deque()
     todo = iter(batches)
     _END = object()
-    pool = multiprocessing.get_context(method).Pool(processes, initializer=_start_worker)
+    # a worker that dies (or cannot start: a spawned worker re-imports the caller's main module)
+    # fails its batches with BrokenProcessPool instead of leaving the run waiting
+    pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context(start_method()), initializer=_start_worker)
     try:
 
         def submit() -> None:
             batch = next(todo, _END)
             if batch is not _END:
-                pending.append((batch, pool.apply_async(_verify, (build(batch), verify_kwargs))))
+                pending.append((batch, pool.submit(_verify, build(batch), verify_kwargs)))
 
         for _ in range(_AHEAD * processes):
             submit()
         while pending:
             batch, job = pending.popleft()
-            results = job.get()
+            results = job.result()
             submit()  # keep the workers busy while the caller writes
             yield batch, results
-        pool.close()  # all done: the workers exit on their own
     finally:
-        pool.terminate()  # an error, or the caller stopped early: stop the workers (no-op after close)
-        pool.join()
+        # done, an error, or the caller stopped early: batches not started are dropped, the
+        # running ones (one per worker at most) finish, and the workers exit
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def start_method() -> str:
+    """How the workers start: forked on Linux, spawned elsewhere (macOS, Windows)."""
+    return "fork" if sys.platform.startswith("linux") else "spawn"
 
 
 def _start_worker() -> None:
-    # a forked worker inherits the parent's signal handlers (pycolmap's glog prints a stack
-    # trace on SIGTERM); the pool stops its workers with SIGTERM when a run ends early
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     torch.set_num_threads(1)
 
 

@@ -43,8 +43,8 @@ def sfm_options_from_args(args) -> dict:
         filter_conf["eps"] = args.eps
     return {"depth_dir": args.depth_dir, "depth_model": args.depth_model, "depth_family": args.depth_family,
                 "strategy": args.strategy, "method": args.method, "threshold": args.threshold, "device": args.device,
-                "batch_size": args.batch_size, "processes": args.processes, "min_num_inliers": args.min_num_inliers, "overwrite": args.overwrite,
-                "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
+                "batch_size": args.batch_size, "processes": args.processes, "min_num_inliers": args.min_num_inliers,
+                "overwrite": args.overwrite, "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

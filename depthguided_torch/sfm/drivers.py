@@ -24,12 +24,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import (
-    MissingKeypointsError,
-    MissingMatchesError,
-    SfmInputError,
-    UnknownImageError,
-)
+from .errors import MissingKeypointsError, MissingMatchesError, SfmInputError, UnknownImageError
 from .options import VerifyOptions, check_depth_choice
 from .processes import processes_device, verified_batches
 from .verify import CONFIGS, PairInput, resolve_device
@@ -243,8 +238,9 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             ``strategy`` (``"epipolar_local"``), ``method`` (``"magsac++"``), ``threshold`` (3 px),
             ``seed`` (0), ``filter_conf``; ``device`` (None: CUDA when available); ``batch_size``
             (16 pairs); ``processes`` (1: in this process; more: a pool of CPU processes verifying
-            batches side by side, bit-identical results, see :mod:`.processes`); ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``,
-            written with no inliers); ``overwrite`` (re-verify pairs that already have a two-view
+            batches side by side, bit-identical results, see :mod:`.processes`);
+            ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``, written with
+            no inliers); ``overwrite`` (re-verify pairs that already have a two-view
             geometry; default: skip them); ``progress`` (a tqdm bar). Unknown options are errors.
 
     Returns:

@@ -44,7 +44,7 @@ def stereo_pair(n, outliers=0.3, seed=0, width=800, height=600, noise=0.5):
     rng = np.random.default_rng(seed)
     f = 0.9 * width
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-    n_true = int(round(n * (1 - outliers)))
+    n_true = round(n * (1 - outliers))
     m = int(n * 2.5) + 100
     u, v = rng.uniform(0, width, m), rng.uniform(0, height, m)
     z = 30 + 10 * (u / width) - 6 * (v / height)  # slanted background
@@ -127,7 +127,7 @@ def single_case(name, pair, device, repeats, use_maps=False):
     rows = []
     for c in (*CONTENDERS, "cv2-f-magsac"):
         r, p = _rp(outs[c], pair["truth"])
-        rows.append({"case": name, "matches": int(len(pair["kpts0"])), "pairs": 1, "method": c, "ms": ms[c],
+        rows.append({"case": name, "matches": len(pair["kpts0"]), "pairs": 1, "method": c, "ms": ms[c],
                      "ratio_to_cv2": ms[c] / ms["cv2-f-magsac"], "recall": r, "precision": p})
     return rows
 

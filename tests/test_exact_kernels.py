@@ -6,10 +6,24 @@ cache-sized slices of the fundamental-matrix scoring and of the local fits."""
 import pytest
 import torch
 
-import depthguided_torch.core.consistency as consistency
-import depthguided_torch.core.epipolar as epipolar
-from depthguided_torch.core.consistency import _BIG, _affine_fit, _kept_median, _lower_median, _select_k, _sq_dist, _sq_dist_rows, local_affine_residuals
-from depthguided_torch.core.robust import _M32, _hash32, _hash32_int, _sample_indices, _sampler_constants
+from depthguided_torch.core import consistency, epipolar
+from depthguided_torch.core.consistency import (
+    _BIG,
+    _affine_fit,
+    _kept_median,
+    _lower_median,
+    _select_k,
+    _sq_dist,
+    _sq_dist_rows,
+    local_affine_residuals,
+)
+from depthguided_torch.core.robust import (
+    _M32,
+    _hash32,
+    _hash32_int,
+    _sample_indices,
+    _sampler_constants,
+)
 
 
 def reference_samples(seed, n, first, count, m, salt):

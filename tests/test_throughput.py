@@ -21,7 +21,7 @@ from depthguided_torch.core.epipolar import fit_fundamentals
 
 def reference_knn(points, valid, k):
     """The definition: a stable sort of the squared distances, invalid rows and the point itself infinitely far."""
-    B, N, _ = points.shape
+    _, N, _ = points.shape
     d2 = _sq_dist(points[:, :, None, :], points[:, None, :, :])
     d2 = torch.where(valid[:, None, :] & ~torch.eye(N, dtype=torch.bool)[None], d2, torch.full_like(d2, float("inf")))
     return torch.sort(d2, dim=-1, stable=True).indices[..., : min(k, max(N - 1, 1))]
@@ -47,7 +47,7 @@ def stereo_pair(n, outliers=0.3, seed=0, noise=0.5):
     u1, v1 = p[0] / p[2], p[1] / p[2]
     idx = np.flatnonzero((u1 >= 0) & (u1 < W) & (v1 >= 0) & (v1 < H))
     rng.shuffle(idx)
-    n_true = int(round(n * (1 - outliers)))
+    n_true = round(n * (1 - outliers))
     src, other = idx[:n], idx[n : 2 * n - n_true]
     k0 = np.stack([u[src], v[src]], 1) + rng.normal(0, noise, (n, 2))
     k1 = np.stack([u1[src], v1[src]], 1) + rng.normal(0, noise, (n, 2))

@@ -115,7 +115,7 @@ def _select_k(d2: torch.Tensor, cand: torch.Tensor, k: int):
 def _knn_brute(points, valid, k, qb, qi, budget):
     """Exact kNN of the queries ``(qb, qi)`` (flat) by chunked brute force over all rows of their
     problem (see :func:`knn_indices`); ``(Q, k)``."""
-    B, N, _ = points.shape
+    _, N, _ = points.shape
     out = torch.zeros(qb.shape[0], k, dtype=torch.long, device=points.device)
     inf = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
     cols = torch.arange(N, device=points.device)
@@ -382,7 +382,7 @@ def _knn_grid(points, valid, k, queries, budget, samples=32, rounds=2, quantile=
     brute force on their valid points and first rows. A constant number of host syncs per
     round, whatever ``B`` and ``N``; memory ``O(N k)``.
     """
-    B, N, D = points.shape
+    _, N, D = points.shape
     device, dtype = points.device, points.dtype
     out, big_pairs, order_v = _knn_few(points, valid, k, queries, want_order=True)
     n_valid = valid.sum(1)

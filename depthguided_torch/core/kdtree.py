@@ -8,9 +8,9 @@ distances; the callers settle near ties with distances of their own (the roundin
 neighbour lists, and every result of the filter, are the same with either backend
 (``tests/test_kdtree.py``). What differs is the time: measured here (2 cores, one run), 1,000
 2D points asking their 25 nearest took 1.2-1.5 ms with pykdtree and 3.1-4.4 ms with scipy; 20,000
-took 32-38 and 36-42 ms; and the filter as a whole (MAGSAC++, per-point depth) 0.87x the time
-at 1,000 matches, 0.89x at 5,000, 0.94x at 20,000, 0.75x for 32 pairs filtered one call each
-(``docs/performance.md``).
+took 32-38 and 36-42 ms; and the filter as a whole (MAGSAC++, per-point depth; paired against
+scipy's tree) 0.78-0.80x the time at 1,000 matches, 0.87x at 5,000, 0.89x at 20,000, 0.79-0.81x
+for 32 pairs filtered one call each (``docs/performance.md``).
 
 Queries run fastest asked in an order that keeps neighbours together in memory
 (:attr:`KDTree.order`): scipy's tree order, or a Morton (Z-order) curve for pykdtree.
@@ -48,6 +48,7 @@ class KDTree:
     """A k-d tree over the rows of ``points`` ``(n, D)`` (a float64 CPU tensor).
 
     Attributes:
+        kind: the backend (:func:`backend`), fixed when the tree is built.
         order: ``(n,)`` long, the rows in an order that keeps neighbours together.
     """
 

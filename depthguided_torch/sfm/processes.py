@@ -56,8 +56,8 @@ def verified_batches(batches: Iterable, build: Callable[[object], Sequence[PairI
     """``(batch, results)`` for every batch, in order: ``results`` is
     ``verify_pairs(build(batch), device=device, **verify_kwargs)``, computed here
     (``processes=1``) or in a pool of ``processes`` CPU workers of one torch thread each (as
-    PyTorch's DataLoader workers: GNU OpenMP's thread pool does not survive a fork, and one
-    thread per process is what uses the cores best here)."""
+    PyTorch's DataLoader workers: OpenMP thread pools after a fork are not safe in general, and
+    one thread per process is what uses the cores best here)."""
     if processes == 1:
         for batch in batches:
             yield batch, verify_pairs(build(batch), device=device, **verify_kwargs)

@@ -4,6 +4,8 @@
 - :mod:`.geometry`: normalisation, DLT, transfer errors;
 - :mod:`.robust`: the batched masked robust homography engine (RANSAC, LMedS, MAGSAC++);
 - :mod:`.epipolar`: the batched robust fundamental matrix and Sampson distances;
+- :mod:`.parallax`: plane and parallax: fundamental matrices completed from a plane, and how well
+  a model's parallax follows depth;
 - :mod:`.lifting`: depth sampling and normalisation, pseudo-3D points;
 - :mod:`.clustering`: per-image DBSCAN (the one CPU hop) and packing clusters into problems;
 - :mod:`.consistency`: neighbourhoods and local motion checks;

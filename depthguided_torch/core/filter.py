@@ -71,6 +71,7 @@ default_conf = {
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
     "plane_share": 0.5,  # the global homography's search stops once a plane explaining this share of the fundamental matrix's inliers would have been found (with confidence); a plane explaining less makes no pair planar (planar_ratio, COLMAP's 0.8 for PLANAR); 0 = search up to plane_iters
+    "parallax_samples": 256,  # with depth: two-point samples completing each global fundamental matrix from its pair's global homography and two matches off the plane (DEGENSAC's plane and parallax); the completion replaces the searched model where its inliers' parallax follows their depth clearly better (core.parallax); 0 = off
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
@@ -163,6 +164,7 @@ def _check_conf(conf: dict) -> dict:
     check_positive("parallax_gain", conf["parallax_gain"])
     check_positive("extrapolation_ratio", conf["extrapolation_ratio"], allow_zero=True)
     check_positive("coherence_ratio", conf["coherence_ratio"])
+    check_positive("parallax_samples", conf["parallax_samples"], integer=True, allow_zero=True)
     check_positive("radius_tolerance", conf["radius_tolerance"], allow_zero=True)
     if conf["noise_sigmas"] is not None:
         check_positive("noise_sigmas", conf["noise_sigmas"], allow_zero=True)
@@ -371,6 +373,46 @@ def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
     return inliers2[B:].sum(-1) > _SEED_GAIN * inliers2[:B].sum(-1)
 
 
+#: the completed model replaces the searched one where the share of its inliers that follow its law
+#: of parallax in depth is at least this much larger, and at least _PARALLAX_FLOOR
+#: (core.parallax.parallax_depth_consistency: 0.6-1.0 for the true model of a hard scene pair,
+#: below 0.35 for plane-degenerate and repetition-shifted ones)
+_PARALLAX_MARGIN = 0.2
+_PARALLAX_FLOOR = 0.5
+
+
+def _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
+    """The global fundamental matrices, each replaced by its completion from the problem's own
+    global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
+    where the completion's inliers follow their depth clearly better
+    (:func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``depth2 (2B, N)``
+    image 0's depth, NaN where unknown); and their squared Sampson distances on all matches.
+    Only the problems whose own model leaves room for that are completed (one host read)."""
+    from .epipolar import FundamentalFit, sampson_distance_sq
+    from .parallax import parallax_depth_consistency, plane_parallax_fundamentals
+
+    k0, k1 = k0x2.double(), k1x2.double()
+    t2 = f_thr * f_thr
+    own_share = parallax_depth_consistency(epi2.F, k0, k1, (f_err2 <= t2) & fit_masks & epi2.success[:, None], depth2)
+    room = glob2.success & (own_share <= 1.0 - _PARALLAX_MARGIN)
+    todo = torch.nonzero(room)[:, 0]  # one host read, whatever the batch
+    if todo.numel() == 0:
+        return epi2, f_err2
+    pp, _ = plane_parallax_fundamentals(glob2.H[todo].double(), k0[todo], k1[todo], fit_masks[todo], threshold=f_thr,
+                                        plane_threshold=thr, samples=conf["parallax_samples"], seed=conf["seed"])
+    pp_err2 = sampson_distance_sq(pp.F, k0[todo], k1[todo])
+    pp_share = parallax_depth_consistency(pp.F, k0[todo], k1[todo], (pp_err2 <= t2) & fit_masks[todo] & pp.success[:, None],
+                                          depth2[todo])
+    better = pp.success & (pp_share >= own_share[todo] + _PARALLAX_MARGIN) & (pp_share >= _PARALLAX_FLOOR)
+    F, err2, inl = epi2.F.clone(), f_err2.clone(), epi2.inliers.clone()
+    F[todo] = torch.where(better[:, None, None], pp.F.to(F.dtype), F[todo])
+    err2[todo] = torch.where(better[:, None], pp_err2, err2[todo])
+    inl[todo] = torch.where(better[:, None], pp.inliers, inl[todo])
+    success = epi2.success.clone()
+    success[todo] = success[todo] | better
+    return FundamentalFit(F, inl, inl.sum(-1), success), err2
+
+
 def _noise_adaptive_gate(dist_sq: torch.Tensor, valid: torch.Tensor, floor: float, start: float,
                          sigmas: float) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per pair, the epipolar gate in px and the noise estimate, both ``(B, 1)``: the gate is at
@@ -504,6 +546,14 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
     plane_floor = conf["plane_share"] * (f_in2 & fit_masks).sum(-1).to(torch.float64) / fit_n
     glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters}, min_inlier_ratio=plane_floor)
+    if with_depth and conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
+        depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
+        epi2, f_err2 = _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
+        f_ok2 = real2 & epi2.success[:, None]
+        f_in2 = (f_err2 <= f_thr * f_thr) & f_ok2
+        seeded_f = _best_of_two(f_in2, B)[:, None]
+        f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
+        f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]

@@ -1,0 +1,135 @@
+"""Plane and parallax (core.parallax): the completed fundamental matrix and its depth consistency."""
+
+import numpy as np
+import pytest
+import torch
+
+import depthguided_torch as dg
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.core.epipolar import sampson_distance_sq
+from depthguided_torch.core.parallax import (
+    parallax_depth_consistency,
+    plane_parallax_fundamentals,
+    projective_parallax,
+)
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+def _rot(ax, ay, az):
+    cx, cy, cz, sx, sy, sz = np.cos(ax), np.cos(ay), np.cos(az), np.sin(ax), np.sin(ay), np.sin(az)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def _scene(seed=0, n_plane=150, n_off=40, n_out=100, n_shift=0, noise=0.3):
+    """A dominant plane Z = 10 (image 0's frame), points off it at depths 6-14, outliers, and
+    optionally plane points whose match is shifted 15 px down (repetition). Returns the pixel
+    matches, which are true, image 0's depth, the plane's homography and the true F."""
+    rng = np.random.default_rng(seed)
+    R, t = _rot(0.02, -0.05, 0.03), np.array([1.0, 0.15, 0.1])
+    pix = lambda n: np.c_[rng.uniform(20, 620, n), rng.uniform(20, 460, n)]
+    x_plane, x_off, x_shift = pix(n_plane), pix(n_off), pix(n_shift)
+    Z = np.r_[np.full(n_plane, 10.0), rng.uniform(6.0, 14.0, n_off), np.full(n_shift, 10.0)]
+    x0 = np.r_[x_plane, x_off, x_shift]
+    X = (np.linalg.inv(K) @ np.c_[x0, np.ones(len(x0))].T).T * Z[:, None]
+    p1 = (K @ (R @ X.T + t[:, None])).T
+    x1 = p1[:, :2] / p1[:, 2:]
+    x1[n_plane + n_off:] += np.array([0.0, 15.0])  # shifted by one period: false
+    x0 = x0 + rng.normal(0, noise, x0.shape)
+    x1 = x1 + rng.normal(0, noise, x1.shape)
+    out0, out1 = pix(n_out), pix(n_out)
+    truth = np.r_[np.ones(n_plane + n_off, bool), np.zeros(n_shift + n_out, bool)]
+    n = np.array([0.0, 0.0, 1.0])
+    H = K @ (R + np.outer(t, n) / 10.0) @ np.linalg.inv(K)  # the plane n . X = 10
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    depth = np.r_[Z, rng.uniform(6.0, 14.0, n_out)]
+    as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a))[None]
+    return as_t(np.r_[x0, out0]), as_t(np.r_[x1, out1]), as_t(truth), as_t(depth), as_t(H / H[2, 2]), as_t(F / np.linalg.norm(F))
+
+
+def test_completion_from_the_true_plane_recovers_the_epipolar_geometry():
+    x0, x1, truth, _, H, F_true = _scene()
+    mask = torch.ones_like(truth)
+    fit, cost = plane_parallax_fundamentals(H, x0, x1, mask, threshold=1.5, plane_threshold=3.0, samples=256, seed=0)
+    assert bool(fit.success[0]) and torch.isfinite(cost).all()
+    err = sampson_distance_sq(fit.F, x0, x1)[0]
+    assert bool((err[truth[0]] <= 1.5**2).float().mean() >= 0.97)  # the matches off the plane too
+    assert int((fit.inliers[0] & ~truth[0]).sum()) <= 10  # random outliers stay out
+    # the same epipole as the true F (left null vectors, up to sign)
+    e_fit = torch.linalg.svd(fit.F[0].T).Vh[-1]
+    e_true = torch.linalg.svd(F_true[0].T).Vh[-1]
+    assert abs(float(e_fit @ e_true)) > 0.999
+
+
+def test_completion_fails_cleanly_without_a_plane_or_points_off_it():
+    x0, x1, truth, _, H, _ = _scene()
+    mask = torch.ones_like(truth)
+    few = torch.zeros_like(mask)
+    few[0, :151] = True  # the plane and one point off it
+    Hs = torch.cat([torch.full_like(H, float("nan")), H])
+    fit, cost = plane_parallax_fundamentals(Hs, x0.repeat(2, 1, 1), x1.repeat(2, 1, 1), torch.cat([mask, few]),
+                                            threshold=1.5, plane_threshold=3.0, samples=64, seed=0)
+    assert fit.F.shape == (2, 3, 3) and fit.inliers.shape == (2, x0.shape[1]) and cost.shape == (2,)
+    assert not fit.success.any() and torch.isinf(cost).all()
+    assert not fit.inliers.any() and (fit.F == 0).all()
+
+
+def test_completion_of_a_problem_does_not_depend_on_its_batch():
+    a, b = _scene(seed=1), _scene(seed=2, n_off=60)
+    N = max(a[0].shape[1], b[0].shape[1])
+    pad = lambda t: torch.cat([t, torch.zeros(1, N - t.shape[1], *t.shape[2:], dtype=t.dtype)], 1)
+    x0, x1 = torch.cat([pad(a[0]), pad(b[0])]), torch.cat([pad(a[1]), pad(b[1])])
+    mask = torch.cat([pad(torch.ones_like(a[2])), pad(torch.ones_like(b[2]))])
+    H = torch.cat([a[4], b[4]])
+    kw = {"threshold": 1.5, "plane_threshold": 3.0, "samples": 128, "seed": 3}
+    both, cost = plane_parallax_fundamentals(H, x0, x1, mask, **kw)
+    for p in range(2):
+        alone, cost1 = plane_parallax_fundamentals(H[p:p + 1], x0[p:p + 1], x1[p:p + 1], mask[p:p + 1], **kw)
+        assert torch.equal(alone.F[0], both.F[p]) and torch.equal(alone.inliers[0], both.inliers[p])
+        assert torch.equal(cost1[0], cost[p])
+
+
+def test_parallax_follows_inverse_depth_affinely():
+    x0, x1, _, depth, _, F_true = _scene(noise=0.0, n_out=0)
+    rho = projective_parallax(F_true, x0, x1)[0].numpy()
+    X = np.c_[x0[0].numpy(), np.ones(x0.shape[1]), 1.0 / depth[0].numpy()]
+    beta = np.linalg.lstsq(X, rho, rcond=None)[0]
+    assert np.abs(X @ beta - rho).max() <= 1e-6 * np.abs(rho).max()
+
+
+def test_depth_consistency_prefers_the_true_model_to_a_repetition_shifted_one():
+    x0, x1, _, depth, H, F_true = _scene(n_shift=60, n_out=0)
+    d = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)  # the shift's direction: a fake epipole
+    Hd = H[0] / H[0].norm()
+    F_fake = (torch.linalg.cross(d.expand(3, 3), Hd.T).T)[None]  # [d]_x H, column by column
+    share = []
+    for F in (F_true, F_fake):
+        inl = sampson_distance_sq(F, x0, x1) <= 1.5**2
+        share.append(float(parallax_depth_consistency(F, x0, x1, inl, depth)[0]))
+    inl_fake = sampson_distance_sq(F_fake, x0, x1)[0] <= 1.5**2
+    assert int(inl_fake[-60:].sum()) >= 55  # the fake model fits the shifted plane
+    assert share[0] >= 0.9 and share[0] >= share[1] + 0.2
+
+
+def test_depth_consistency_is_zero_for_too_few_inliers():
+    x0, x1, _, depth, _, F_true = _scene(n_out=0)
+    few = torch.zeros(1, x0.shape[1], dtype=torch.bool)
+    few[0, :11] = True
+    assert float(parallax_depth_consistency(F_true, x0, x1, few, depth)[0]) == 0.0
+
+
+def test_filter_option_parallax_samples():
+    x0, x1, truth, depth, _, _ = _scene(seed=4)
+    kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0, "point_depth0": depth.float(), "point_depth1": depth.float()}
+    on = dg.depth_guided_filter(x0.float(), x1.float(), **kw)
+    off = dg.depth_guided_filter(x0.float(), x1.float(), parallax_samples=0, **kw)
+    for r in (on, off):
+        assert r.inliers.shape == truth.shape and bool((r.inliers & truth).sum() >= 0.9 * truth.sum())
+    with pytest.raises(InvalidInputError, match="parallax_samples"):
+        dg.depth_guided_filter(x0.float(), x1.float(), parallax_samples=-1, **kw)
+    with pytest.raises(InvalidInputError, match="parallax_samples"):
+        dg.depth_guided_filter(x0.float(), x1.float(), parallax_samples=True, **kw)

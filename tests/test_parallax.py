@@ -133,3 +133,59 @@ def test_filter_option_parallax_samples():
         dg.depth_guided_filter(x0.float(), x1.float(), parallax_samples=-1, **kw)
     with pytest.raises(InvalidInputError, match="parallax_samples"):
         dg.depth_guided_filter(x0.float(), x1.float(), parallax_samples=True, **kw)
+
+
+def _dominant_plane_pair():
+    """A scene where the searched F (seed 0) is plane-degenerate: 200 matches on a plane, 20 off it,
+    300 outliers, exact depth."""
+    x0, x1, truth, depth, _, _ = _scene(seed=1, n_plane=200, n_off=20, n_out=300)
+    kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0, "point_depth0": depth.float(), "point_depth1": depth.float()}
+    return x0.float(), x1.float(), truth, kw
+
+
+def test_filter_completes_a_plane_degenerate_fundamental_matrix():
+    x0, x1, truth, kw = _dominant_plane_pair()
+    off_plane = truth.clone()
+    off_plane[0, :200] = False
+    on = dg.depth_guided_filter(x0, x1, **kw)
+    off = dg.depth_guided_filter(x0, x1, parallax_samples=0, **kw)
+    kept_off_plane = lambda r: int((r.inliers & off_plane).sum())
+    # the searched model explains the plane and misses most of the matches off it; the completion
+    # from the plane recovers them without letting outliers in
+    assert kept_off_plane(off) <= 10
+    assert kept_off_plane(on) >= 18
+    assert int((on.inliers & ~truth).sum()) <= 3
+    assert int((on.inliers & truth).sum()) >= int((off.inliers & truth).sum()) + 8
+    F = on.fundamental.double()
+    assert bool((sampson_distance_sq(F, x0.double(), x1.double())[0][off_plane[0]] <= 1.5**2).all())
+
+
+def test_completion_adds_one_host_read_whether_or_not_it_runs():
+    from test_host_syncs import HostSyncCounter
+
+    import depthguided_torch.core.parallax as parallax
+
+    x0, x1, _, kw = _dominant_plane_pair()
+    xr, yr, _, depth_r, _, _ = _scene(seed=5, n_plane=0, n_off=300, n_out=100)  # no plane: nothing to complete
+    kw_r = {**kw, "point_depth0": depth_r.float(), "point_depth1": depth_r.float()}
+    ran = []
+    original = parallax.plane_parallax_fundamentals
+
+    def spy(*args, **kwargs):
+        ran.append(args[0].shape[0])
+        return original(*args, **kwargs)
+
+    for args, conf, completes in (((x0, x1), kw, True), ((xr.float(), yr.float()), kw_r, False)):
+        totals = []
+        for samples in (256, 0):
+            ran.clear()
+            parallax.plane_parallax_fundamentals = spy
+            try:
+                with HostSyncCounter() as c:
+                    dg.depth_guided_filter(*args, **{**conf, "parallax_samples": samples})
+            finally:
+                parallax.plane_parallax_fundamentals = original
+            totals.append(c.total)
+            if samples:
+                assert bool(ran) == completes  # the completion ran on the plane only
+        assert totals[0] == totals[1] + 1  # the one read of the problems to complete

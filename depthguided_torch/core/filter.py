@@ -374,36 +374,53 @@ def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
 
 
 #: the completed model replaces the searched one where the share of its inliers that follow its law
-#: of parallax in depth is at least this much larger, and at least _PARALLAX_FLOOR
-#: (core.parallax.parallax_depth_consistency: 0.6-1.0 for the true model of a hard scene pair,
-#: below 0.35 for plane-degenerate and repetition-shifted ones)
-_PARALLAX_MARGIN = 0.2
+#: of parallax in depth (core.parallax.parallax_depth_consistency: 0.6-1.0 for the true model of
+#: a hard scene pair, below 0.35 for plane-degenerate models that took in false matches and for
+#: repetition-shifted ones) is at least _PARALLAX_FLOOR and either _PARALLAX_MARGIN larger, or,
+#: where the searched model is plane-dominated (at least _PLANE_DOMINATED of its inliers on the
+#: plane), no smaller than _SHARE_SLACK less while the completion keeps _KEPT_SHARE of the
+#: searched model's inliers and adds _MORE_INLIERS (a superset: the plane's matches and those
+#: off it that a degenerate model missed)
 _PARALLAX_FLOOR = 0.5
+_PARALLAX_MARGIN = 0.2
+_PLANE_DOMINATED = 0.5
+_SHARE_SLACK = 0.05
+_KEPT_SHARE = 0.98
+_MORE_INLIERS = 1.02
 
 
 def _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
     """The global fundamental matrices, each replaced by its completion from the problem's own
     global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
-    where the completion's inliers follow their depth clearly better
-    (:func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``depth2 (2B, N)``
+    where depth prefers the completion (see ``_PARALLAX_MARGIN``;
+    :func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``depth2 (2B, N)``
     image 0's depth, NaN where unknown); and their squared Sampson distances on all matches.
     Only the problems whose own model leaves room for that are completed (one host read)."""
     from .epipolar import FundamentalFit, sampson_distance_sq
+    from .geometry import transfer_error_sq
     from .parallax import parallax_depth_consistency, plane_parallax_fundamentals
 
     k0, k1 = k0x2.double(), k1x2.double()
     t2 = f_thr * f_thr
-    own_share = parallax_depth_consistency(epi2.F, k0, k1, (f_err2 <= t2) & fit_masks & epi2.success[:, None], depth2)
-    room = glob2.success & (own_share <= 1.0 - _PARALLAX_MARGIN)
+    own_in = (f_err2 <= t2) & fit_masks & epi2.success[:, None]
+    own_n = own_in.sum(-1)
+    own_share = parallax_depth_consistency(epi2.F, k0, k1, own_in, depth2)
+    H = torch.where(glob2.success[:, None, None], glob2.H.double(), torch.eye(3, dtype=torch.float64, device=k0.device))
+    on_plane = ((transfer_error_sq(H, k0, k1) < thr * thr) & own_in).sum(-1)
+    plane_dominated = glob2.success & (on_plane >= _PLANE_DOMINATED * own_n)
+    room = glob2.success & ((own_share <= 1.0 - _PARALLAX_MARGIN) | plane_dominated)
     todo = torch.nonzero(room)[:, 0]  # one host read, whatever the batch
     if todo.numel() == 0:
         return epi2, f_err2
-    pp, _ = plane_parallax_fundamentals(glob2.H[todo].double(), k0[todo], k1[todo], fit_masks[todo], threshold=f_thr,
-                                        plane_threshold=thr, samples=conf["parallax_samples"], seed=conf["seed"])
+    pp, _ = plane_parallax_fundamentals(H[todo], k0[todo], k1[todo], fit_masks[todo], threshold=f_thr, plane_threshold=thr,
+                                        samples=conf["parallax_samples"], seed=conf["seed"])
     pp_err2 = sampson_distance_sq(pp.F, k0[todo], k1[todo])
-    pp_share = parallax_depth_consistency(pp.F, k0[todo], k1[todo], (pp_err2 <= t2) & fit_masks[todo] & pp.success[:, None],
-                                          depth2[todo])
-    better = pp.success & (pp_share >= own_share[todo] + _PARALLAX_MARGIN) & (pp_share >= _PARALLAX_FLOOR)
+    pp_in = (pp_err2 <= t2) & fit_masks[todo] & pp.success[:, None]
+    pp_share = parallax_depth_consistency(pp.F, k0[todo], k1[todo], pp_in, depth2[todo])
+    own_share, own_n = own_share[todo], own_n[todo]
+    superset = ((pp_in & own_in[todo]).sum(-1) >= _KEPT_SHARE * own_n) & (pp_in.sum(-1) >= _MORE_INLIERS * own_n)
+    completes = plane_dominated[todo] & superset & (pp_share >= own_share - _SHARE_SLACK)
+    better = pp.success & (pp_share >= _PARALLAX_FLOOR) & ((pp_share >= own_share + _PARALLAX_MARGIN) | completes)
     F, err2, inl = epi2.F.clone(), f_err2.clone(), epi2.inliers.clone()
     F[todo] = torch.where(better[:, None, None], pp.F.to(F.dtype), F[todo])
     err2[todo] = torch.where(better[:, None], pp_err2, err2[todo])

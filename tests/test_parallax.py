@@ -163,7 +163,7 @@ def test_filter_completes_a_plane_degenerate_fundamental_matrix():
 def test_completion_adds_one_host_read_whether_or_not_it_runs():
     from test_host_syncs import HostSyncCounter
 
-    import depthguided_torch.core.parallax as parallax
+    from depthguided_torch.core import parallax
 
     x0, x1, _, kw = _dominant_plane_pair()
     xr, yr, _, depth_r, _, _ = _scene(seed=5, n_plane=0, n_off=300, n_out=100)  # no plane: nothing to complete

@@ -175,9 +175,14 @@ def parallax_depth_consistency(F: torch.Tensor, src: torch.Tensor, dst: torch.Te
     fit ``rho ~ [x, y, 1, d, d^2]`` (``d`` the match's depth in image 0, standardised over the
     inliers; the quadratic term stands in for ``1 / Z`` over the depth range of a pair and for
     the scale and shift of monocular depth). Fitted three times, each on the inliers within 2.5
-    times the median residual of the fit before. 0 for fewer than 12 inliers."""
+    times the median residual of the fit before. 0 for fewer than 12 inliers. Problems with
+    more than ``_CONSISTENCY_SAMPLE`` inliers are judged on that many of them, evenly spaced in
+    index order (the medians' sorts would dominate otherwise: 20,000 matches)."""
+    rows, w = _evenly_spaced_rows(inliers & torch.isfinite(depth), _CONSISTENCY_SAMPLE)
+    take = lambda t: t.gather(1, rows[..., None].expand(-1, -1, t.shape[-1]))
+    src, dst, depth = take(src), take(dst), depth.gather(1, rows)
     rho = projective_parallax(F, src, dst)
-    w = inliers & torch.isfinite(rho) & torch.isfinite(depth)
+    w = w & torch.isfinite(rho)
     n = w.sum(-1, keepdim=True).clamp_min(1).double()
     wd = w.double()
 
@@ -199,6 +204,24 @@ def parallax_depth_consistency(F: torch.Tensor, src: torch.Tensor, dst: torch.Te
     spread = _kept_median((r - _kept_median(r, wd)[:, None]).abs(), wd)  # the parallax's median absolute deviation
     share = (w & (res <= _CONSISTENT_SHARE * spread[:, None])).sum(-1).double() / n[:, 0]
     return torch.where(w.sum(-1) >= 12, share, torch.zeros_like(share))
+
+
+#: inliers at most on which :func:`parallax_depth_consistency` judges a model
+_CONSISTENCY_SAMPLE = 1024
+
+
+def _evenly_spaced_rows(where: torch.Tensor, most: int):
+    """Up to ``most`` of the ``True`` rows of ``where (P, K)``, evenly spaced in index order (all of
+    them where there are fewer): ``(rows (P, M), valid (P, M))`` with ``M = min(most, K)``,
+    invalid slots pointing at row 0."""
+    P, K = where.shape
+    M = min(most, K)
+    count = where.sum(-1, keepdim=True)
+    j = torch.arange(M, device=where.device)[None]
+    rank = torch.where(count > M, ((j.double() + 0.5) * count.double() / M).long(), j)  # the rank among the True rows
+    rows = torch.searchsorted(torch.cumsum(where, -1), rank + 1).clamp(max=K - 1)  # the row of that rank
+    valid = j < count
+    return torch.where(valid, rows, torch.zeros_like(rows)), valid
 
 
 def _cross_matrix(v: torch.Tensor) -> torch.Tensor:

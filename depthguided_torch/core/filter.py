@@ -552,11 +552,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     fit_masks = torch.cat([mask, seeds], 0)
     epi2 = fit_fundamentals(k0x2, k1x2, fit_masks, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
     f_err2 = sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double())
-    f_ok2 = real2 & epi2.success[:, None]
-    f_in2 = (f_err2 <= f_thr * f_thr) & f_ok2
-    seeded_f = _best_of_two(f_in2, B)[:, None]  # the two fits compete at the fixed gate
-    f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
-    f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
+    f_in2 = (f_err2 <= f_thr * f_thr) & real2 & epi2.success[:, None]
     plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
     # the homography's search needs to find only a plane that explains plane_share of the
     # fundamental matrix's inliers among its rows (COLMAP's min_inlier_ratio, per problem)
@@ -566,11 +562,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     if with_depth and conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
         depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
         epi2, f_err2 = _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
-        f_ok2 = real2 & epi2.success[:, None]
-        f_in2 = (f_err2 <= f_thr * f_thr) & f_ok2
-        seeded_f = _best_of_two(f_in2, B)[:, None]
-        f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
-        f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
+    f_ok2 = real2 & epi2.success[:, None]
+    seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
+    f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
+    f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]

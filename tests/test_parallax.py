@@ -78,6 +78,17 @@ def test_completion_fails_cleanly_without_a_plane_or_points_off_it():
     assert not fit.inliers.any() and (fit.F == 0).all()
 
 
+@pytest.mark.parametrize("n", [0, 1, 3])
+def test_tiny_problems_give_shaped_failures(n):
+    x0, x1, _, depth, H, F_true = _scene()
+    x0, x1, depth = x0[:, :n], x1[:, :n], depth[:, :n]
+    mask = torch.ones(1, n, dtype=torch.bool)
+    fit, cost = plane_parallax_fundamentals(H, x0, x1, mask, threshold=1.5, plane_threshold=3.0, samples=16, seed=0)
+    assert fit.F.shape == (1, 3, 3) and fit.inliers.shape == (1, n) and not fit.success.any() and torch.isinf(cost).all()
+    share = parallax_depth_consistency(F_true, x0, x1, mask, depth)
+    assert share.shape == (1,) and float(share[0]) == 0.0
+
+
 def test_completion_of_a_problem_does_not_depend_on_its_batch():
     a, b = _scene(seed=1), _scene(seed=2, n_off=60)
     N = max(a[0].shape[1], b[0].shape[1])

@@ -75,9 +75,13 @@ def plane_parallax_fundamentals(
     check_positive("plane_threshold", plane_threshold)
     check_positive("samples", samples, integer=True)
     seed = _resolve_seed(seed)
-    P = src.shape[0]
+    P, K = src.shape[0], src.shape[1]
     device = src.device
     src, dst, H = src.double(), dst.double(), H.double()
+    if K == 0:  # nothing to fit: shaped, failed
+        failed = FundamentalFit(torch.zeros(P, 3, 3, dtype=torch.float64, device=device), mask.clone(),
+                                torch.zeros(P, dtype=torch.long, device=device), torch.zeros(P, dtype=torch.bool, device=device))
+        return failed, torch.full((P,), float("inf"), dtype=torch.float64, device=device)
     thr2 = float(threshold) ** 2
     usable = torch.isfinite(H).flatten(-2).all(-1)
     Hs = torch.where(usable[:, None, None], H, torch.eye(3, dtype=H.dtype, device=device))
@@ -88,7 +92,7 @@ def plane_parallax_fundamentals(
     ones = torch.ones_like(src[..., :1])
     lines = torch.linalg.cross(torch.cat([src, ones], -1) @ Hs.transpose(-1, -2), torch.cat([dst, ones], -1))  # through H x and x'
     pick = _sample_indices(seed, n_off.clamp_min(2), 0, samples, m=2, salt=_PARALLAX_SALT)  # (P, C, 2)
-    rows = order.gather(1, pick.reshape(P, -1)).view(P, samples, 2)
+    rows = order.gather(1, pick.reshape(P, -1).clamp(max=K - 1)).view(P, samples, 2)  # (fewer than 2 off the plane: fails below)
     take = lambda j: lines.gather(1, rows[..., j, None].expand(-1, -1, 3))
     e = torch.linalg.cross(take(0), take(1))  # (P, C, 3): the epipoles in image 1
     Fc = _cross_matrix(e / e.norm(dim=-1, keepdim=True).clamp_min(1e-300)) @ Hs[:, None]
@@ -178,6 +182,8 @@ def parallax_depth_consistency(F: torch.Tensor, src: torch.Tensor, dst: torch.Te
     times the median residual of the fit before. 0 for fewer than 12 inliers. Problems with
     more than ``_CONSISTENCY_SAMPLE`` inliers are judged on that many of them, evenly spaced in
     index order (the medians' sorts would dominate otherwise: 20,000 matches)."""
+    if src.shape[1] == 0:
+        return torch.zeros(src.shape[0], dtype=torch.float64, device=src.device)
     rows, w = _evenly_spaced_rows(inliers & torch.isfinite(depth), _CONSISTENCY_SAMPLE)
     take = lambda t: t.gather(1, rows[..., None].expand(-1, -1, t.shape[-1]))
     src, dst, depth = take(src), take(dst), depth.gather(1, rows)
@@ -214,7 +220,7 @@ def _evenly_spaced_rows(where: torch.Tensor, most: int):
     """Up to ``most`` of the ``True`` rows of ``where (P, K)``, evenly spaced in index order (all of
     them where there are fewer): ``(rows (P, M), valid (P, M))`` with ``M = min(most, K)``,
     invalid slots pointing at row 0."""
-    P, K = where.shape
+    K = where.shape[1]
     M = min(most, K)
     count = where.sum(-1, keepdim=True)
     j = torch.arange(M, device=where.device)[None]

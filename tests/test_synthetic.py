@@ -146,7 +146,7 @@ def test_reprojection_is_exact_between_views(pair):
     # with the rendered depth maps: image-0 pixel centres -> image 1 -> rounded pixel -> depth1
     q0 = _pixel_centres(pair, 6000, 1, view=0)
     d0 = pair.depth0[q0[:, 1].astype(int), q0[:, 0].astype(int)].astype(np.float64)
-    p1, zp = S.project_points(q0, d0, pair)
+    p1, _zp = S.project_points(q0, d0, pair)
     lab = S.label_matches(pair, q0, p1)
     r = np.round(p1[lab]).astype(int)
     okr = (r[:, 0] >= 0) & (r[:, 0] < pair.size[0]) & (r[:, 1] >= 0) & (r[:, 1] < pair.size[1])

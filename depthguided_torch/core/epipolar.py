@@ -407,19 +407,32 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
             best[ids], best_F[ids] = _sequential_winner(Fc, count, best[ids], best_F[ids], n[ids], done, chunk, bound_of)
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows
-    Fn = best_F.to(dtype)
-    err = sampson_distance_sq(pix(Fn), src, dst)
-    msac = lambda e2: torch.where(mask, e2.clamp(max=thr2[:, None]), torch.zeros_like(e2)).sum(-1)
-    cost = msac(err)
-    for _ in range(3):
-        F2 = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
-        err2 = sampson_distance_sq(pix(F2), src, dst)
-        cost2 = msac(err2)
-        ok = (best >= 8) & (cost2 <= cost) & torch.isfinite(F2).flatten(-2).all(-1)
-        Fn = torch.where(ok[:, None, None], F2, Fn)
-        err, cost = torch.where(ok[:, None], err2, err), torch.where(ok, cost2, cost)
+    F = pix(best_F.to(dtype))
+    refit = lambda w: pix(_eight_point(A, w.to(dtype)).to(dtype))
+    F, err, _ = _refine_on_inliers(F, sampson_distance_sq(F, src, dst), refit, src, dst, mask, thr2[:, None], best >= 8)
     inl = (err <= thr2[:, None]) & mask
-    F = pix(Fn)
     success = (best >= 8) & (inl.sum(-1) >= 8)
     inl = inl & success[:, None]
     return FundamentalFit(torch.where(success[:, None, None], F, torch.zeros_like(F)), inl, inl.sum(-1), success)
+
+
+def _msac(err2: torch.Tensor, rows: torch.Tensor, thr2) -> torch.Tensor:
+    """The truncated squared error ``err2 (..., K)`` summed over ``rows`` -> ``(...)`` (``thr2`` a
+    number or a tensor that broadcasts)."""
+    return torch.where(rows, err2.clamp(max=thr2), torch.zeros_like(err2)).sum(-1)
+
+
+def _refine_on_inliers(F, err, refit, src, dst, mask, thr2, usable, iters: int = 3):
+    """Pixel-space models ``F (P, 3, 3)`` with their squared Sampson distances ``err (P, K)`` on
+    ``src, dst``, refined by ``iters`` refits on their inliers within ``thr2`` (``refit``: inlier
+    mask -> pixel-space models), each kept where it lowers the MSAC cost of the real rows
+    ``mask`` (and the problem is ``usable``). Returns ``(F, err, cost)``."""
+    cost = _msac(err, mask, thr2)
+    for _ in range(iters):
+        F2 = refit((err <= thr2) & mask)
+        err2 = sampson_distance_sq(F2, src, dst)
+        cost2 = _msac(err2, mask, thr2)
+        ok = usable & (cost2 <= cost) & torch.isfinite(F2).flatten(-2).all(-1)
+        F = torch.where(ok[:, None, None], F2, F)
+        err, cost = torch.where(ok[:, None], err2, err), torch.where(ok, cost2, cost)
+    return F, err, cost

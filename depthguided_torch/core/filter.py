@@ -389,15 +389,14 @@ _KEPT_SHARE = 0.98
 _MORE_INLIERS = 1.02
 
 
-def _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
+def _plane_parallax(epi2, f_err2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
     """The global fundamental matrices, each replaced by its completion from the problem's own
     global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
     where depth prefers the completion (see ``_PARALLAX_MARGIN``;
     :func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``depth2 (2B, N)``
-    image 0's depth, NaN where unknown); and their squared Sampson distances on all matches.
-    Only the problems whose own model leaves room for that are completed (one host read)."""
+    image 0's depth, NaN where unknown; ``h_err2`` the homographies' squared transfer errors); and
+    the models' squared Sampson distances on all matches. Only the problems whose own model leaves room for that are completed (one host read)."""
     from .epipolar import FundamentalFit, sampson_distance_sq
-    from .geometry import transfer_error_sq
     from .parallax import parallax_depth_consistency, plane_parallax_fundamentals
 
     k0, k1 = k0x2.double(), k1x2.double()
@@ -405,14 +404,13 @@ def _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, t
     own_in = (f_err2 <= t2) & fit_masks & epi2.success[:, None]
     own_n = own_in.sum(-1)
     own_share = parallax_depth_consistency(epi2.F, k0, k1, own_in, depth2)
-    H = torch.where(glob2.success[:, None, None], glob2.H.double(), torch.eye(3, dtype=torch.float64, device=k0.device))
-    on_plane = ((transfer_error_sq(H, k0, k1) < thr * thr) & own_in).sum(-1)
+    on_plane = ((h_err2 < thr * thr) & own_in).sum(-1)
     plane_dominated = glob2.success & (on_plane >= _PLANE_DOMINATED * own_n)
     room = glob2.success & ((own_share <= 1.0 - _PARALLAX_MARGIN) | plane_dominated)
     todo = torch.nonzero(room)[:, 0]  # one host read, whatever the batch
     if todo.numel() == 0:
         return epi2, f_err2
-    pp, _ = plane_parallax_fundamentals(H[todo], k0[todo], k1[todo], fit_masks[todo], threshold=f_thr, plane_threshold=thr,
+    pp, _ = plane_parallax_fundamentals(glob2.H[todo].double(), k0[todo], k1[todo], fit_masks[todo], threshold=f_thr, plane_threshold=thr,
                                         samples=conf["parallax_samples"], seed=conf["seed"])
     pp_err2 = sampson_distance_sq(pp.F, k0[todo], k1[todo])
     pp_in = (pp_err2 <= t2) & fit_masks[todo] & pp.success[:, None]
@@ -559,14 +557,14 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
     plane_floor = conf["plane_share"] * (f_in2 & fit_masks).sum(-1).to(torch.float64) / fit_n
     glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters}, min_inlier_ratio=plane_floor)
+    h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     if with_depth and conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
         depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
-        epi2, f_err2 = _plane_parallax(epi2, f_err2, glob2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
+        epi2, f_err2 = _plane_parallax(epi2, f_err2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
     f_ok2 = real2 & epi2.success[:, None]
     seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
     f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
     f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
-    h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])

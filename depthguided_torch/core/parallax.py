@@ -30,6 +30,8 @@ from .epipolar import (
     FundamentalFit,
     _design,
     _eight_point,
+    _msac,
+    _refine_on_inliers,
     _sampson_features,
     _sampson_many,
     sampson_distance_sq,
@@ -63,8 +65,8 @@ def plane_parallax_fundamentals(
     a problem's models do not depend on its batch). The best by the truncated squared Sampson
     error (MSAC) at ``threshold`` over the real rows (preemptively for wide problems: every model
     on ``_PRESCORE_ROWS`` rows, the ``_PRESCORE_KEEP`` best on all) is refined by three 8-point refits on its
-    inliers, each kept where it lowers that cost (as :func:`~.epipolar.fit_fundamentals`
-    refines its winner).
+    inliers, each kept where it lowers that cost (the refinement of
+    :func:`~.epipolar.fit_fundamentals`' winner).
 
     Returns ``(fit, cost)``: a :class:`~.epipolar.FundamentalFit` (pixel units, unit Frobenius
     norm; ``success=False`` and a zero ``F`` where ``H`` is not finite, fewer than 2 rows lie off
@@ -98,7 +100,14 @@ def plane_parallax_fundamentals(
     Fc = _cross_matrix(e / e.norm(dim=-1, keepdim=True).clamp_min(1e-300)) @ Hs[:, None]
     Fc = Fc / Fc.flatten(-2).norm(dim=-1).clamp_min(1e-300)[..., None, None]
     F = _best_by_msac(Fc, src, dst, mask, thr2)
-    F, err, cost = _refine_on_inliers(F, src, dst, mask, thr2, usable)
+    T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
+    A = _design(apply_transform(T0, src), apply_transform(T1, dst))
+
+    def refit(inliers):  # an 8-point fit on the inliers, in pixels, unit norm
+        F2 = T1.transpose(-1, -2) @ _eight_point(A, inliers.double()) @ T0
+        return F2 / F2.flatten(-2).norm(dim=-1).clamp_min(1e-300)[:, None, None]
+
+    F, err, cost = _refine_on_inliers(F, sampson_distance_sq(F, src, dst), refit, src, dst, mask, thr2, usable)
     inl = (err <= thr2) & mask
     success = usable & (inl.sum(-1) >= 8) & torch.isfinite(F).flatten(-2).all(-1)
     inl = inl & success[:, None]
@@ -235,26 +244,3 @@ def _cross_matrix(v: torch.Tensor) -> torch.Tensor:
     x, y, z = v.unbind(-1)
     zero = torch.zeros_like(x)
     return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(*v.shape[:-1], 3, 3)
-
-
-def _msac(err2: torch.Tensor, rows: torch.Tensor, thr2: float) -> torch.Tensor:
-    """The truncated squared error ``err2 (..., K)`` summed over ``rows`` -> ``(...)``."""
-    return torch.where(rows, err2.clamp(max=thr2), torch.zeros_like(err2)).sum(-1)
-
-
-def _refine_on_inliers(F, src, dst, mask, thr2: float, usable):
-    """Pixel-space ``F (P, 3, 3)`` refined by three 8-point refits on its inliers, each kept where it
-    lowers the MSAC cost of the real rows. Returns ``(F, err (P, K), cost (P,))``."""
-    T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
-    A = _design(apply_transform(T0, src), apply_transform(T1, dst))
-    err = sampson_distance_sq(F, src, dst)
-    cost = _msac(err, mask, thr2)
-    for _ in range(3):
-        F2 = T1.transpose(-1, -2) @ _eight_point(A, ((err <= thr2) & mask).double()) @ T0
-        F2 = F2 / F2.flatten(-2).norm(dim=-1).clamp_min(1e-300)[:, None, None]
-        err2 = sampson_distance_sq(F2, src, dst)
-        cost2 = _msac(err2, mask, thr2)
-        ok = usable & (cost2 <= cost) & torch.isfinite(F2).flatten(-2).all(-1)
-        F = torch.where(ok[:, None, None], F2, F)
-        err, cost = torch.where(ok[:, None], err2, err), torch.where(ok, cost2, cost)
-    return F, err, cost

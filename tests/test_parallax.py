@@ -200,3 +200,31 @@ def test_completion_adds_one_host_read_whether_or_not_it_runs():
             if samples:
                 assert bool(ran) == completes  # the completion ran on the plane only
         assert totals[0] == totals[1] + 1  # the one read of the problems to complete
+
+
+def test_depth_choice_picks_the_more_consistent_fit_beyond_the_margin():
+    from depthguided_torch.core.filter import _depth_choice
+
+    # three pairs: the all-matches fits' shares first, then the seeded fits'
+    share2 = torch.tensor([0.2, 0.9, 0.50, 0.9, 0.2, 0.52], dtype=torch.float64)
+    by_support = torch.tensor([[False], [True], [True]])
+    chosen = _depth_choice(share2, by_support, 0.05, 3)
+    # depth overrules support in both directions; within the margin support decides
+    assert chosen.tolist() == [[True], [False], [True]]
+    assert _depth_choice(share2, by_support, 1.0, 3).tolist() == by_support.tolist()
+
+
+def test_filter_option_depth_choice_margin():
+    x0, x1, truth, depth, _, _ = _scene(seed=3, n_shift=120, n_out=150)
+    kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0, "point_depth0": depth.float(), "point_depth1": depth.float()}
+    support = dg.depth_guided_filter(x0.float(), x1.float(), depth_choice_margin=None, **kw)
+    # shares lie in [0, 1]: a margin of 1 never lets depth decide, so support does, as with None
+    assert torch.equal(dg.depth_guided_filter(x0.float(), x1.float(), depth_choice_margin=1.0, **kw).inliers, support.inliers)
+    # on this scene the two fits differ and depth picks the other one (two false matches fewer)
+    chosen = dg.depth_guided_filter(x0.float(), x1.float(), **kw)
+    assert not torch.equal(chosen.fundamental, support.fundamental)
+    assert int((chosen.inliers & truth).sum()) == int((support.inliers & truth).sum())
+    assert int((chosen.inliers & ~truth).sum()) < int((support.inliers & ~truth).sum())
+    for bad in (-0.1, 1.5, True, "0.05"):
+        with pytest.raises(InvalidInputError, match="depth_choice_margin"):
+            dg.depth_guided_filter(x0.float(), x1.float(), **{**kw, "depth_choice_margin": bad})

@@ -71,6 +71,7 @@ default_conf = {
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
     "plane_share": 0.5,  # the global homography's search stops once a plane explaining this share of the fundamental matrix's inliers would have been found (with confidence); a plane explaining less makes no pair planar (planar_ratio, COLMAP's 0.8 for PLANAR); 0 = search up to plane_iters
+    "depth_choice_margin": 0.05,  # with depth: the all-matches and the seeded fundamental matrix compete by the share of their inliers whose parallax follows their depth (core.parallax) where the shares differ by more than this, the larger winning; else (and without depth) by support (10 % more inliers); None = support only
     "parallax_samples": 256,  # with depth: two-point samples completing each global fundamental matrix from its pair's global homography and two matches off the plane (DEGENSAC's plane and parallax); the completion replaces the searched model where its inliers' parallax follows their depth clearly better (core.parallax); 0 = off
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
@@ -168,6 +169,9 @@ def _check_conf(conf: dict) -> dict:
     check_positive("radius_tolerance", conf["radius_tolerance"], allow_zero=True)
     if conf["noise_sigmas"] is not None:
         check_positive("noise_sigmas", conf["noise_sigmas"], allow_zero=True)
+    margin = conf["depth_choice_margin"]
+    if margin is not None and (isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin <= 1.0):
+        raise InvalidInputError(f"depth_choice_margin must be None or a number in [0, 1], got {margin!r}")
     pr = conf["planar_ratio"]
     if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1):
         raise InvalidInputError(f"planar_ratio must be None or a number in (0, 1], got {pr!r}")
@@ -373,6 +377,14 @@ def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
     return inliers2[B:].sum(-1) > _SEED_GAIN * inliers2[:B].sum(-1)
 
 
+def _depth_choice(share2: torch.Tensor, seeded: torch.Tensor, margin: float, B: int) -> torch.Tensor:
+    """Per pair ``(B, 1)``, whether the seeded fit wins: where the two fits' depth consistencies
+    ``share2 (2B,)`` (all matches first) differ by more than ``margin``, the more consistent
+    one; elsewhere ``seeded`` (the support rule of :func:`_best_of_two`)."""
+    gap = (share2[B:] - share2[:B])[:, None]
+    return torch.where(gap.abs() > margin, gap > 0, seeded)
+
+
 #: the completed model replaces the searched one where the share of its inliers that follow its law
 #: of parallax in depth (core.parallax.parallax_depth_consistency: 0.6-1.0 for the true model of
 #: a hard scene pair, below 0.35 for plane-degenerate models that took in false matches and for
@@ -389,13 +401,15 @@ _KEPT_SHARE = 0.98
 _MORE_INLIERS = 1.02
 
 
-def _plane_parallax(epi2, f_err2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
+def _plane_parallax(epi2, f_err2, own_share, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
     """The global fundamental matrices, each replaced by its completion from the problem's own
     global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
     where depth prefers the completion (see ``_PARALLAX_MARGIN``;
-    :func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``depth2 (2B, N)``
-    image 0's depth, NaN where unknown; ``h_err2`` the homographies' squared transfer errors); and
-    the models' squared Sampson distances on all matches. Only the problems whose own model leaves room for that are completed (one host read)."""
+    :func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``own_share (2B,)``
+    that of the searched models' inliers among their problem's rows, ``depth2 (2B, N)`` image
+    0's depth, NaN where unknown; ``h_err2`` the homographies' squared transfer errors); the
+    models' squared Sampson distances on all matches; and their depth consistencies. Only the
+    problems whose own model leaves room for that are completed (one host read)."""
     from .epipolar import FundamentalFit, sampson_distance_sq
     from .parallax import parallax_depth_consistency, plane_parallax_fundamentals
 
@@ -403,29 +417,30 @@ def _plane_parallax(epi2, f_err2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, 
     t2 = f_thr * f_thr
     own_in = (f_err2 <= t2) & fit_masks & epi2.success[:, None]
     own_n = own_in.sum(-1)
-    own_share = parallax_depth_consistency(epi2.F, k0, k1, own_in, depth2)
     on_plane = ((h_err2 < thr * thr) & own_in).sum(-1)
     plane_dominated = glob2.success & (on_plane >= _PLANE_DOMINATED * own_n)
     room = glob2.success & ((own_share <= 1.0 - _PARALLAX_MARGIN) | plane_dominated)
     todo = torch.nonzero(room)[:, 0]  # one host read, whatever the batch
     if todo.numel() == 0:
-        return epi2, f_err2
+        return epi2, f_err2, own_share
     pp, _ = plane_parallax_fundamentals(glob2.H[todo].double(), k0[todo], k1[todo], fit_masks[todo], threshold=f_thr, plane_threshold=thr,
                                         samples=conf["parallax_samples"], seed=conf["seed"])
     pp_err2 = sampson_distance_sq(pp.F, k0[todo], k1[todo])
     pp_in = (pp_err2 <= t2) & fit_masks[todo] & pp.success[:, None]
     pp_share = parallax_depth_consistency(pp.F, k0[todo], k1[todo], pp_in, depth2[todo])
-    own_share, own_n = own_share[todo], own_n[todo]
+    todo_share, own_n = own_share[todo], own_n[todo]
     superset = ((pp_in & own_in[todo]).sum(-1) >= _KEPT_SHARE * own_n) & (pp_in.sum(-1) >= _MORE_INLIERS * own_n)
-    completes = plane_dominated[todo] & superset & (pp_share >= own_share - _SHARE_SLACK)
-    better = pp.success & (pp_share >= _PARALLAX_FLOOR) & ((pp_share >= own_share + _PARALLAX_MARGIN) | completes)
+    completes = plane_dominated[todo] & superset & (pp_share >= todo_share - _SHARE_SLACK)
+    better = pp.success & (pp_share >= _PARALLAX_FLOOR) & ((pp_share >= todo_share + _PARALLAX_MARGIN) | completes)
     F, err2, inl = epi2.F.clone(), f_err2.clone(), epi2.inliers.clone()
     F[todo] = torch.where(better[:, None, None], pp.F.to(F.dtype), F[todo])
     err2[todo] = torch.where(better[:, None], pp_err2, err2[todo])
     inl[todo] = torch.where(better[:, None], pp.inliers, inl[todo])
     success = epi2.success.clone()
     success[todo] = success[todo] | better
-    return FundamentalFit(F, inl, inl.sum(-1), success), err2
+    share = own_share.clone()
+    share[todo] = torch.where(better, pp_share, todo_share)
+    return FundamentalFit(F, inl, inl.sum(-1), success), err2, share
 
 
 def _noise_adaptive_gate(dist_sq: torch.Tensor, valid: torch.Tensor, floor: float, start: float,
@@ -491,6 +506,12 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        matrix's inliers (``fit_homographies(min_inlier_ratio=...)``, COLMAP's
        ``min_inlier_ratio`` per pair); a scene without a dominant plane no longer runs all
        ``max_iters`` hypotheses. ``plane_iters`` caps the search too.
+       With depth, each fundamental matrix may be replaced by its completion from the plane
+       (``parallax_samples``, :func:`_plane_parallax`), and the two then compete by depth
+       first: where the shares of their inliers whose parallax follows one law in depth
+       (:func:`~depthguided_torch.core.parallax.parallax_depth_consistency`) differ by more
+       than ``depth_choice_margin``, the more consistent one wins, else the one with 10 % more
+       inliers (repetition gives a false model as much support as the true one).
     2. Epipolar gate: candidates are the matches within the gate (Sampson distance) of the
        fundamental matrix, plus the inliers of the global homography. The gate is
        ``f_threshold``, widened per pair to ``noise_sigmas`` times the keypoint noise estimated
@@ -527,6 +548,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     from .consistency import knn_within, local_affine_residuals, neighbour_consensus
     from .epipolar import fit_fundamentals, sampson_distance_sq
     from .geometry import transfer_error_sq
+    from .parallax import parallax_depth_consistency
 
     paper = None
     if conf["return_clusters"]:
@@ -558,11 +580,17 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     plane_floor = conf["plane_share"] * (f_in2 & fit_masks).sum(-1).to(torch.float64) / fit_n
     glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters}, min_inlier_ratio=plane_floor)
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
-    if with_depth and conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
+    share2 = None  # with depth: how well each fit's inliers follow its law of parallax in depth
+    if with_depth and (conf["parallax_samples"] or conf["depth_choice_margin"] is not None):
         depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
-        epi2, f_err2 = _plane_parallax(epi2, f_err2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
+        own_in2 = (f_err2 <= f_thr * f_thr) & fit_masks & epi2.success[:, None]  # each fit's inliers among its own rows
+        share2 = parallax_depth_consistency(epi2.F, k0x2.double(), k1x2.double(), own_in2, depth2)
+        if conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
+            epi2, f_err2, share2 = _plane_parallax(epi2, f_err2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
     f_ok2 = real2 & epi2.success[:, None]
     seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
+    if share2 is not None and conf["depth_choice_margin"] is not None:  # ... or by depth, where it tells them apart
+        seeded_f = _depth_choice(share2, seeded_f, conf["depth_choice_margin"], B)
     f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
     f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]

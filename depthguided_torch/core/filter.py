@@ -71,7 +71,7 @@ default_conf = {
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
     "plane_share": 0.5,  # the global homography's search stops once a plane explaining this share of the fundamental matrix's inliers would have been found (with confidence); a plane explaining less makes no pair planar (planar_ratio, COLMAP's 0.8 for PLANAR); 0 = search up to plane_iters
-    "depth_choice_margin": 0.05,  # with depth: the all-matches and the seeded fundamental matrix compete by the share of their inliers whose parallax follows their depth (core.parallax) where the shares differ by more than this, the larger winning; else (and without depth) by support (10 % more inliers); None = support only
+    "depth_choice_margin": 0.05,  # with depth: where the all-matches and the seeded fundamental matrix differ by more than this in the share of inliers whose parallax follows depth (core.parallax), the larger share wins; else (and without depth) the one with 10 % more inliers; None = support only
     "parallax_samples": 256,  # with depth: two-point samples completing each global fundamental matrix from its pair's global homography and two matches off the plane (DEGENSAC's plane and parallax); the completion replaces the searched model where its inliers' parallax follows their depth clearly better (core.parallax); 0 = off
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
@@ -401,12 +401,12 @@ _KEPT_SHARE = 0.98
 _MORE_INLIERS = 1.02
 
 
-def _plane_parallax(epi2, f_err2, own_share, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
+def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
     """The global fundamental matrices, each replaced by its completion from the problem's own
     global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
     where depth prefers the completion (see ``_PARALLAX_MARGIN``;
     :func:`~depthguided_torch.core.parallax.parallax_depth_consistency`, ``own_share (2B,)``
-    that of the searched models' inliers among their problem's rows, ``depth2 (2B, N)`` image
+    that of the searched models' inliers ``own_in (2B, N)`` among their problem's rows, ``depth2 (2B, N)`` image
     0's depth, NaN where unknown; ``h_err2`` the homographies' squared transfer errors); the
     models' squared Sampson distances on all matches; and their depth consistencies. Only the
     problems whose own model leaves room for that are completed (one host read)."""
@@ -415,7 +415,6 @@ def _plane_parallax(epi2, f_err2, own_share, glob2, h_err2, k0x2, k1x2, fit_mask
 
     k0, k1 = k0x2.double(), k1x2.double()
     t2 = f_thr * f_thr
-    own_in = (f_err2 <= t2) & fit_masks & epi2.success[:, None]
     own_n = own_in.sum(-1)
     on_plane = ((h_err2 < thr * thr) & own_in).sum(-1)
     plane_dominated = glob2.success & (on_plane >= _PLANE_DOMINATED * own_n)
@@ -583,10 +582,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     share2 = None  # with depth: how well each fit's inliers follow its law of parallax in depth
     if with_depth and (conf["parallax_samples"] or conf["depth_choice_margin"] is not None):
         depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
-        own_in2 = (f_err2 <= f_thr * f_thr) & fit_masks & epi2.success[:, None]  # each fit's inliers among its own rows
+        own_in2 = f_in2 & fit_masks  # each fit's inliers among its own rows
         share2 = parallax_depth_consistency(epi2.F, k0x2.double(), k1x2.double(), own_in2, depth2)
         if conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
-            epi2, f_err2, share2 = _plane_parallax(epi2, f_err2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
+            epi2, f_err2, share2 = _plane_parallax(epi2, f_err2, own_in2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
     f_ok2 = real2 & epi2.success[:, None]
     seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
     if share2 is not None and conf["depth_choice_margin"] is not None:  # ... or by depth, where it tells them apart

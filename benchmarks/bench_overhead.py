@@ -22,14 +22,13 @@ import statistics
 import sys
 import time
 
-import numpy as np
 import torch
 from torch.overrides import TorchFunctionMode
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_strategies import _cv_f, stereo_pair  # noqa: E402
+from bench_strategies import _cv_f, stereo_pair
 
-import depthguided_torch as dg  # noqa: E402
+import depthguided_torch as dg
 
 
 class _CallCounter(TorchFunctionMode):
@@ -69,9 +68,11 @@ def main(argv=None):
         k0, k1 = torch.from_numpy(pair["kpts0"]), torch.from_numpy(pair["kpts1"])
         depth = {"point_depth0": torch.from_numpy(pair["depth0"]), "point_depth1": torch.from_numpy(pair["depth1"])}
         for mode, extra in (("depth", depth), ("2D", {})):
-            call = lambda: dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, **extra)
+            def call(k0=k0, k1=k1, extra=extra):
+                return dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, **extra)
+
             ms = _median_ms(call, args.repeats)
-            cv_ms = _median_ms(lambda: _cv_f(pair["kpts0"], pair["kpts1"]), args.repeats)
+            cv_ms = _median_ms(lambda p=pair: _cv_f(p["kpts0"], p["kpts1"]), args.repeats)
             counter = _CallCounter()
             with counter:
                 call()

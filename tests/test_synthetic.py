@@ -97,7 +97,7 @@ def test_nadir_depth_is_analytic():
     # the roof centre projects onto a roof pixel of depth altitude - height
     uv, _ = _project(K, R, t, np.array([[*scene.centers[0], 30.0]]))
     u, v = uv[0]
-    assert depth[int(round(v)), int(round(u))] == pytest.approx(70.0, rel=1e-6)
+    assert depth[round(float(v)), round(float(u))] == pytest.approx(70.0, rel=1e-6)
     flat = S.make_urban_scene(1, num_buildings=0)
     _, d_flat = S.render_view(flat, K, R, t, (160, 120))
     np.testing.assert_allclose(d_flat, 100.0, rtol=1e-6)

@@ -51,6 +51,13 @@ def row_sum(x: torch.Tensor) -> torch.Tensor:
     return torch.cumsum(x, dim=-1)[..., -1]
 
 
+def cross_matrix(v: torch.Tensor) -> torch.Tensor:
+    """``[v]_x (..., 3, 3)`` of ``v (..., 3)``: ``[v]_x w = v x w``."""
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(*v.shape[:-1], 3, 3)
+
+
 def _hartley(points: torch.Tensor, weights: Optional[torch.Tensor]):
     """Hartley-normalised points ``(P, K, 2)``, weighted centroids ``(P, 2)`` and scales ``(P,)``
     (see :func:`normalization_transform`); ``weights`` are in the points' dtype, None: all ones

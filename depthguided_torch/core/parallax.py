@@ -36,7 +36,12 @@ from .epipolar import (
     _sampson_many,
     sampson_distance_sq,
 )
-from .geometry import apply_transform, normalization_transform, transfer_error_sq
+from .geometry import (
+    apply_transform,
+    cross_matrix,
+    normalization_transform,
+    transfer_error_sq,
+)
 from .robust import _resolve_seed, _sample_indices
 
 __all__ = ["parallax_depth_consistency", "plane_parallax_fundamentals", "projective_parallax"]
@@ -97,7 +102,7 @@ def plane_parallax_fundamentals(
     rows = order.gather(1, pick.reshape(P, -1).clamp(max=K - 1)).view(P, samples, 2)  # (fewer than 2 off the plane: fails below)
     take = lambda j: lines.gather(1, rows[..., j, None].expand(-1, -1, 3))
     e = torch.linalg.cross(take(0), take(1))  # (P, C, 3): the epipoles in image 1
-    Fc = _cross_matrix(e / e.norm(dim=-1, keepdim=True).clamp_min(1e-300)) @ Hs[:, None]
+    Fc = cross_matrix(e / e.norm(dim=-1, keepdim=True).clamp_min(1e-300)) @ Hs[:, None]
     Fc = Fc / Fc.flatten(-2).norm(dim=-1).clamp_min(1e-300)[..., None, None]
     F = _best_by_msac(Fc, src, dst, mask, thr2)
     T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
@@ -170,7 +175,7 @@ def projective_parallax(F: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -
     e = e / e.norm(dim=-1, keepdim=True).clamp_min(1e-300)
     ones = torch.ones_like(src[..., :1])
     h1 = torch.cat([dst, ones], -1)
-    a = torch.linalg.cross(h1, torch.cat([src, ones], -1) @ (_cross_matrix(e) @ F).transpose(-1, -2))
+    a = torch.linalg.cross(h1, torch.cat([src, ones], -1) @ (cross_matrix(e) @ F).transpose(-1, -2))
     b = torch.linalg.cross(h1, e[:, None].expand_as(h1))
     return -(a * b).sum(-1) / (b * b).sum(-1).clamp_min(1e-300)
 
@@ -237,10 +242,3 @@ def _evenly_spaced_rows(where: torch.Tensor, most: int):
     rows = torch.searchsorted(torch.cumsum(where, -1), rank + 1).clamp(max=K - 1)  # the row of that rank
     valid = j < count
     return torch.where(valid, rows, torch.zeros_like(rows)), valid
-
-
-def _cross_matrix(v: torch.Tensor) -> torch.Tensor:
-    """``[v]_x (..., 3, 3)`` of ``v (..., 3)``: ``[v]_x w = v x w``."""
-    x, y, z = v.unbind(-1)
-    zero = torch.zeros_like(x)
-    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(*v.shape[:-1], 3, 3)

@@ -51,6 +51,7 @@ import torch
 
 from ..core.check import describe
 from ..core.filter import STRATEGIES, depth_guided_filter
+from ..core.geometry import cross_matrix
 from .errors import BadMatchesError, SfmInputError
 
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
@@ -231,21 +232,16 @@ def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
     return torch.where(better[:, None, None], F2, F), torch.where(better[:, None], in2, inliers)
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(v[..., 0])
-    return torch.stack([z, -v[..., 2], v[..., 1], v[..., 2], z, -v[..., 0], -v[..., 1], v[..., 0], z], -1).reshape(*v.shape[:-1], 3, 3)
-
-
 def _rodrigues(w: torch.Tensor) -> torch.Tensor:
     """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``(..., 3)``."""
     theta = w.norm(dim=-1, keepdim=True)
     small = theta < 1e-12
     k = w / torch.where(small, torch.ones_like(theta), theta)
-    Kx = _skew(k)
+    Kx = cross_matrix(k)
     s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
     eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(Kx)
     R = eye + s * Kx + (1 - c) * (Kx @ Kx)
-    return torch.where(small[..., None], eye + _skew(w), R)
+    return torch.where(small[..., None], eye + cross_matrix(w), R)
 
 
 def _pose_from_essential(E: torch.Tensor):
@@ -268,7 +264,7 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
     features = _sampson_features(x0, x1)  # every model is scored on the same matches
 
     def model(R, t):
-        return _skew(t) @ R
+        return cross_matrix(t) @ R
 
     def cost_terms(R, t):  # R (P, C, 3, 3), t (P, C, 3) -> (P, C, K)
         return _sampson_many(K1i @ model(R, t) @ K0i, x0, x1, features) * weights[:, None]

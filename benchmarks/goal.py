@@ -13,6 +13,12 @@ harness (the ``runs`` field of the result), so their best threshold is picked on
 
 Macro averages over pairs, 4 decimals. "delta" is ours minus the best peer; "pairs +/=/-" counts
 the pairs where ours has a higher, equal or lower F1 than that peer at that threshold.
+
+A dataset may have runs at several evaluation seeds (``NAME.json`` at seed 0, ``NAME_seed1.json``,
+``NAME_seed2.json``, ...: ``depthguided eval --seed S``): every method's summary, per-pair values
+and pose AUC are then the means over those runs (:func:`merge_seeds`), so that a peer's best
+threshold and the verdicts are read off the means, not off one seed's luck; the tables give the
+number of seeds and the range of ours over them.
 """
 
 import json
@@ -74,6 +80,45 @@ def peer_families(result):
     return fams
 
 
+def _seed_files(results, name):
+    """``NAME.json`` and its ``NAME_seed<S>.json`` runs in ``results``, seed 0 first (existing only)."""
+    runs = sorted((int(m.group(1)), f) for f in os.listdir(results)
+                  if (m := re.fullmatch(re.escape(name) + r"_seed(\d+)\.json", f)))
+    first = [name + ".json"] if os.path.exists(os.path.join(results, name + ".json")) else []
+    return [os.path.join(results, f) for f in first + [f for _, f in runs]]
+
+
+def _mean(values):
+    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return sum(values) / len(values) if values else None
+
+
+def _mean_dicts(dicts, keys):
+    return {k: _mean([d.get(k) for d in dicts]) for k in keys if any(k in d for d in dicts)}
+
+
+def merge_seeds(results):
+    """One result from runs of the same dataset at several seeds: for every method that ran in
+    all of them, the summary's precision / recall / F1, each pair's and the pose AUCs are means over
+    the runs; ``seeds`` lists the runs' seeds, ``ours_by_seed`` our F1 and AUC@10 in each run."""
+    if len(results) == 1:
+        return {**results[0], "seeds": [results[0].get("seed", 0)]}
+    keys = ("precision", "recall", "f1")
+    methods = {}
+    for name, m in results[0]["methods"].items():
+        runs = [r["methods"].get(name) for r in results]
+        if any(x is None for x in runs):
+            continue
+        merged = {**m, "summary": {**m["summary"], **_mean_dicts([x["summary"] for x in runs], keys)},
+                  "per_pair": [_mean_dicts([x["per_pair"][i] or {} for x in runs], keys) if m["per_pair"][i] else m["per_pair"][i]
+                               for i in range(len(m["per_pair"]))]}
+        if all((x.get("pose") or {}).get("auc") for x in runs):
+            merged["pose"] = {**m["pose"], "auc": _mean_dicts([x["pose"]["auc"] for x in runs], m["pose"]["auc"])}
+        methods[name] = merged
+    ours = [(r["methods"][OURS]["summary"]["f1"], _auc10(r["methods"][OURS])) for r in results if OURS in r["methods"]]
+    return {**results[0], "methods": methods, "seeds": [r.get("seed", 0) for r in results], "ours_by_seed": ours}
+
+
 def _pairs_vs(a, b):
     wins = ties = losses = 0
     for x, y in zip(a, b):
@@ -132,17 +177,25 @@ def _t(t):
 def main(results=RESULTS):
     rows = {}
     for name, label in DATASETS:
-        path = os.path.join(results, name + ".json")
-        if os.path.exists(path):
+        runs = []
+        for path in _seed_files(results, name):
             with open(path) as f:
-                result = json.load(f)
-            if OURS in result["methods"]:
-                rows[label] = check(result)
-                rows[label]["pose"] = pose_check(result)
-    print("| dataset | ours F1 (epipolar-local MAGSAC++) | best peer | its threshold | its F1 | delta | pairs +/=/- | goal |")
-    print("|---|---:|---|---:|---:|---:|---|---|")
+                runs.append(json.load(f))
+        runs = [r for r in runs if OURS in r["methods"]]
+        if runs:
+            result = merge_seeds(runs)
+            rows[label] = check(result)
+            rows[label]["pose"] = pose_check(result)
+            rows[label]["seeds"] = result["seeds"]
+            rows[label]["ours_by_seed"] = result.get("ours_by_seed")
+    print("| dataset | seeds | ours F1 (epipolar-local MAGSAC++) | best peer | its threshold | its F1 | delta | pairs +/=/- | goal |")
+    print("|---|---:|---:|---|---:|---:|---:|---|---|")
     for label, r in rows.items():
-        print(f"| {label} | {r['ours']['f1']:.4f} | {r['best_peer']} | {_t(r['best_peer_threshold'])} | "
+        spread = ""
+        if r.get("ours_by_seed"):
+            f1s = [f for f, _ in r["ours_by_seed"]]
+            spread = f" ({min(f1s):.4f}-{max(f1s):.4f})"
+        print(f"| {label} | {len(r['seeds'])} | {r['ours']['f1']:.4f}{spread} | {r['best_peer']} | {_t(r['best_peer_threshold'])} | "
               f"{r['best_peer_f1']:.4f} | {r['delta']:+.4f} | {'/'.join(map(str, r['pairs']))} | {r['status']} |")
     fams = sorted({f for r in rows.values() for f in r["families"]})
     if fams:
@@ -157,12 +210,14 @@ def main(results=RESULTS):
     if poses:
         pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
         print("\nPose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses:\n")
-        print("| dataset | ours | ours without depth (F1) | OpenCV F-MAGSAC++ (best of 1.5 / 3 px) | best peer | its AUC@10 | vs OpenCV |")
-        print("|---|---:|---:|---:|---|---:|---|")
+        print("| dataset | seeds | ours | ours without depth (F1) | OpenCV F-MAGSAC++ (best of 1.5 / 3 px) | best peer | its AUC@10 | vs OpenCV |")
+        print("|---|---:|---:|---:|---:|---|---:|---|")
         for label, p in poses.items():
             f1_2d = "" if p["f1_2d"] is None else f" ({p['f1_2d']:.4f})"
-            print(f"| {label} | {pct(p['ours'])} | {pct(p['ours_2d'])}{f1_2d} | {pct(p['reference_auc'])} | {p['best_peer']} | "
-                  f"{pct(p['best_peer_auc'])} | {p['status_vs_reference']} |")
+            by_seed = [a for _, a in rows[label].get("ours_by_seed") or [] if a is not None]
+            spread = f" ({pct(min(by_seed))}-{pct(max(by_seed))})" if by_seed else ""
+            print(f"| {label} | {len(rows[label]['seeds'])} | {pct(p['ours'])}{spread} | {pct(p['ours_2d'])}{f1_2d} | {pct(p['reference_auc'])} | "
+                  f"{p['best_peer']} | {pct(p['best_peer_auc'])} | {p['status_vs_reference']} |")
     with open(os.path.join(results, "goal.json"), "w") as f:
         json.dump(rows, f, indent=1)
 

@@ -17,6 +17,15 @@ run eval_synthetic20_mono_s0.5 --dataset synthetic:20 --depth-noise 0.5
 run eval_synthetic_hard20_1000 --dataset synthetic-hard:20@1000
 run eval_synthetic_hard20_2000 --dataset synthetic-hard:20@2000
 run eval_synthetic_hard20_2000_monocular --dataset synthetic-hard:20@2000 --depth-error monocular
+# the datasets with poses again at evaluation seeds 1 and 2: goal.py averages a dataset's seed runs
+for seed in 1 2; do
+  run eval_synthetic20_seed$seed --dataset synthetic:20 --seed $seed
+  run eval_synthetic20_monocular_seed$seed --dataset synthetic:20 --depth-error monocular --seed $seed
+  run eval_synthetic20_mono_s0.5_seed$seed --dataset synthetic:20 --depth-noise 0.5 --seed $seed
+  run eval_synthetic_hard20_1000_seed$seed --dataset synthetic-hard:20@1000 --seed $seed
+  run eval_synthetic_hard20_2000_seed$seed --dataset synthetic-hard:20@2000 --seed $seed
+  run eval_synthetic_hard20_2000_monocular_seed$seed --dataset synthetic-hard:20@2000 --depth-error monocular --seed $seed
+done
 run eval_table1_motorcycle --dataset middlebury --methods dg-ransac dg-lmeds dg-magsac++ --sweep-depth-range
 # optional, slow: run eval_table1_synthetic20 --dataset synthetic:20 --methods dg-ransac dg-lmeds dg-magsac++ --sweep-depth-range
 python benchmarks/depth_error_stats.py || echo "FAILED depth_error_stats"

@@ -51,5 +51,39 @@ def test_main_reads_a_results_folder(goal, tmp_path, capsys):
     (tmp_path / "eval_adelaide.json").write_text(json.dumps(_result([0.97, 0.96])))
     goal.main(str(tmp_path))
     out = capsys.readouterr().out
-    assert "| AdelaideRMF (no depth) | 0.9650 | P (F) | 1.5 px | 0.9600 | +0.0050 | 1/0/1 | met |" in out
+    assert "| AdelaideRMF (no depth) | 1 | 0.9650 | P (F) | 1.5 px | 0.9600 | +0.0050 | 1/0/1 | met |" in out
     assert json.loads((tmp_path / "goal.json").read_text())["AdelaideRMF (no depth)"]["status"] == "met"
+
+
+def _with_pose(result, aucs):
+    for name, auc in aucs.items():
+        result["methods"][name]["pose"] = {"auc": {"5": auc / 2, "10": auc, "20": auc}}
+    return result
+
+
+def test_runs_at_several_seeds_are_averaged(goal, tmp_path, capsys):
+    # seed 0 alone would meet the goal (0.97 against the peer's 0.96), seed 1 misses it: the
+    # verdict is read off the means over both runs
+    seed0 = _with_pose(_result([0.97, 0.97]), {"el-magsac++": 0.8, "cv2-f-magsac@1.5": 0.7})
+    seed1 = _with_pose(_result([0.93, 0.93]), {"el-magsac++": 0.6, "cv2-f-magsac@1.5": 0.7})
+    seed1["seed"] = 1
+    merged = goal.merge_seeds([seed0, seed1])
+    ours = merged["methods"]["el-magsac++"]
+    assert merged["seeds"] == [0, 1]
+    assert ours["summary"]["f1"] == pytest.approx(0.95) and ours["per_pair"][0]["f1"] == pytest.approx(0.95)
+    assert ours["pose"]["auc"]["10"] == pytest.approx(0.7)
+    assert merged["ours_by_seed"] == [(pytest.approx(0.97), 0.8), (pytest.approx(0.93), 0.6)]
+    r = goal.check(merged)
+    assert r["best_peer_f1"] == pytest.approx(0.96) and r["status"] == "missed"
+    assert goal.pose_check(merged)["status_vs_reference"] == "met"  # 70.0 against 70.0
+    # the folder layout: NAME.json at seed 0, NAME_seed1.json, ...; a lone NAME_seed3.json of
+    # another dataset name is not taken
+    (tmp_path / "eval_synthetic_hard20_1000.json").write_text(json.dumps(seed0))
+    (tmp_path / "eval_synthetic_hard20_1000_seed1.json").write_text(json.dumps(seed1))
+    (tmp_path / "eval_synthetic_hard20_1000_monocular_seed3.json").write_text(json.dumps(seed1))
+    assert [os.path.basename(f) for f in goal._seed_files(str(tmp_path), "eval_synthetic_hard20_1000")] == [
+        "eval_synthetic_hard20_1000.json", "eval_synthetic_hard20_1000_seed1.json"]
+    goal.main(str(tmp_path))
+    out = capsys.readouterr().out
+    assert "| Hard urban UAV (20, seeds 1000-), exact depth | 2 | 0.9500 (0.9300-0.9700) | P (F) | 1.5 px | 0.9600 | -0.0100 |" in out
+    assert "| Hard urban UAV (20, seeds 1000-), exact depth | 2 | 70.0 (60.0-80.0) |" in out

@@ -193,8 +193,11 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=0, help="pairs of --batch-matches matches in one call (0: skip)")
     ap.add_argument("--batch-matches", type=int, default=2000)
     ap.add_argument("--no-motorcycle", action="store_true")
+    ap.add_argument("--keep-freed-memory", action="store_true",
+                    help="dg.keep_freed_memory() first (glibc keeps freed memory for reuse, as the CLI does)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_strategies.json"))
     args = ap.parse_args(argv)
+    kept = dg.keep_freed_memory() if args.keep_freed_memory else False
 
     import cv2
 
@@ -238,7 +241,7 @@ def main(argv=None):
         "torch": torch.__version__, "opencv": cv2.__version__, "numpy": np.__version__, "device": str(device),
         "cpu_threads": torch.get_num_threads(), "machine": platform.machine(), "cpus": os.cpu_count(),
         "gpu": torch.cuda.get_device_name(0) if device.type == "cuda" else None, "repeats": args.repeats,
-        "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None, "kdtree": kdtree.backend(),
+        "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None, "kdtree": kdtree.backend(), "keep_freed_memory": kept,
         "command": "python benchmarks/bench_strategies.py " + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     os.makedirs(os.path.dirname(args.out), exist_ok=True)

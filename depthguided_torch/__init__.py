@@ -3,6 +3,7 @@
 Pixel convention: coordinates are ``(x, y)`` with integer values at pixel centres (OpenCV's);
 see :mod:`depthguided_torch.core.geometry`.
 """
+from .allocator import keep_freed_memory
 from .core.check import InvalidInputError
 from .core.filter import STRATEGIES, DepthGuidedFilter, FilterResult, default_conf, depth_guided_filter
 from .core.lifting import normalize_depth, sample_depth
@@ -80,4 +81,5 @@ __all__ = [
     "verify_colmap_database",
     "verify_hloc",
     "VerifySummary",
+    "keep_freed_memory",
 ]

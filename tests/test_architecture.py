@@ -17,13 +17,14 @@ ALLOWED = {
     "matching": {"core", "depth"},
     "batch": {"core"},
     "viz": {"core"},
+    "allocator": {"core"},
     "sfm": {"core", "depth", "matching", "batch"},
     "distributed": {"core", "depth", "matching", "batch", "sfm"},
-    "api": {"core", "depth", "matching", "sfm"},  # depthguided_torch/__init__.py
+    "api": {"core", "depth", "matching", "sfm", "allocator"},  # depthguided_torch/__init__.py
     "evaluation": {"api", "core", "depth", "matching", "batch", "viz", "sfm"},
-    "cli": {"api", "core", "depth", "matching", "batch", "viz", "evaluation", "sfm", "distributed"},
+    "cli": {"api", "core", "depth", "matching", "batch", "viz", "evaluation", "sfm", "distributed", "allocator"},
 }
-LIBRARY = {"core", "depth", "matching", "batch", "viz", "sfm", "distributed", "api"}
+LIBRARY = {"core", "depth", "matching", "batch", "viz", "sfm", "distributed", "api", "allocator"}
 
 
 def _module_name(path: Path, package: Path = PACKAGE) -> str:

@@ -429,3 +429,30 @@ def test_plane_share_bounds_the_homography_search_where_no_plane_dominates(monke
     bound = torch.tensor([math.ceil(math.log(1e-3) / math.log(1 - r**4)) for r in ratio.tolist()])
     assert (fit.num_iterations <= bound).all() and (fit.num_iterations < 1000).all()
     assert torch.equal(out.inliers, full.inliers)
+
+
+def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
+    """Step 4's plain affine fits (is depth sharp?) run on at most ``_GAIN_SAMPLE`` candidates a
+    problem, spread over its candidates, and on a pair with exact depth the sample reaches the
+    verdict of every candidate: the same masks and weights as with no bound."""
+    import depthguided_torch.core.filter as filt
+    from depthguided_torch.core import consistency
+
+    pair = stereo_pair(900, seed=4)
+    kw = {"point_depth0": pair["depth0"], "point_depth1": pair["depth1"], "strategy": "epipolar_local", "method": "magsac++", "seed": 0}
+    seen = []
+    real = consistency.local_affine_residuals
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs["queries"].sum(-1), kwargs["compare_plain"].sum(-1)))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(consistency, "local_affine_residuals", spy)
+    bounded = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
+    (judged, compared), = seen
+    assert (judged > filt._GAIN_SAMPLE).all()  # both views have more candidates than the sample
+    assert (compared <= filt._GAIN_SAMPLE).all() and (2 * compared > filt._GAIN_SAMPLE).all()  # every ceil(n / 256)-th
+    monkeypatch.setattr(filt, "_GAIN_SAMPLE", 10**9)
+    every = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
+    assert (seen[1][1] == seen[1][0]).all()  # no bound: every candidate compared
+    assert torch.equal(bounded.inliers, every.inliers) and torch.equal(bounded.weights, every.weights)

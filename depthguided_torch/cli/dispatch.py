@@ -10,6 +10,7 @@ import argparse
 import sys
 from typing import List, Optional
 
+from ..allocator import keep_freed_memory
 from ..core.check import InvalidInputError
 from . import demo, evaluate, filter, match, sfm, verify
 from .common import CLIError
@@ -29,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    # this process filters batches: freed memory is kept for reuse (glibc), see depthguided_torch.allocator
+    keep_freed_memory()
     return run_parsed(build_parser().parse_args(argv))
 
 

@@ -471,8 +471,10 @@ def _noise_adaptive_gate(dist_sq: torch.Tensor, valid: torch.Tensor, floor: floa
 
 #: candidates per problem at most on which "is depth sharp?" compares the plain affine model
 #: with the depth model: the pair's median ratio needs a sample, not every match (pairs with
-#: fewer candidates use all of them)
-_GAIN_SAMPLE = 2048
+#: fewer candidates use all of them). 256 (session 14; was 2048): the ragged benchmark batch in
+#: one call 0.92x the time, the six goal datasets' masks and weights bit for bit, 25 of 27 hard
+#: scene runs unchanged and two within 0.0001 F1
+_GAIN_SAMPLE = 256
 
 
 def _evenly_spaced(where: torch.Tensor, most: int) -> torch.Tensor:

@@ -5,7 +5,7 @@ temporaries of tens of megabytes. glibc's ``malloc`` serves those from fresh ``m
 returns them to the system when they are freed, so every call touches new pages and pays a page
 fault for each (costly in a virtual machine). Measured on this project's 2-core VM (64 pairs of
 100-2,000 matches in one call, ``benchmarks/bench_strategies.py --keep-freed-memory``): the call
-took about 1.2 s with freed memory kept for reuse against 1.3-1.9 s without, and the batch's 2D
+took 1.2-1.4 s with freed memory kept for reuse against 1.3-1.9 s without, and the batch's 2D
 neighbour query 131 ms against 140-530 ms; one call per pair barely changed.
 
 :func:`keep_freed_memory` tells glibc to keep freed memory for reuse. It changes the whole

@@ -413,7 +413,12 @@ def test_system_dlt_matches_eigh_of_the_normal_matrix():
 def test_magsac_terms_equal_loss_and_weight():
     """The refinement's one-pass MAGSAC++ terms: magsac_weight's weights exactly, magsac_loss's
     summed loss up to rounding, padding excluded."""
-    from depthguided_torch.core.robust import _System, _magsac_terms, magsac_loss, magsac_weight
+    from depthguided_torch.core.robust import (
+        _magsac_terms,
+        _System,
+        magsac_loss,
+        magsac_weight,
+    )
 
     g = torch.Generator().manual_seed(4)
     src = torch.rand(3, 50, 2, generator=g, dtype=torch.float64) * 100

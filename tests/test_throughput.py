@@ -425,7 +425,8 @@ def test_plane_share_bounds_the_homography_search_where_no_plane_dominates(monke
     assert torch.equal(ratio0, torch.zeros_like(ratio0)) and (fit0.num_iterations == 2000).all()
     out = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0)
     ratio, fit = seen.pop()
-    assert ratio.shape == (2,) and ((ratio > 0.2) & (ratio <= 0.5)).all()  # half of F's inlier share (about 0.7)
+    # one problem per fit made (the seeded one only where the first leaves seeds unexplained: seed_cover)
+    assert ratio.ndim == 1 and 1 <= len(ratio) <= 2 and ((ratio > 0.2) & (ratio <= 0.5)).all()  # half of F's inlier share (about 0.7)
     bound = torch.tensor([math.ceil(math.log(1e-3) / math.log(1 - r**4)) for r in ratio.tolist()])
     assert (fit.num_iterations <= bound).all() and (fit.num_iterations < 1000).all()
     assert torch.equal(out.inliers, full.inliers)
@@ -456,3 +457,31 @@ def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
     every = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
     assert (seen[1][1] == seen[1][0]).all()  # no bound: every candidate compared
     assert torch.equal(bounded.inliers, every.inliers) and torch.equal(bounded.weights, every.weights)
+
+
+def test_seeded_fits_run_only_where_the_first_fit_leaves_seeds_unexplained(monkeypatch):
+    """Step 1 fits F on all matches first; the seeded F and H fits run only for the pairs whose
+    all-matches F explains less than ``seed_cover`` of the seeds (elsewhere the seeded search,
+    which samples and scores the seeds only, would find that model again). Where they are
+    skipped the result is the one with both fits everywhere (``seed_cover`` above 1)."""
+    from depthguided_torch.core import epipolar
+    from depthguided_torch.core import filter as filt
+
+    f_problems, h_problems = [], []
+    real_f, real_h = epipolar.fit_fundamentals, filt.fit_homographies
+    monkeypatch.setattr(epipolar, "fit_fundamentals", lambda src, *a, **k: f_problems.append(src.shape[0]) or real_f(src, *a, **k))
+    monkeypatch.setattr(filt, "fit_homographies", lambda src, *a, **k: h_problems.append(src.shape[0]) or real_h(src, *a, **k))
+    pairs = [_volume_pair(600, seed=s) for s in (2, 3, 4)]
+    k0, k1 = torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+    both = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, seed_cover=2.0)
+    assert f_problems == [3, 3] and h_problems == [6]  # every pair: all matches, then the seeds
+    f_problems.clear(), h_problems.clear()
+    out = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0)
+    assert f_problems == [3, 0] and h_problems == [3]  # clean pairs: the first fit explains their seeds
+    assert torch.equal(out.inliers, both.inliers) and torch.equal(out.weights, both.weights)
+    assert torch.equal(out.fundamental, both.fundamental) and torch.equal(out.homography, both.homography)
+    f_problems.clear(), h_problems.clear()
+    dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, seed_cover=1.0)
+    assert f_problems[0] == 3 and 1 <= f_problems[1] <= 3 and h_problems == [3 + f_problems[1]]  # some seed is off every fit
+    with pytest.raises(dg.InvalidInputError, match="seed_cover"):
+        dg.depth_guided_filter(k0, k1, strategy="epipolar_local", seed_cover=-0.5)

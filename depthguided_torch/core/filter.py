@@ -67,6 +67,7 @@ default_conf = {
     "extrapolation_ratio": 0.5,  # where depth is blunt, a rejected match also deviates by more than this share of its neighbourhood radius
     "consensus_k": 20,  # neighbours per image whose overlap makes a match a seed of the global fits
     "seed_shared": 2,  # shared neighbours that make a seed
+    "seed_cover": 0.9,  # the seeded global fits run only for pairs whose all-matches fundamental matrix explains less than this share of the seeds (the seeded search samples and scores the seeds only: it would find that model again); above 1: every pair
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
@@ -161,6 +162,7 @@ def _check_conf(conf: dict) -> dict:
     check_positive("neighbors", conf["neighbors"], integer=True)
     check_positive("consensus_k", conf["consensus_k"], integer=True)
     check_positive("seed_shared", conf["seed_shared"], integer=True, allow_zero=True)
+    check_positive("seed_cover", conf["seed_cover"], allow_zero=True)
     check_positive("depth_weight", conf["depth_weight"], allow_zero=True)
     check_positive("parallax_gain", conf["parallax_gain"])
     check_positive("extrapolation_ratio", conf["extrapolation_ratio"], allow_zero=True)
@@ -372,6 +374,26 @@ def _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1
 _SEED_GAIN = 1.1
 
 
+def _joined(a, b):
+    """Two fits (dataclasses of per-problem tensors, e.g. ``FundamentalFit``) as one, ``a``'s
+    problems first."""
+    return type(a)(*(torch.cat([getattr(a, f.name), getattr(b, f.name).to(getattr(a, f.name).dtype)]) for f in dataclasses.fields(a)))
+
+
+def _expand_half(x: torch.Tensor, fitted2: torch.Tensor, B: int) -> torch.Tensor:
+    """Per-problem values ``x`` of the problems ``fitted2 (B + m,)`` of a ``2B`` batch (all
+    matches ``0..B-1`` first, then ``m`` seeded ones), or of all ``2B``, as values of all ``2B``:
+    a seeded problem not fitted gets its pair's all-matches value."""
+    if x.shape[0] != fitted2.numel():  # all 2B: read the fitted ones
+        x = x[fitted2]
+    return torch.cat([x[:B], x[:B]]).index_put((fitted2[B:],), x[B:])
+
+
+def _two_halves(fit, fitted2: torch.Tensor, B: int):
+    """:func:`_expand_half` of every field of a fit (a dataclass of per-problem tensors)."""
+    return type(fit)(*(_expand_half(getattr(fit, f.name), fitted2, B) for f in dataclasses.fields(fit)))
+
+
 def _best_of_two(inliers2: torch.Tensor, B: int) -> torch.Tensor:
     """Per pair, whether the second half of a ``(2B, N)`` inlier batch (the seeded fits) wins."""
     return inliers2[B:].sum(-1) > _SEED_GAIN * inliers2[:B].sum(-1)
@@ -401,7 +423,7 @@ _KEPT_SHARE = 0.98
 _MORE_INLIERS = 1.02
 
 
-def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf):
+def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf, fitted=None):
     """The global fundamental matrices, each replaced by its completion from the problem's own
     global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
     where depth prefers the completion (see ``_PARALLAX_MARGIN``;
@@ -409,7 +431,8 @@ def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, 
     that of the searched models' inliers ``own_in (2B, N)`` among their problem's rows, ``depth2 (2B, N)`` image
     0's depth, NaN where unknown; ``h_err2`` the homographies' squared transfer errors); the
     models' squared Sampson distances on all matches; and their depth consistencies. Only the
-    problems whose own model leaves room for that are completed (one host read)."""
+    problems whose own model leaves room for that (and are ``fitted (2B,)``, default all) are
+    completed (one host read)."""
     from .epipolar import FundamentalFit, sampson_distance_sq
     from .parallax import parallax_depth_consistency, plane_parallax_fundamentals
 
@@ -419,6 +442,7 @@ def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, 
     on_plane = ((h_err2 < thr * thr) & own_in).sum(-1)
     plane_dominated = glob2.success & (on_plane >= _PLANE_DOMINATED * own_n)
     room = glob2.success & ((own_share <= 1.0 - _PARALLAX_MARGIN) | plane_dominated)
+    room = room if fitted is None else room & fitted
     todo = torch.nonzero(room)[:, 0]  # one host read, whatever the batch
     if todo.numel() == 0:
         return epi2, f_err2, own_share
@@ -497,9 +521,14 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
 
     1. Seeds: matches that share at least ``seed_shared`` of their ``consensus_k`` nearest
        neighbours in image 0 and in image 1 (:func:`~depthguided_torch.core.consistency.neighbour_consensus`).
-       The global homography and fundamental matrix are fitted twice in one batched call each,
-       on all matches and on the seeds (all matches where a pair has fewer than 16 seeds); the
-       seeded model wins where it has 10 % more inliers among all matches. Seeds rescue pairs
+       The global homography and fundamental matrix are fitted twice, on all matches and on
+       the seeds (all matches where a pair has fewer than 16 seeds); the seeded model wins
+       where it has 10 % more inliers among all matches. The seeded fits run only for the
+       pairs whose all-matches fundamental matrix explains less than ``seed_cover`` of their
+       seeds: the seeded search samples and scores the seeds only, so where that model
+       explains nearly all of them it would find it again (measured: the seeded model never won
+       above a cover of 0.73 on the project's datasets and hard scenes; clean pairs skip both
+       seeded fits). Seeds rescue pairs
        with few inliers (SUIRD's hardest pair: 11 % inliers), all matches keep the pairs whose
        seeds miss a plane. The fundamental matrix is fitted first: the homography serves the
        planar test and adds a dominant plane's inliers, so its search stops once it would have
@@ -570,8 +599,16 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     seeds = mask & (shared >= conf["seed_shared"])
     seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
-    fit_masks = torch.cat([mask, seeds], 0)
-    epi2 = fit_fundamentals(k0x2, k1x2, fit_masks, threshold=f_thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"])
+    f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"]}
+    epi_all = fit_fundamentals(kpts0, kpts1, mask, **f_kw)
+    # the seeded fits only where the all-matches model leaves seeds unexplained (see seed_cover);
+    # elsewhere the seeded half copies the all-matches fits (ties go to them: the same result)
+    cover = (epi_all.inliers & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
+    reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
+    fitted2 = torch.cat([torch.arange(B, device=mask.device), B + torch.nonzero(reseed).flatten()])  # (B + m,), one host read
+    seeded = fitted2[B:] - B
+    epi2 = _two_halves(_joined(epi_all, fit_fundamentals(kpts0[seeded], kpts1[seeded], seeds[seeded], **f_kw)), fitted2, B)
+    fit_masks = torch.cat([mask, torch.where(reseed[:, None], seeds, mask)], 0)
     f_err2 = sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double())
     f_in2 = (f_err2 <= f_thr * f_thr) & real2 & epi2.success[:, None]
     plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
@@ -579,15 +616,19 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # fundamental matrix's inliers among its rows (COLMAP's min_inlier_ratio, per problem)
     fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
     plane_floor = conf["plane_share"] * (f_in2 & fit_masks).sum(-1).to(torch.float64) / fit_n
-    glob2 = fit_homographies(k0x2, k1x2, fit_masks, **{**fit_kw, "max_iters": plane_iters}, min_inlier_ratio=plane_floor)
+    glob2 = _two_halves(fit_homographies(k0x2[fitted2], k1x2[fitted2], fit_masks[fitted2], **{**fit_kw, "max_iters": plane_iters},
+                                         min_inlier_ratio=plane_floor[fitted2]), fitted2, B)
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
     share2 = None  # with depth: how well each fit's inliers follow its law of parallax in depth
     if with_depth and (conf["parallax_samples"] or conf["depth_choice_margin"] is not None):
         depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
         own_in2 = f_in2 & fit_masks  # each fit's inliers among its own rows
-        share2 = parallax_depth_consistency(epi2.F, k0x2.double(), k1x2.double(), own_in2, depth2)
+        share2 = _expand_half(parallax_depth_consistency(epi2.F[fitted2], k0x2[fitted2].double(), k1x2[fitted2].double(),
+                                                         own_in2[fitted2], depth2[fitted2]), fitted2, B)
         if conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
-            epi2, f_err2, share2 = _plane_parallax(epi2, f_err2, own_in2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf)
+            completed = _plane_parallax(epi2, f_err2, own_in2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf,
+                                        fitted=torch.cat([torch.ones_like(reseed), reseed]))
+            epi2, f_err2, share2 = _two_halves(completed[0], fitted2, B), _expand_half(completed[1], fitted2, B), _expand_half(completed[2], fitted2, B)
     f_ok2 = real2 & epi2.success[:, None]
     seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
     if share2 is not None and conf["depth_choice_margin"] is not None:  # ... or by depth, where it tells them apart

@@ -527,8 +527,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        pairs whose all-matches fundamental matrix explains less than ``seed_cover`` of their
        seeds: the seeded search samples and scores the seeds only, so where that model
        explains nearly all of them it would find it again (measured: the seeded model never won
-       above a cover of 0.73 on the project's datasets and hard scenes; clean pairs skip both
-       seeded fits). Seeds rescue pairs
+       above a cover of 0.73 on the project's datasets and hard scenes). Such pairs skip the
+       seeded homography too: the six goal datasets keep their masks bit for bit; on pycolmap's
+       generated scenes (no dominant plane, where the seeded homography often won) verification
+       keeps 0.02-0.03 % more matches, precision 0.0002-0.0003 lower, recall unchanged. Seeds rescue pairs
        with few inliers (SUIRD's hardest pair: 11 % inliers), all matches keep the pairs whose
        seeds miss a plane. The fundamental matrix is fitted first: the homography serves the
        planar test and adds a dominant plane's inliers, so its search stops once it would have

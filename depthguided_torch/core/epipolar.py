@@ -56,10 +56,11 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
         return _sampson_many(F, x0, x1)
     h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
     h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
-    Fx0 = h0 @ F.transpose(-1, -2)  # rows: F @ x0
-    Ftx1 = h1 @ F  # rows: F^T @ x1
-    num = x1[..., 0] * Fx0[..., 0] + x1[..., 1] * Fx0[..., 1] + Fx0[..., 2]  # (h1 * Fx0).sum(-1), the same sums
-    den = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
+    a0, a1, a2 = (h0 @ F.transpose(-1, -2)).unbind(-1)  # rows: F @ x0
+    b0, b1, _ = (h1 @ F).unbind(-1)  # rows: F^T @ x1
+    u1, v1 = x1.unbind(-1)
+    num = u1 * a0 + v1 * a1 + a2  # (h1 * F x0).sum(-1), the same sums
+    den = a0 ** 2 + a1 ** 2 + b0 ** 2 + b1 ** 2
     return num * num / den.clamp_min(1e-30)
 
 

@@ -384,9 +384,13 @@ def _expand_half(x: torch.Tensor, fitted2: torch.Tensor, B: int) -> torch.Tensor
     """Per-problem values ``x`` of the problems ``fitted2 (B + m,)`` of a ``2B`` batch (all
     matches ``0..B-1`` first, then ``m`` seeded ones), or of all ``2B``, as values of all ``2B``:
     a seeded problem not fitted gets its pair's all-matches value."""
-    if x.shape[0] != fitted2.numel():  # all 2B: read the fitted ones
+    m = fitted2.numel() - B  # known on the host: no seeded fit means no gather and no scatter
+    twice = (2,) + (1,) * (x.dim() - 1)
+    if m == 0:
+        return (x if x.shape[0] == B else x[:B]).repeat(twice)
+    if x.shape[0] != B + m:  # all 2B: read the fitted ones
         x = x[fitted2]
-    return torch.cat([x[:B], x[:B]]).index_put((fitted2[B:],), x[B:])
+    return x[:B].repeat(twice).index_put((fitted2[B:],), x[B:])
 
 
 def _two_halves(fit, fitted2: torch.Tensor, B: int):

@@ -263,7 +263,7 @@ def test_search_rounds_equal_one_hypothesis_at_a_time(method, monkeypatch):
     from depthguided_torch.core import robust
 
     src, dst, mask = _mixed_problems()
-    kw = dict(method=method, seed=4, max_iters=300)
+    kw = {"method": method, "seed": 4, "max_iters": 300}
     planned = dg.fit_homographies(src, dst, mask, **kw)
     sliced = dg.fit_homographies(src, dst, mask, chunk_budget=3 * 300, **kw)
     monkeypatch.setattr(robust, "_round_caps", lambda method, lmeds_iters, max_iters: list(range(1, max_iters + 1)))

@@ -61,7 +61,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: library defaults)")
-    ap.add_argument("--kornia-max", type=int, default=64)
+    ap.add_argument("--kornia-max", type=int, default=64, help="problems kornia's RANSAC runs on (0: skip kornia)")
     ap.add_argument("--configs", default="1x1000,64x200,1024x200")
     ap.add_argument("--methods", default="ransac,lmeds,magsac++")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_engine.json"))
@@ -107,7 +107,7 @@ def main(argv=None):
                 "cv2_ms": cv_ms, "cv2_recall": cv_r, "cv2_precision": cv_p, "cv2_over_engine": cv_ms / eng_ms,
             }
             kor = ""
-            if method == "ransac":
+            if method == "ransac" and args.kornia_max > 0:
                 Pk = min(P, args.kornia_max)
                 est = kornia.geometry.ransac.RANSAC("homography", inl_th=3.0, max_iter=10, confidence=0.999)
                 ks, kd = src.float()[:Pk].to(device), dst.float()[:Pk].to(device)

@@ -485,3 +485,30 @@ def test_seeded_fits_run_only_where_the_first_fit_leaves_seeds_unexplained(monke
     assert f_problems[0] == 3 and 1 <= f_problems[1] <= 3 and h_problems == [3 + f_problems[1]]  # some seed is off every fit
     with pytest.raises(dg.InvalidInputError, match="seed_cover"):
         dg.depth_guided_filter(k0, k1, strategy="epipolar_local", seed_cover=-0.5)
+
+
+def test_seed_cover_is_measured_at_the_pairs_noise_adaptive_gate(monkeypatch):
+    """With 1.5 px keypoint noise a right all-matches F leaves many true seeds outside the fixed
+    2 px gate; measured at the pair's noise-adaptive gate (the one the pair is judged by) it
+    explains them, so the seeded fits are skipped: the same matches and fundamental matrices as
+    with both fits everywhere (the seeded homography, which can win on a scene without a plane,
+    moves the weights of the homography's inliers a little). With a fixed gate
+    (``noise_sigmas=0``) the cover is read at that gate and the seeded fits run."""
+    from depthguided_torch.core import epipolar
+
+    f_problems = []
+    real_f = epipolar.fit_fundamentals
+    monkeypatch.setattr(epipolar, "fit_fundamentals", lambda src, *a, **k: f_problems.append(src.shape[0]) or real_f(src, *a, **k))
+    pairs = [_volume_pair(600, seed=s, noise=1.5) for s in (2, 3, 4)]
+    k0, k1 = torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+    kw = dict(strategy="epipolar_local", method="magsac++", seed=0)
+    out = dg.depth_guided_filter(k0, k1, **kw)
+    assert f_problems == [3, 0]
+    f_problems.clear()
+    both = dg.depth_guided_filter(k0, k1, **kw, seed_cover=2.0)
+    assert f_problems == [3, 3]
+    assert torch.equal(out.inliers, both.inliers) and torch.equal(out.fundamental, both.fundamental)
+    assert torch.allclose(out.weights, both.weights, atol=1e-3)
+    f_problems.clear()
+    dg.depth_guided_filter(k0, k1, **kw, noise_sigmas=0)
+    assert f_problems == [3, 3]  # at the fixed gate the noise alone leaves seeds unexplained

@@ -67,7 +67,7 @@ default_conf = {
     "extrapolation_ratio": 0.5,  # where depth is blunt, a rejected match also deviates by more than this share of its neighbourhood radius
     "consensus_k": 20,  # neighbours per image whose overlap makes a match a seed of the global fits
     "seed_shared": 2,  # shared neighbours that make a seed
-    "seed_cover": 0.9,  # the seeded global fits run only for pairs whose all-matches fundamental matrix explains less than this share of the seeds (the seeded search samples and scores the seeds only: it would find that model again); above 1: every pair
+    "seed_cover": 0.9,  # the seeded global fits run only for pairs whose all-matches fundamental matrix explains less than this share of the seeds within the pair's noise-adaptive gate (see noise_sigmas; the seeded search samples and scores the seeds only: it would find that model again); above 1: every pair
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
@@ -529,8 +529,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        the seeds (all matches where a pair has fewer than 16 seeds); the seeded model wins
        where it has 10 % more inliers among all matches. The seeded fits run only for the
        pairs whose all-matches fundamental matrix explains less than ``seed_cover`` of their
-       seeds: the seeded search samples and scores the seeds only, so where that model
-       explains nearly all of them it would find it again (measured: the seeded model never won
+       seeds within the pair's noise-adaptive gate (step 2; at low noise ``f_threshold``, so that
+       keypoint noise alone does not make a right model look as if it missed the seeds): the
+       seeded search samples and scores the seeds only, so where that model explains nearly
+       all of them it would find it again (measured: the seeded model never won
        above a cover of 0.73 on the project's datasets and hard scenes). Such pairs skip the
        seeded homography too: the six goal datasets keep their masks bit for bit; on pycolmap's
        generated scenes (no dominant plane, where the seeded homography often won) verification
@@ -607,15 +609,23 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
     f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"]}
     epi_all = fit_fundamentals(kpts0, kpts1, mask, **f_kw)
-    # the seeded fits only where the all-matches model leaves seeds unexplained (see seed_cover);
-    # elsewhere the seeded half copies the all-matches fits (ties go to them: the same result)
-    cover = (epi_all.inliers & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
+    sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
+    # the seeded fits only where the all-matches model leaves seeds unexplained at the pair's
+    # noise-adaptive gate (see seed_cover); elsewhere the seeded half copies the all-matches
+    # fits (ties go to them: the same result)
+    err_all = sampson_distance_sq(epi_all.F.double(), kpts0.double(), kpts1.double())
+    ok_all = mask & epi_all.success[:, None]
+    gate_all, _ = _noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
+    explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)
+    cover = (explained & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
     reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
     fitted2 = torch.cat([torch.arange(B, device=mask.device), B + torch.nonzero(reseed).flatten()])  # (B + m,), one host read
     seeded = fitted2[B:] - B
-    epi2 = _two_halves(_joined(epi_all, fit_fundamentals(kpts0[seeded], kpts1[seeded], seeds[seeded], **f_kw)), fitted2, B)
+    epi_seeded = fit_fundamentals(kpts0[seeded], kpts1[seeded], seeds[seeded], **f_kw)
+    epi2 = _two_halves(_joined(epi_all, epi_seeded), fitted2, B)
     fit_masks = torch.cat([mask, torch.where(reseed[:, None], seeds, mask)], 0)
-    f_err2 = sampson_distance_sq(epi2.F.double(), k0x2.double(), k1x2.double())
+    err_seeded = sampson_distance_sq(epi_seeded.F.double(), kpts0[seeded].double(), kpts1[seeded].double()) if seeded.numel() else err_all[:0]
+    f_err2 = _expand_half(torch.cat([err_all, err_seeded]), fitted2, B)
     f_in2 = (f_err2 <= f_thr * f_thr) & real2 & epi2.success[:, None]
     plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
     # the homography's search needs to find only a plane that explains plane_share of the
@@ -644,7 +654,6 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
-    sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
     gate, sigma = _noise_adaptive_gate(f_err, f_ok, f_thr, thr, sigmas)  # (B, 1) px
     # the local tolerance follows the noise too: a true match misses its neighbours' prediction
     # by the noise of its own keypoints and theirs (about sqrt(2) sigma per axis)

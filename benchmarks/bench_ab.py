@@ -49,9 +49,9 @@ def _ragged(n_pairs: int):
     return padded_batch(pairs), [_tensors(p) for p in pairs]
 
 
-def _verify_cases(images: int):
-    """``verify_colmap_database`` on copies of one generated database (0.7 px noise), 2D and with
-    exact depth; each returns the kept matches of every pair."""
+def _verify_cases(images: int, noise: float = 0.7):
+    """``verify_colmap_database`` on copies of one generated database (``noise`` px of keypoint
+    noise), 2D and with exact depth; each returns the kept matches of every pair."""
     import pycolmap
 
     from depthguided_torch.evaluation.colmap_scenes import (
@@ -61,7 +61,7 @@ def _verify_cases(images: int):
 
     folder = tempfile.mkdtemp(prefix="bench_ab_verify_")
     base = os.path.join(folder, "base.db")
-    rec = synthetic_database(base, images=images, points=900, inlier_ratio=0.55, noise=0.7, seed=1)
+    rec = synthetic_database(base, images=images, points=900, inlier_ratio=0.55, noise=noise, seed=1)
     depth = exact_depth(rec)
     copies = iter(range(10**9))
 
@@ -75,8 +75,9 @@ def _verify_cases(images: int):
         os.remove(path)
         return [torch.from_numpy(np.asarray(g.inlier_matches)) for _, g in sorted(zip(ids, geometries), key=lambda t: t[0])]
 
-    return {f"verify {images} images 2D": lambda m: verify(m, None),
-            f"verify {images} images depth": lambda m: verify(m, lambda name, kpts, wh: depth[name])}
+    label = f"verify {images} images" + ("" if noise == 0.7 else f" {noise} px")
+    return {f"{label} 2D": lambda m: verify(m, None),
+            f"{label} depth": lambda m: verify(m, lambda name, kpts, wh: depth[name])}
 
 
 def main(argv=None):
@@ -85,6 +86,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="1000,5000,20000")
     ap.add_argument("--ragged", type=int, default=32, help="pairs of 100-2000 matches in one call and one call each (0: none)")
     ap.add_argument("--verify-images", type=int, default=0, help="a pycolmap scene of this many images for verify (0: none)")
+    ap.add_argument("--verify-noise", type=float, nargs="+", default=[0.7], help="keypoint noise (px) of the verify scenes, one scene each")
     ap.add_argument("--repeats", type=int, default=12)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_ab.json"))
@@ -107,7 +109,8 @@ def main(argv=None):
             a, b, point_depth0=x, point_depth1=y, strategy="epipolar_local", method="magsac++", seed=0).inliers for a, b, x, y in per]
 
     if args.verify_images:
-        cases.update(_verify_cases(args.verify_images))
+        for noise in args.verify_noise:
+            cases.update(_verify_cases(args.verify_images, noise))
 
     rows = []
     print(f"{'case':>22} | {'new ms':>9} {'old ms':>9} | {'paired new/old':>14} | same masks")

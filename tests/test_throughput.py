@@ -501,7 +501,7 @@ def test_seed_cover_is_measured_at_the_pairs_noise_adaptive_gate(monkeypatch):
     monkeypatch.setattr(epipolar, "fit_fundamentals", lambda src, *a, **k: f_problems.append(src.shape[0]) or real_f(src, *a, **k))
     pairs = [_volume_pair(600, seed=s, noise=1.5) for s in (2, 3, 4)]
     k0, k1 = torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
-    kw = dict(strategy="epipolar_local", method="magsac++", seed=0)
+    kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0}
     out = dg.depth_guided_filter(k0, k1, **kw)
     assert f_problems == [3, 0]
     f_problems.clear()

@@ -616,7 +616,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     err_all = sampson_distance_sq(epi_all.F.double(), kpts0.double(), kpts1.double())
     ok_all = mask & epi_all.success[:, None]
     gate_all, _ = _noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
-    explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)
+    explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)  # the fit's own inliers: at low noise exactly as before
     cover = (explained & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
     reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
     fitted2 = torch.cat([torch.arange(B, device=mask.device), B + torch.nonzero(reseed).flatten()])  # (B + m,), one host read

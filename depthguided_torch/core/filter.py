@@ -532,8 +532,9 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        seeds within the pair's noise-adaptive gate (step 2; at low noise ``f_threshold``, so that
        keypoint noise alone does not make a right model look as if it missed the seeds): the
        seeded search samples and scores the seeds only, so where that model explains nearly
-       all of them it would find it again (measured: the seeded model never won
-       above a cover of 0.73 on the project's datasets and hard scenes). Such pairs skip the
+       all of them it would find it again (measured with the seeded fits forced everywhere:
+       the seeded model never won above a cover of 0.86 at ``f_threshold``, 0.87 at twice it,
+       on the project's datasets and hard scenes). Such pairs skip the
        seeded homography too: the six goal datasets keep their masks bit for bit; on pycolmap's
        generated scenes (no dominant plane, where the seeded homography often won) verification
        keeps 0.02-0.03 % more matches, precision 0.0002-0.0003 lower, recall unchanged. Seeds rescue pairs

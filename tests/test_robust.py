@@ -158,7 +158,7 @@ def test_unknown_keyword_is_an_error():
 
 
 def test_nan_on_padding_is_ignored():
-    src, dst, truth, _ = make_problems(1, 100, seed=12)
+    src, dst, _truth, _ = make_problems(1, 100, seed=12)
     mask = torch.ones(1, 100, dtype=torch.bool)
     mask[0, -10:] = False
     src[0, -10:] = float("nan")

@@ -77,6 +77,12 @@ def _sq_dist_rows(points: torch.Tensor, qb: torch.Tensor, qi: torch.Tensor, rows
     return out
 
 
+def _at(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``t[index]`` for a 1D ``t`` and a long ``index`` of any shape: the same values through one
+    flat ``index_select`` (about twice as fast as advanced indexing on the CPU)."""
+    return t.index_select(0, index.reshape(-1)).view(index.shape)
+
+
 def _take(t: torch.Tensor, b: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
     """``t[b, i]`` for ``t`` of shape ``(B, N, ...)`` and broadcastable long index tensors ``b``,
     ``i``: the same values as advanced indexing through one flat ``index_select`` (2-3x faster
@@ -228,7 +234,7 @@ def _duplicate_groups(pb, x):
     for j in range(x.shape[1]):
         h = (h ^ x[:, j].contiguous().view(torch.int64)) * 0x100000001B3  # wraps around: a hash
     members = torch.sort(h, stable=True).indices
-    xs, bs = x[members], pb[members]
+    xs, bs = x.index_select(0, members), _at(pb, members)
     new = (bs[1:] != bs[:-1]) | (xs[1:] != xs[:-1]).any(-1)
     gid_sorted = torch.cat([torch.zeros(1, dtype=torch.long, device=pb.device), torch.cumsum(new.long(), 0)])
     count = torch.bincount(gid_sorted)
@@ -246,28 +252,28 @@ def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
     gid, members, start, count = groups
     U, P = count.numel(), gid.numel()
     W = min(k + 1 + _TREE_SLACK, U)
-    distinct = tree_x[members[start]]
+    distinct = tree_x.index_select(0, _at(members, start))
     tree = KDTree(distinct, workers)
     # ask in the tree's order (neighbours in memory): row r is group perm[r]
     perm = tree.order
-    dist, near_g = tree.query(distinct[perm], W)
+    dist, near_g = tree.query(distinct.index_select(0, perm), W)
     # every group's first k + 1 points, its own members included: slot s lies in the
     # proposal w with cum[w - 1] <= s < cum[w]
-    cum = torch.cumsum(count[near_g], 1)
+    cum = torch.cumsum(_at(count, near_g), 1)
     slots = torch.arange(k + 1).expand(U, k + 1).contiguous()
     w = torch.searchsorted(cum, slots, right=True).clamp(max=W - 1)
     offset = slots - torch.where(w > 0, cum.gather(1, (w - 1).clamp_min(0)), torch.zeros_like(w))
-    first = pi[members[(start[near_g.gather(1, w)] + offset).clamp(max=P - 1)]]  # (U, k + 1)
+    first = _at(pi, _at(members, (_at(start, near_g.gather(1, w)) + offset).clamp(max=P - 1)))  # (U, k + 1)
     last = w[:, k]  # the proposal that holds the last of them
     gap_near = (dist[:, 1:] - dist[:, :-1]) <= 2.0 * (rel * dist[:, -1:] + margin)  # (U, W - 1)
     j = torch.arange(W - 1)
     settled = (near_g[:, 0] == perm) & (cum[:, -1] > k) & (last + 1 < W) & ~(gap_near & (j[None] <= last[:, None])).any(1)
     # every point: its group's list without itself (at its rank among the members)
-    row = torch.empty_like(perm).scatter_(0, perm, torch.arange(U))[gid]
-    rank = torch.empty_like(gid).scatter_(0, members, torch.arange(P)) - start[gid]
+    row = _at(torch.empty_like(perm).scatter_(0, perm, torch.arange(U)), gid)
+    rank = torch.empty_like(gid).scatter_(0, members, torch.arange(P)) - _at(start, gid)
     s = torch.arange(k)[None]
     pos = row[:, None] * (k + 1) + s + (s >= rank[:, None]).long()
-    return settled[row], first.reshape(-1).index_select(0, pos.reshape(-1)).view(P, k)
+    return _at(settled, row), _at(first.reshape(-1), pos)
 
 
 def _knn_tree(points, valid, k, queries, budget):
@@ -298,7 +304,7 @@ def _knn_tree(points, valid, k, queries, budget):
     if qb.numel() == 0:
         return out
     x = points.detach().to(torch.float64)
-    tree_x, query_x = x[pb, pi], x[qb, qi]
+    tree_x, query_x = _take(x, pb, pi), _take(x, qb, qi)
     span = torch.cat([tree_x, query_x]).aminmax(dim=0)
     shift = 3.0 * float((span.max - span.min).norm()) + 1.0
     P = pb.numel()
@@ -312,7 +318,7 @@ def _knn_tree(points, valid, k, queries, budget):
     query_x[:, 0] += qb.double() * shift
     if groups is not None and groups[3].numel() < (1.0 - _DUPLICATE_SHARE) * P:  # a tree over the distinct points first
         _, members, start, count = groups
-        distinct = torch.bincount(pb[members[start]], minlength=B)
+        distinct = torch.bincount(_at(pb, _at(members, start)), minlength=B)
         if bool((distinct[big] >= min(k + 1 + _TREE_SLACK, count.numel())).all()):  # proposals of the own problem only
             settled, idx = _knn_unique(tree_x, pi, k, groups, rel, margin, workers)
             done = torch.nonzero(settled).flatten()

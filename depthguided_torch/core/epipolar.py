@@ -54,13 +54,19 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
     """
     if F.ndim == 4:
         return _sampson_many(F, x0, x1)
-    h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
-    h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
-    a0, a1, a2 = (h0 @ F.transpose(-1, -2)).unbind(-1)  # rows: F @ x0
-    b0, b1, _ = (h1 @ F).unbind(-1)  # rows: F^T @ x1
+    # F x0 and F^T x1 entry by entry: multiply-adds with F's entries broadcast over the rows
+    # (a (P, K, 3) @ (P, 3, 3) product is one small GEMM per problem: 2-4x the time on the CPU)
+    u0, v0 = x0.unbind(-1)
     u1, v1 = x1.unbind(-1)
-    num = u1 * a0 + v1 * a1 + a2  # (h1 * F x0).sum(-1), the same sums
-    den = a0 ** 2 + a1 ** 2 + b0 ** 2 + b1 ** 2
+    f = F.reshape(F.shape[0], 1, 9).unbind(-1)  # (P, 1) each
+    a0 = torch.addcmul(torch.addcmul(f[2], f[0], u0), f[1], v0)  # rows: F @ x0
+    a1 = torch.addcmul(torch.addcmul(f[5], f[3], u0), f[4], v0)
+    a2 = torch.addcmul(torch.addcmul(f[8], f[6], u0), f[7], v0)
+    b0 = torch.addcmul(torch.addcmul(f[6], f[0], u1), f[3], v1)  # rows: F^T @ x1
+    b1 = torch.addcmul(torch.addcmul(f[7], f[1], u1), f[4], v1)
+    num = torch.addcmul(torch.addcmul(a2, u1, a0), v1, a1)  # x1^T F x0
+    den = a0 * a0
+    den = den.addcmul_(a1, a1).addcmul_(b0, b0).addcmul_(b1, b1)
     return num * num / den.clamp_min(1e-30)
 
 
@@ -105,7 +111,7 @@ def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, features:
     X = _sampson_features(x0, x1) if features is None else features  # (P, K, 15)
     K = X.shape[1]
     forms = _sampson_forms(F.device)
-    W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1)[..., forms]  # (P, C, 5, 15)
+    W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1).index_select(-1, forms.reshape(-1)).view(P, C, 5, 15)
     Y = (W.transpose(1, 2).reshape(P, 5 * C, 15) @ X.transpose(-1, -2)).view(P, 5, C, K)
     den = Y[:, 0] * Y[:, 0]
     for i in (1, 2, 3):
@@ -237,6 +243,13 @@ _SCORE_ELEMENTS_DEVICE = 2**26
 #: on 256 is rare, and the inlier refit that follows absorbs it.
 _PRESCORE_ROWS = 256
 _PRESCORE_KEEP = 4
+
+#: 8-point refits of round 1's winner on its inliers (LO-RANSAC's local optimisation). Three
+#: (iterated, each kept where it has more inliers) halve the chunks round 2 needs at 1.2 px of
+#: keypoint noise (verify 0.74-0.81x the time there) but move AdelaideRMF by -0.0007 F1 and the
+#: hard scenes 1000- by -0.0009 (sessions 16 and 17, docs/performance.md): one until the
+#: committed evaluations are regenerated with it
+_ROUND1_REFITS = 1
 
 
 def _inlier_counts(Fp, src, dst, rows, thr2):
@@ -391,14 +404,18 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
         best, j = count.max(1)
         best_F = torch.where((best > -1)[:, None, None], Fc[everyone, j].double(), best_F)  # -1: no finite model yet
         done = C
-        # local optimisation of round 1's winner: one 8-point refit on its inliers; where that
-        # has more inliers it becomes the model to beat, and round 2's bound comes from its count
-        # (a minimal sample's model undercounts: the noise of its 8 rows tilts it)
-        err = sampson_distance_sq(pix(best_F.to(dtype)), src, dst)
-        F_lo = _eight_point(A, ((err <= thr2[:, None]) & mask).to(dtype)).to(dtype)
-        lo = ((sampson_distance_sq(pix(F_lo), src, dst) <= thr2[:, None]) & mask).sum(-1)
-        better = (best >= 8) & (lo > best) & torch.isfinite(F_lo).flatten(-2).all(-1)
-        best, best_F = torch.where(better, lo, best), torch.where(better[:, None, None], F_lo.double(), best_F)
+        # local optimisation of round 1's winner: up to _ROUND1_REFITS 8-point refits on its
+        # inliers, each kept where it has more inliers; the result is the model to beat, and
+        # round 2's bound comes from its count (a minimal sample's model undercounts: the noise
+        # of its 8 rows tilts it, the more so the noisier the keypoints)
+        inl = (sampson_distance_sq(pix(best_F.to(dtype)), src, dst) <= thr2[:, None]) & mask
+        for _ in range(_ROUND1_REFITS):
+            F_lo = _eight_point(A, inl.to(dtype)).to(dtype)
+            inl_lo = (sampson_distance_sq(pix(F_lo), src, dst) <= thr2[:, None]) & mask
+            lo = inl_lo.sum(-1)
+            better = (best >= 8) & (lo > best) & torch.isfinite(F_lo).flatten(-2).all(-1)
+            best, best_F = torch.where(better, lo, best), torch.where(better[:, None, None], F_lo.double(), best_F)
+            inl = torch.where(better[:, None], inl_lo, inl)
         # round 2: the chunks a problem may still need (its bound only shrinks as its best
         # model improves), planned from one host read
         need = torch.ceil((bound_of(best, n) - done).clamp_min(0) / chunk).long()

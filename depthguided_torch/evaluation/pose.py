@@ -7,7 +7,11 @@ accuracy measures the matches and not the solver:
 1. fewer than :data:`MIN_MATCHES` kept matches: no pose (infinite error);
 2. the matches are normalised with the intrinsics (``K^-1 [x, y, 1]``) and
    ``cv2.findEssentialMat(..., method=cv2.RANSAC, prob=0.99999, threshold=1 px / mean focal)``
-   runs with ``cv2.setRNGSeed(seed)`` (deterministic);
+   runs after ``cv2.setRNGSeed(seed)``. It is deterministic; in OpenCV 5.1 its result does not
+   change with that seed (ten seeds give the same AUC to 0.01 on synthetic 20), but it does
+   change with the order of the matches: on synthetic 20 the AUC@10 of one method's kept
+   matches moves by 1.8-2.1 points (standard deviation over ten orders, every method), more
+   than the methods differ there (session 17, docs/results.md);
 3. ``cv2.recoverPose`` (cheirality) on each returned essential matrix, keeping the one with the
    most points in front of both cameras; no essential matrix or no point in front: infinite error.
 

@@ -253,10 +253,20 @@ def _pose_from_essential(E: torch.Tensor):
     return U @ W @ Vh, U[..., 2]
 
 
+#: Levenberg-Marquardt of :func:`_refine_essential` stops once every pair's proposed step is below
+#: this (radians of rotation, units of the unit translation's tangent plane): the size of the
+#: finite-difference probes of its Jacobian, below which steps are rounding (measured on
+#: pycolmap's scenes: steps fall to 1e-7 after 5-7 iterations, then wander at 1e-9 to 1e-11;
+#: the stopped and the 10-iteration E agree to about 1e-6, with the same inliers on every pair)
+_LM_STEP_TOL = 1e-7
+
+
 def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
     """Levenberg-Marquardt on the essential manifold (rotation and unit translation, 5 dof),
     minimising the weighted squared Sampson distances in pixels; batched over pairs (and the
-    five finite-difference directions of the Jacobian evaluated in one call)."""
+    five finite-difference directions of the Jacobian evaluated in one call). At most
+    ``iterations`` steps; it stops earlier once every pair's step is below ``_LM_STEP_TOL``
+    (one host read per step, whatever the batch)."""
     from ..core.epipolar import _sampson_features, _sampson_many
 
     K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
@@ -294,6 +304,8 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
         g = (J * r0[..., None]).sum(-2)
         A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
         step = -torch.linalg.solve(A, g[..., None])[..., 0]
+        if not bool((step.abs().amax(-1) > _LM_STEP_TOL).any()):  # every pair has converged (NaN steps count as done)
+            break
         R2, t2 = perturb(R, t, step[:, None])
         terms2 = cost_terms(R2, t2)[:, 0]
         cost2 = terms2.sum(-1)
@@ -318,7 +330,12 @@ def _fit_essential(x0, x1, K0, K1, inliers, thr2: float):
 
     w = inliers.to(x0.dtype)
     E = _essential_ls(normalised(x0, K0), normalised(x1, K1), w)
-    E = _refine_essential(E, x0, x1, K0, K1, w)
+    # the refinement reads only the inliers (the weights are 0 elsewhere): compacted, each pair's
+    # first, trimmed to the most any pair has (one host read)
+    width = max(int(inliers.sum(-1).max()), 1) if inliers.numel() else 1
+    rows = torch.argsort((~inliers).to(torch.int8), dim=1, stable=True)[:, :width]
+    take = lambda x: x.gather(1, rows[..., None].expand(-1, -1, x.shape[-1]))
+    E = _refine_essential(E, take(x0), take(x1), K0, K1, w.gather(1, rows))
     FE = torch.linalg.inv(K1).transpose(-1, -2) @ E @ torch.linalg.inv(K0)
     return E, (sampson_distance_sq(FE, x0, x1) <= thr2) & inliers
 

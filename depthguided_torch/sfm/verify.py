@@ -257,7 +257,8 @@ def _pose_from_essential(E: torch.Tensor):
 #: this (radians of rotation, units of the unit translation's tangent plane): the size of the
 #: finite-difference probes of its Jacobian, below which steps are rounding (measured on
 #: pycolmap's scenes: steps fall to 1e-7 after 5-7 iterations, then wander at 1e-9 to 1e-11;
-#: the stopped and the 10-iteration E agree to about 1e-6, with the same inliers on every pair)
+#: on their 12-image scenes at 0.7 and 1.2 px the stopped and the 10-iteration E agree to 5e-8,
+#: with the same inliers and configurations on every pair)
 _LM_STEP_TOL = 1e-7
 
 

@@ -1,8 +1,14 @@
 """The fundamental-matrix kernels: QR 8-point solve, closed-form rank 2, GEMM Sampson scoring."""
 
+import numpy as np
 import torch
 
-from depthguided_torch.core.epipolar import _design, _eight_point, _rank2, sampson_distance_sq
+from depthguided_torch.core.epipolar import (
+    _design,
+    _eight_point,
+    _rank2,
+    sampson_distance_sq,
+)
 
 
 def _svd_rank2(F):
@@ -69,6 +75,26 @@ def test_many_models_sampson_equals_one_model_at_a_time():
     many = sampson_distance_sq(F, x0, x1)
     one = torch.stack([sampson_distance_sq(F[:, c], x0, x1) for c in range(5)], 1)
     assert many.shape == (2, 5, 40) and torch.allclose(many, one, rtol=1e-9, atol=1e-12)
+
+
+def test_sampson_distance_matches_its_textbook_formula():
+    """One model per problem (the multiply-add kernel) against the formula in numpy, float64 and
+    float32, and differentiable with respect to the points."""
+    g = torch.Generator().manual_seed(4)
+    F = torch.randn(3, 3, 3, generator=g, dtype=torch.float64)
+    x0 = 800 * torch.rand(3, 50, 2, generator=g, dtype=torch.float64)
+    x1 = x0 + 5 * torch.randn(3, 50, 2, generator=g, dtype=torch.float64)
+    h0 = np.concatenate([x0.numpy(), np.ones((3, 50, 1))], -1)
+    h1 = np.concatenate([x1.numpy(), np.ones((3, 50, 1))], -1)
+    Fx0 = np.einsum("pij,pkj->pki", F.numpy(), h0)
+    Ftx1 = np.einsum("pji,pkj->pki", F.numpy(), h1)
+    want = (h1 * Fx0).sum(-1) ** 2 / (Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2)
+    got = sampson_distance_sq(F, x0, x1)
+    assert got.shape == (3, 50) and np.allclose(got.numpy(), want, rtol=1e-10, atol=1e-12)
+    got32 = sampson_distance_sq(F.float(), x0.float(), x1.float())
+    assert got32.dtype == torch.float32 and np.allclose(got32.numpy(), want, rtol=1e-3, atol=1e-4)
+    x0g = x0.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda a: sampson_distance_sq(F, a, x1), (x0g,))
 
 
 def test_fit_on_degenerate_input_is_well_formed():

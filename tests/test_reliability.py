@@ -220,7 +220,7 @@ def test_bug_fit_huge_threshold_is_not_an_untyped_error():
     refused with InvalidInputError or mean 'everything is an inlier'."""
     for method in METHODS:
         for thr in (1e30, 1e200):
-            fit = typed_or_result(lambda: dg.fit_homographies(SRC, DST, method=method, threshold=thr, seed=0))
+            fit = typed_or_result(lambda method=method, thr=thr: dg.fit_homographies(SRC, DST, method=method, threshold=thr, seed=0))
             if fit is not None:
                 check_fit(fit, 2, 30)
                 assert fit.inliers.all(), (method, thr)
@@ -475,7 +475,7 @@ def test_bug_filter_depth_range_beyond_float32_is_not_an_untyped_error():
 def test_bug_filter_huge_threshold_and_max_iters_are_not_untyped_errors():
     """The engine's threshold / max_iters overflows (see test_bug_fit_huge_*) reach the filter too."""
     for kw in ({"threshold": 1e30}, {"max_iters": 2**70}):
-        out = typed_or_result(lambda: dg.depth_guided_filter(K0, K1, seed=0, **kw))
+        out = typed_or_result(lambda kw=kw: dg.depth_guided_filter(K0, K1, seed=0, **kw))
         if out is not None:
             check_filter(out, 1, 80, unbatched=True)
 

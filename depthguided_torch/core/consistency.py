@@ -333,7 +333,7 @@ def _knn_tree(points, valid, k, queries, budget):
         order = tree.order  # neighbours in memory, 10-25 % faster
         qb, qi, query_x = qb[order], qi[order], tree_x[order]
     dist, ind = tree.query(query_x, want)
-    row = pi.index_select(0, ind.reshape(-1)).view_as(ind)
+    row = _at(pi, ind)
     n_valid = valid.sum(1)
     small = bool((n_valid[big] < want).any())  # a problem this small also sees other problems' points
     if want >= k + 2 and not small:
@@ -344,7 +344,7 @@ def _knn_tree(points, valid, k, queries, budget):
         qb, qi, dist, ind, row = qb[rest], qi[rest], dist[rest], ind[rest], row[rest]
     own = row != qi[:, None]
     if small:
-        own &= pb.index_select(0, ind.reshape(-1)).view_as(ind) == qb[:, None]
+        own &= _at(pb, ind) == qb[:, None]
     d2 = _sq_dist_rows(points.detach(), qb, qi, row)
     d2 = d2.masked_fill_(~own, float("inf"))  # d2 is this function's own temporary
     # the proposals come in (nearly) ascending order: one stable sort; where equal distances

@@ -409,13 +409,14 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
         # round 2's bound comes from its count (a minimal sample's model undercounts: the noise
         # of its 8 rows tilts it, the more so the noisier the keypoints)
         inl = (sampson_distance_sq(pix(best_F.to(dtype)), src, dst) <= thr2[:, None]) & mask
-        for _ in range(_ROUND1_REFITS):
+        for step in range(_ROUND1_REFITS):
             F_lo = _eight_point(A, inl.to(dtype)).to(dtype)
             inl_lo = (sampson_distance_sq(pix(F_lo), src, dst) <= thr2[:, None]) & mask
             lo = inl_lo.sum(-1)
             better = (best >= 8) & (lo > best) & torch.isfinite(F_lo).flatten(-2).all(-1)
             best, best_F = torch.where(better, lo, best), torch.where(better[:, None, None], F_lo.double(), best_F)
-            inl = torch.where(better[:, None], inl_lo, inl)
+            if step + 1 < _ROUND1_REFITS:  # the next refit's inliers
+                inl = torch.where(better[:, None], inl_lo, inl)
         # round 2: the chunks a problem may still need (its bound only shrinks as its best
         # model improves), planned from one host read
         need = torch.ceil((bound_of(best, n) - done).clamp_min(0) / chunk).long()

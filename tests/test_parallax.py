@@ -8,6 +8,7 @@ import depthguided_torch as dg
 from depthguided_torch.core.check import InvalidInputError
 from depthguided_torch.core.epipolar import sampson_distance_sq
 from depthguided_torch.core.parallax import (
+    depth_consistent_refit,
     parallax_depth_consistency,
     plane_parallax_fundamentals,
     projective_parallax,
@@ -158,11 +159,12 @@ def test_filter_completes_a_plane_degenerate_fundamental_matrix():
     x0, x1, truth, kw = _dominant_plane_pair()
     off_plane = truth.clone()
     off_plane[0, :200] = False
-    on = dg.depth_guided_filter(x0, x1, **kw)
-    off = dg.depth_guided_filter(x0, x1, parallax_samples=0, **kw)
+    on = dg.depth_guided_filter(x0, x1, depth_refits=0, **kw)
+    off = dg.depth_guided_filter(x0, x1, parallax_samples=0, depth_refits=0, **kw)
     kept_off_plane = lambda r: int((r.inliers & off_plane).sum())
     # the searched model explains the plane and misses most of the matches off it; the completion
-    # from the plane recovers them without letting outliers in
+    # from the plane recovers them without letting outliers in (the depth-consistent refit off:
+    # it recovers some of them too, 13 of 20 without the completion)
     assert kept_off_plane(off) <= 10
     assert kept_off_plane(on) >= 18
     assert int((on.inliers & ~truth).sum()) <= 3
@@ -228,3 +230,96 @@ def test_filter_option_depth_choice_margin():
     for bad in (-0.1, 1.5, True, "0.05"):
         with pytest.raises(InvalidInputError, match="depth_choice_margin"):
             dg.depth_guided_filter(x0.float(), x1.float(), **{**kw, "depth_choice_margin": bad})
+
+
+def _fake_model_scene(seed):
+    """_scene with a shifted plane of false matches and the fake model ``[d]_x H`` that fits the
+    plane and the shifted copy (d: the shift's direction), missing the points off the plane."""
+    x0, x1, truth, depth, H, F_true = _scene(seed=seed, n_plane=150, n_off=60, n_shift=40, n_out=50)
+    shifted = torch.zeros_like(truth)
+    shifted[0, 210:250] = True
+    d = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    F_fake = torch.linalg.cross(d.expand(3, 3), (H[0] / H[0].norm()).T).T[None]
+    return x0, x1, truth, shifted, depth, F_fake, F_true
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_depth_consistent_refit_drops_a_shifted_plane_of_false_matches(seed):
+    x0, x1, truth, shifted, depth, F_fake, _ = _fake_model_scene(seed)
+    mask = torch.ones_like(truth)
+    before = sampson_distance_sq(F_fake, x0, x1) <= 1.5**2
+    assert int((before & shifted).sum()) == 40 and int((before & truth).sum()) <= 160  # the fake model's inliers
+    share_before = float(parallax_depth_consistency(F_fake, x0, x1, before, depth)[0])
+    F, err2, share = depth_consistent_refit(F_fake, x0, x1, mask, depth, threshold=1.5, iters=1)
+    after = err2 <= 1.5**2
+    assert torch.allclose(err2, sampson_distance_sq(F, x0, x1))
+    assert int((after & shifted).sum()) <= 2  # the false matches along the fake epipolar lines are out
+    assert int((after & truth).sum()) >= 165  # and true matches off the plane come in
+    assert float(share[0]) >= share_before + 0.1 and float(share[0]) >= 0.9
+
+
+def test_depth_consistent_refit_leaves_a_right_model_where_it_is():
+    x0, x1, truth, _, depth, _, F_true = _fake_model_scene(0)
+    mask = torch.ones_like(truth)
+    _, err2, share = depth_consistent_refit(F_true, x0, x1, mask, depth, threshold=1.5, iters=3)
+    before, after = sampson_distance_sq(F_true, x0, x1)[0] <= 1.5**2, err2[0] <= 1.5**2
+    assert int((before ^ after).sum()) <= 3 and int((after & ~truth[0]).sum()) <= 3
+    assert float(share[0]) >= 0.9
+
+
+def test_depth_consistent_refit_of_a_problem_does_not_depend_on_its_batch():
+    x0, x1, truth, _, depth, F_fake, F_true = _fake_model_scene(1)
+    mask = torch.ones_like(truth)
+    no_depth = torch.full_like(depth, float("nan"))  # nothing follows a law: the model stays
+    F2, err2, share2 = depth_consistent_refit(torch.cat([F_fake, F_true, F_fake]), x0.repeat(3, 1, 1), x1.repeat(3, 1, 1),
+                                              mask.repeat(3, 1), torch.cat([depth, depth, no_depth]), threshold=1.5, iters=2)
+    for j, (F0, d) in enumerate(((F_fake, depth), (F_true, depth))):
+        F1, err1, share1 = depth_consistent_refit(F0, x0, x1, mask, d, threshold=1.5, iters=2)
+        # the same model up to the rounding of batched LAPACK, the same inliers and share
+        assert torch.allclose(F2[j], F1[0], rtol=0, atol=1e-12) and torch.equal(err2[j] <= 1.5**2, err1[0] <= 1.5**2)
+        assert torch.allclose(share2[j], share1[0], rtol=0, atol=1e-12)
+    assert torch.equal(F2[2], F_fake[0]) and float(share2[2]) == 0.0
+
+
+def test_depth_consistent_refit_of_no_rows_is_shaped():
+    F = torch.eye(3, dtype=torch.float64)[None].repeat(2, 1, 1)
+    empty = torch.zeros(2, 0, 2, dtype=torch.float64)
+    F2, err2, share = depth_consistent_refit(F, empty, empty, torch.zeros(2, 0, dtype=torch.bool), torch.zeros(2, 0), threshold=1.5)
+    assert F2.shape == (2, 3, 3) and err2.shape == (2, 0) and share.shape == (2,) and (share == 0).all()
+    with pytest.raises(InvalidInputError, match="threshold"):
+        depth_consistent_refit(F, empty, empty, torch.zeros(2, 0, dtype=torch.bool), torch.zeros(2, 0), threshold=0.0)
+
+
+def test_depth_refit_rule_takes_the_refit_only_where_depth_follows_it_no_worse():
+    from depthguided_torch.core.filter import _depth_refit
+
+    x0, x1, truth, _, depth, F_fake, F_true = _fake_model_scene(0)
+    mask = torch.ones_like(truth).repeat(3, 1)
+    Fs = torch.cat([F_fake, F_true, F_fake])
+    depths = torch.cat([depth, depth, torch.full_like(depth, float("nan"))])
+    X0, X1 = x0.repeat(3, 1, 1), x1.repeat(3, 1, 1)
+    f_err = sampson_distance_sq(Fs, X0, X1)
+    F, err = _depth_refit(Fs, f_err, mask, X0, X1, depths, 1.5, 1)
+    refit, refit_err, share = depth_consistent_refit(Fs, X0, X1, mask, depths, threshold=1.5, iters=1)
+    before = parallax_depth_consistency(Fs, X0, X1, (f_err <= 1.5**2) & mask, depths)
+    take = (share >= 0.5) & (share >= before)
+    assert take.tolist()[0] and not take.tolist()[2]  # the fake model is replaced; without depth nothing is
+    for j in range(3):
+        assert torch.equal(F[j], refit[j] if take[j] else Fs[j]) and torch.equal(err[j], refit_err[j] if take[j] else f_err[j])
+
+
+def test_filter_option_depth_refits():
+    x0, x1, truth, depth, _, _ = _scene(seed=3, n_shift=120, n_out=150)
+    kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0, "point_depth0": depth.float(), "point_depth1": depth.float()}
+    off = dg.depth_guided_filter(x0.float(), x1.float(), depth_refits=0, **kw)
+    on = dg.depth_guided_filter(x0.float(), x1.float(), **kw)
+    # a right model stays right: as many true matches kept, no more false ones
+    assert int((on.inliers & truth).sum()) >= int((off.inliers & truth).sum()) - 2
+    assert int((on.inliers & ~truth).sum()) <= int((off.inliers & ~truth).sum())
+    # without depth the option changes nothing
+    kw2 = {k: v for k, v in kw.items() if not k.startswith("point_depth")}
+    assert torch.equal(dg.depth_guided_filter(x0.float(), x1.float(), depth_refits=0, **kw2).inliers,
+                       dg.depth_guided_filter(x0.float(), x1.float(), depth_refits=3, **kw2).inliers)
+    for bad in (-1, 1.5, True, "1"):
+        with pytest.raises(InvalidInputError, match="depth_refits"):
+            dg.depth_guided_filter(x0.float(), x1.float(), **{**kw, "depth_refits": bad})

@@ -75,6 +75,7 @@ default_conf = {
     "depth_choice_margin": 0.05,  # with depth: where the all-matches and the seeded fundamental matrix differ by more than this in the share of inliers whose parallax follows depth (core.parallax), the larger share wins; else (and without depth) the one with 10 % more inliers; None = support only
     "parallax_samples": 256,  # with depth: two-point samples completing each global fundamental matrix from its pair's global homography and two matches off the plane (DEGENSAC's plane and parallax); the completion replaces the searched model where its inliers' parallax follows their depth clearly better (core.parallax); 0 = off
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
+    "depth_refits": 1,  # with depth: refits of the chosen fundamental matrix on its inliers that follow its law of parallax in depth (core.parallax.depth_consistent_refit: repetition's false matches along its epipolar lines do not), where fewer than 80 % of its inliers follow it; the refit replaces it where its depth consistency is at least 0.5 and no lower; 0 = off
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
 
@@ -168,6 +169,7 @@ def _check_conf(conf: dict) -> dict:
     check_positive("extrapolation_ratio", conf["extrapolation_ratio"], allow_zero=True)
     check_positive("coherence_ratio", conf["coherence_ratio"])
     check_positive("parallax_samples", conf["parallax_samples"], integer=True, allow_zero=True)
+    check_positive("depth_refits", conf["depth_refits"], integer=True, allow_zero=True)
     check_positive("radius_tolerance", conf["radius_tolerance"], allow_zero=True)
     if conf["noise_sigmas"] is not None:
         check_positive("noise_sigmas", conf["noise_sigmas"], allow_zero=True)
@@ -427,6 +429,37 @@ _KEPT_SHARE = 0.98
 _MORE_INLIERS = 1.02
 
 
+#: the depth-consistent refit runs only for the pairs whose chosen model's share of inliers that
+#: follow its law of parallax in depth is below this: a model whose inliers already follow depth
+#: is left alone. Measured: the right models of the synthetic scenes have 0.74-1.0 with noisy
+#: depth (``--depth-noise 0.5``: 0.74-0.88, where a refit on the followers lost up to 16 % of
+#: the matches at 0.82 and 0.88), the hard scenes' models that took in repetition's false matches
+#: 0.18-0.81; 0.8 keeps the goal datasets' masks, 0.9 cost synthetic 20 at S = 0.5 0.005 F1
+_REFIT_BELOW = 0.8
+
+
+def _depth_refit(F, f_err, f_ok, kpts0, kpts1, depth, f_thr, iters):
+    """The chosen models ``F (B, 3, 3)`` with their squared Sampson distances ``f_err (B, N)``,
+    each replaced by its depth-consistent refit (:func:`~depthguided_torch.core.parallax.depth_consistent_refit`)
+    where the chosen model's share of inliers that follow depth is below ``_REFIT_BELOW`` and the
+    refit's share is at least ``_PARALLAX_FLOOR`` and no lower (``depth`` ``(B, N)``, NaN where
+    unknown). One host read: the pairs to refit."""
+    from .parallax import depth_consistent_refit, parallax_depth_consistency
+
+    x0, x1 = kpts0.double(), kpts1.double()
+    thr2 = f_thr * f_thr
+    before = parallax_depth_consistency(F, x0, x1, (f_err <= thr2) & f_ok, depth)
+    todo = torch.nonzero(before < _REFIT_BELOW).flatten()  # the host read
+    if todo.numel() == 0:
+        return F, f_err
+    F2, err2, after = depth_consistent_refit(F[todo], x0[todo], x1[todo], f_ok[todo], depth[todo], threshold=f_thr, iters=iters)
+    take = (after >= _PARALLAX_FLOOR) & (after >= before[todo])
+    F, f_err = F.clone(), f_err.clone()
+    F[todo] = torch.where(take[:, None, None], F2, F[todo])
+    f_err[todo] = torch.where(take[:, None], err2, f_err[todo])
+    return F, f_err
+
+
 def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf, fitted=None):
     """The global fundamental matrices, each replaced by its completion from the problem's own
     global homography (:func:`~depthguided_torch.core.parallax.plane_parallax_fundamentals`)
@@ -550,7 +583,13 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        first: where the shares of their inliers whose parallax follows one law in depth
        (:func:`~depthguided_torch.core.parallax.parallax_depth_consistency`) differ by more
        than ``depth_choice_margin``, the more consistent one wins, else the one with 10 % more
-       inliers (repetition gives a false model as much support as the true one).
+       inliers (repetition gives a false model as much support as the true one). Then, with
+       depth (``depth_refits``), a chosen model whose inliers follow its law of parallax in depth
+       poorly (a share below ``_REFIT_BELOW``) is refitted on those that follow it
+       (:func:`~depthguided_torch.core.parallax.depth_consistent_refit`) and replaced where the
+       refit's share is at least ``_PARALLAX_FLOOR`` and no lower: a model that took in a shifted
+       facade's false matches along its epipolar lines loses them, and the true matches they
+       tilted it away from come back.
     2. Epipolar gate: candidates are the matches within the gate (Sampson distance) of the
        fundamental matrix, plus the inliers of the global homography. The gate is
        ``f_threshold``, widened per pair to ``noise_sigmas`` times the keypoint noise estimated
@@ -652,6 +691,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
         seeded_f = _depth_choice(share2, seeded_f, conf["depth_choice_margin"], B)
     f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
     f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
+    chosen_F = torch.where(seeded_f[:, :, None], epi2.F[B:], epi2.F[:B]).double()
+    if with_depth and conf["depth_refits"]:  # a model that took in repetition's false matches, refitted on those that follow depth
+        chosen_F, f_err = _depth_refit(chosen_F, f_err, f_ok, kpts0, kpts1, torch.where(v0, d0, torch.full_like(d0, float("nan"))), f_thr,
+                                       conf["depth_refits"])
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
@@ -735,7 +778,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # the global models, for callers that report them (NaN where a fit failed)
     nan = lambda t: torch.full_like(t, float("nan"))
     pick = lambda two, seeded: torch.where(seeded[:, :, None], two[B:], two[:B])
-    models = {"fundamental": torch.where(pick(epi2.success[:, None, None], seeded_f), pick(epi2.F, seeded_f), nan(epi2.F[:B])).detach(),
+    models = {"fundamental": torch.where(pick(epi2.success[:, None, None], seeded_f), chosen_F.to(epi2.F.dtype), nan(epi2.F[:B])).detach(),
               "homography": torch.where(pick(glob2.success[:, None, None], seeded_h), pick(glob2.H, seeded_h), nan(glob2.H[:B])).detach()}
 
     if mask.device.type == "cuda":

@@ -20,6 +20,8 @@ depth is the plane's, their parallax a period).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from .check import check_positive
@@ -44,7 +46,7 @@ from .geometry import (
 )
 from .robust import _resolve_seed, _sample_indices
 
-__all__ = ["parallax_depth_consistency", "plane_parallax_fundamentals", "projective_parallax"]
+__all__ = ["depth_consistent_refit", "parallax_depth_consistency", "plane_parallax_fundamentals", "projective_parallax"]
 
 #: the sampler salt of :func:`plane_parallax_fundamentals` (its own stream of two-point samples)
 _PARALLAX_SALT = 0x2C1B3C6D
@@ -198,6 +200,26 @@ def parallax_depth_consistency(F: torch.Tensor, src: torch.Tensor, dst: torch.Te
     index order (the medians' sorts would dominate otherwise: 20,000 matches)."""
     if src.shape[1] == 0:
         return torch.zeros(src.shape[0], dtype=torch.float64, device=src.device)
+    law = _depth_law(F, src, dst, inliers, depth)
+    n = law.w.sum(-1).clamp_min(1).double()
+    share = (law.w & (law.res <= _CONSISTENT_SHARE * law.spread[:, None])).sum(-1).double() / n
+    return torch.where(law.w.sum(-1) >= 12, share, torch.zeros_like(share))
+
+
+class _DepthLaw(NamedTuple):
+    """The robust fit of :func:`parallax_depth_consistency` on the judged rows ``rows (P, M)``
+    (``w``: the real ones): ``res`` their residuals, ``fit`` the rows within 2.5 times the
+    median residual of the last fit, ``spread`` the parallax's median absolute deviation ``(P,)``."""
+
+    rows: torch.Tensor
+    w: torch.Tensor
+    res: torch.Tensor
+    fit: torch.Tensor
+    spread: torch.Tensor
+
+
+def _depth_law(F, src, dst, inliers, depth) -> _DepthLaw:
+    """The law of parallax in depth of the inliers of ``F`` (:func:`parallax_depth_consistency`)."""
     rows, w = _evenly_spaced_rows(inliers & torch.isfinite(depth), _CONSISTENCY_SAMPLE)
     take = lambda t: t.gather(1, rows[..., None].expand(-1, -1, t.shape[-1]))
     src, dst, depth = take(src), take(dst), depth.gather(1, rows)
@@ -222,8 +244,44 @@ def parallax_depth_consistency(F: torch.Tensor, src: torch.Tensor, dst: torch.Te
         res = ((X * beta[:, None, :]).sum(-1) - r).abs()
         fit = (w & (res <= 2.5 * _kept_median(res, fit)[:, None] + 1e-300)).double()
     spread = _kept_median((r - _kept_median(r, wd)[:, None]).abs(), wd)  # the parallax's median absolute deviation
-    share = (w & (res <= _CONSISTENT_SHARE * spread[:, None])).sum(-1).double() / n[:, 0]
-    return torch.where(w.sum(-1) >= 12, share, torch.zeros_like(share))
+    return _DepthLaw(rows, w, res, fit > 0, spread)
+
+
+def depth_consistent_refit(F: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, mask: torch.Tensor, depth: torch.Tensor, *,
+                           threshold: float, iters: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Fundamental matrices ``F (P, 3, 3)`` refitted on the inliers that follow their law of
+    parallax in depth.
+
+    ``iters`` times: the rows of ``mask (P, K)`` within ``threshold`` px (Sampson) of ``F``, the
+    robust law of parallax in depth of those inliers (:func:`parallax_depth_consistency`'s fit),
+    then an 8-point fit on the inliers that fit it (problems with fewer than 8 such rows keep
+    their model). A model that took in false matches along its epipolar lines (repetition: a
+    facade shifted by one period fits as well as the true one) has them among its inliers but
+    not among those that follow one law in depth, so the refit moves towards the model of the
+    true matches; a right model stays where it is.
+
+    Returns ``(F, err2, share)``: the refitted models (pixel units, unit Frobenius norm, float64),
+    their squared Sampson distances ``(P, K)`` and depth consistencies ``(P,)`` (at ``threshold``).
+    """
+    check_positive("threshold", threshold)
+    P, K = src.shape[0], src.shape[1]
+    src, dst, F = src.double(), dst.double(), F.double()
+    thr2 = float(threshold) ** 2
+    err = sampson_distance_sq(F, src, dst)
+    if K == 0:
+        return F, err, torch.zeros(P, dtype=torch.float64, device=src.device)
+    T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
+    A = _design(apply_transform(T0, src), apply_transform(T1, dst))
+    for _ in range(iters):
+        law = _depth_law(F, src, dst, (err <= thr2) & mask, depth)
+        slot = torch.where(law.w, law.rows, torch.full_like(law.rows, K))  # unused slots to a spare column
+        follows = torch.zeros(P, K + 1, dtype=torch.bool, device=src.device).scatter_(1, slot, law.fit & law.w)[:, :K]
+        F2 = T1.transpose(-1, -2) @ _eight_point(A, follows.double()) @ T0
+        F2 = F2 / F2.flatten(-2).norm(dim=-1).clamp_min(1e-300)[:, None, None]
+        ok = (follows.sum(-1) >= 8) & torch.isfinite(F2).flatten(-2).all(-1)
+        F = torch.where(ok[:, None, None], F2, F)
+        err = torch.where(ok[:, None], sampson_distance_sq(F2, src, dst), err)
+    return F, err, parallax_depth_consistency(F, src, dst, (err <= thr2) & mask, depth)
 
 
 #: inliers at most on which :func:`parallax_depth_consistency` judges a model

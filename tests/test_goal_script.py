@@ -1,20 +1,15 @@
 """benchmarks/goal.py: each peer family at its best threshold, against the recommended strategy."""
 
-import importlib.util
 import json
 import os
 
 import pytest
-
-GOAL = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "goal.py")
+from benchmark_scripts import load_benchmark_script
 
 
 @pytest.fixture(scope="module")
 def goal():
-    spec = importlib.util.spec_from_file_location("goal_script", GOAL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark_script("goal.py", "goal_script")
 
 
 def _m(f1s, group="peer", label="x", threshold=None, family=None):

@@ -1,25 +1,19 @@
 """benchmarks/merge_project_evals.py: a run of the project's methods put in place of theirs in a committed evaluation."""
 
-import importlib.util
 import json
-import os
 
 import numpy as np
 import pytest
+from benchmark_scripts import load_benchmark_script
 from scenes import two_plane_scene
 
 from depthguided_torch.evaluation import harness as E
 from depthguided_torch.evaluation.datasets import LabelledPair
 
-MERGE = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "merge_project_evals.py")
-
 
 @pytest.fixture(scope="module")
 def merge_script():
-    spec = importlib.util.spec_from_file_location("merge_project_evals", MERGE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark_script("merge_project_evals.py", "merge_project_evals")
 
 
 def _pairs():

@@ -248,17 +248,20 @@ def _depth_law(F, src, dst, inliers, depth) -> _DepthLaw:
 
 
 def depth_consistent_refit(F: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, mask: torch.Tensor, depth: torch.Tensor, *,
-                           threshold: float, iters: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                           threshold: float, iters: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Fundamental matrices ``F (P, 3, 3)`` refitted on the inliers that follow their law of
     parallax in depth.
 
     ``iters`` times: the rows of ``mask (P, K)`` within ``threshold`` px (Sampson) of ``F``, the
-    robust law of parallax in depth of those inliers (:func:`parallax_depth_consistency`'s fit),
-    then an 8-point fit on the inliers that fit it (problems with fewer than 8 such rows keep
-    their model). A model that took in false matches along its epipolar lines (repetition: a
-    facade shifted by one period fits as well as the true one) has them among its inliers but
-    not among those that follow one law in depth, so the refit moves towards the model of the
-    true matches; a right model stays where it is.
+    robust law of parallax in depth of those inliers (:func:`parallax_depth_consistency`'s fit,
+    on at most ``_CONSISTENCY_SAMPLE`` of them, evenly spaced; ``depth (P, K)`` image 0's depth,
+    NaN where unknown), then an 8-point fit on the inliers that fit it (problems with fewer than
+    8 such rows keep their model). A model that took in false matches along its epipolar lines
+    (repetition: a facade shifted by one period fits as well as the true one) has them among its
+    inliers but not among those that follow one law in depth, so the refit moves towards the
+    model of the true matches; a right model stays where it is. Where the true matches are a
+    minority of the inliers the robust law may lock onto a consistent false group instead, and
+    each further refit moves further: the filter runs one (docs/results.md, session 18).
 
     Returns ``(F, err2, share)``: the refitted models (pixel units, unit Frobenius norm, float64),
     their squared Sampson distances ``(P, K)`` and depth consistencies ``(P,)`` (at ``threshold``).

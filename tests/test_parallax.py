@@ -306,6 +306,12 @@ def test_depth_refit_rule_takes_the_refit_only_where_depth_follows_it_no_worse()
     assert take.tolist()[0] and not take.tolist()[2]  # the fake model is replaced; without depth nothing is
     for j in range(3):
         assert torch.equal(F[j], refit[j] if take[j] else Fs[j]) and torch.equal(err[j], refit_err[j] if take[j] else f_err[j])
+    # a share the caller already knows is used instead of measured: the same shares, the same result;
+    # a known share at or above _REFIT_BELOW leaves the model alone
+    F_k, err_k = _depth_refit(Fs, f_err, mask, X0, X1, depths, 1.5, 1, before, torch.ones(3, dtype=torch.bool))
+    assert torch.allclose(F_k, F, rtol=0, atol=1e-12) and torch.equal(err_k <= 1.5**2, err <= 1.5**2)
+    F_k, err_k = _depth_refit(Fs, f_err, mask, X0, X1, depths, 1.5, 1, torch.ones(3, dtype=torch.float64), torch.tensor([True, False, True]))
+    assert torch.equal(F_k[0], Fs[0]) and torch.equal(err_k[0], f_err[0])  # known to follow depth: not refitted
 
 
 def test_filter_option_depth_refits():

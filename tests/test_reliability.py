@@ -321,7 +321,7 @@ def test_bug_fit_masks_depend_on_padding_layout(case):
     c = dict(seed=0, how="homography", noise=0.0, n_bad=0, method="ransac", confidence=0.5, **case)
     src, dst, mask = make_fit_inputs(c)
     mask = torch.ones(src.shape[:2], dtype=torch.bool) if mask is None else mask
-    kw = dict(method="ransac", threshold=c["threshold"], max_iters=c["max_iters"], confidence=0.5, seed=7)
+    kw = {"method": "ransac", "threshold": c["threshold"], "max_iters": c["max_iters"], "confidence": 0.5, "seed": 7}
     batch = dg.fit_homographies(src, dst, mask, chunk_budget=1, **kw)
     rows = mask[0]
     n, pad = int(rows.sum()), c["extra_pad"]

@@ -438,22 +438,26 @@ _MORE_INLIERS = 1.02
 _REFIT_BELOW = 0.8
 
 
-def _depth_refit(F, f_err, f_ok, kpts0, kpts1, depth, f_thr, iters):
+def _depth_refit(F, f_err, f_ok, kpts0, kpts1, depth, f_thr, iters, known=None, known_ok=None):
     """The chosen models ``F (B, 3, 3)`` with their squared Sampson distances ``f_err (B, N)``,
     each replaced by its depth-consistent refit (:func:`~depthguided_torch.core.parallax.depth_consistent_refit`)
     where the chosen model's share of inliers that follow depth is below ``_REFIT_BELOW`` and the
     refit's share is at least ``_PARALLAX_FLOOR`` and no lower (``depth`` ``(B, N)``, NaN where
-    unknown). One host read: the pairs to refit."""
+    unknown). ``known (B,)``: that share where ``known_ok (B,)`` (the depth choice's, on the same
+    model and inliers), computed here only for the other pairs. One host read: the pairs to look at."""
     from .parallax import depth_consistent_refit, parallax_depth_consistency
 
     x0, x1 = kpts0.double(), kpts1.double()
     thr2 = f_thr * f_thr
-    before = parallax_depth_consistency(F, x0, x1, (f_err <= thr2) & f_ok, depth)
-    todo = torch.nonzero(before < _REFIT_BELOW).flatten()  # the host read
+    if known is None:
+        known, known_ok = torch.zeros(F.shape[0], dtype=torch.float64, device=F.device), torch.zeros_like(f_ok[:, 0])
+    todo = torch.nonzero(~known_ok | (known < _REFIT_BELOW)).flatten()  # the host read
     if todo.numel() == 0:
         return F, f_err
+    before = torch.where(known_ok[todo], known[todo],
+                         parallax_depth_consistency(F[todo], x0[todo], x1[todo], (f_err[todo] <= thr2) & f_ok[todo], depth[todo]))
     F2, err2, after = depth_consistent_refit(F[todo], x0[todo], x1[todo], f_ok[todo], depth[todo], threshold=f_thr, iters=iters)
-    take = (after >= _PARALLAX_FLOOR) & (after >= before[todo])
+    take = (before < _REFIT_BELOW) & (after >= _PARALLAX_FLOOR) & (after >= before)
     F, f_err = F.clone(), f_err.clone()
     F[todo] = torch.where(take[:, None, None], F2, F[todo])
     f_err[todo] = torch.where(take[:, None], err2, f_err[todo])
@@ -693,8 +697,11 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
     chosen_F = torch.where(seeded_f[:, :, None], epi2.F[B:], epi2.F[:B]).double()
     if with_depth and conf["depth_refits"]:  # a model that took in repetition's false matches, refitted on those that follow depth
+        # the depth choice's share of the all-matches fit is the chosen model's where that fit is chosen (the seeded
+        # fit's was measured on its seeds only)
+        known = None if share2 is None else (share2[:B], ~seeded_f[:, 0])
         chosen_F, f_err = _depth_refit(chosen_F, f_err, f_ok, kpts0, kpts1, torch.where(v0, d0, torch.full_like(d0, float("nan"))), f_thr,
-                                       conf["depth_refits"])
+                                       conf["depth_refits"], *(known or ()))
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])

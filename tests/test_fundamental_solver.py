@@ -107,3 +107,47 @@ def test_fit_on_degenerate_input_is_well_formed():
         assert torch.isfinite(fit.F).all() and fit.inliers.shape == (1, 30)
         assert fit.num_inliers.item() == int(fit.inliers.sum())
         assert fit.success.item() or not fit.inliers.any()
+
+
+def _noisy_two_view_problems(P=4, n=600, outliers=0.4, noise=1.2, seed=0):
+    """``P`` two-view problems ``(P, n, 2)`` of random points 8-14 m away, ``noise`` px keypoint noise
+    and a share of matches to random pixels; ``truth (P, n)``."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[600.0, 0, 400], [0, 600.0, 300], [0, 0, 1]])
+    src, dst, truth = [], [], []
+    for _ in range(P):
+        X = np.stack([rng.uniform(-5, 5, n), rng.uniform(-4, 4, n), rng.uniform(8, 14, n)], 1)
+        a = rng.uniform(-0.15, 0.15)
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        t = np.array([1.0, rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2)])
+        proj = lambda Y: (Y @ K.T)[:, :2] / (Y @ K.T)[:, 2:]
+        x0, x1 = proj(X) + rng.normal(0, noise, (n, 2)), proj(X @ R.T + t) + rng.normal(0, noise, (n, 2))
+        bad = rng.random(n) < outliers
+        x1[bad] = rng.uniform(0, [800, 600], (bad.sum(), 2))
+        src.append(x0), dst.append(x1), truth.append(~bad)
+    f32 = lambda v: torch.from_numpy(np.stack(v)).float()
+    return f32(src), f32(dst), torch.from_numpy(np.stack(truth))
+
+
+def test_iterated_round1_refits_shorten_the_search_on_noisy_keypoints(monkeypatch):
+    """Round 1's winner refitted up to three times (``_ROUND1_REFITS``) counts more of its inliers
+    than a minimal model, so the iteration bound of round 2 falls: fewer hypotheses are drawn on
+    noisy keypoints (1.2 px), and the models still hold the true matches."""
+    from depthguided_torch.core import epipolar
+
+    src, dst, truth = _noisy_two_view_problems()
+    drawn = {}
+    score = epipolar._score_hypotheses
+
+    def counting(act, seed, n, done, C, *args, **kwargs):
+        drawn[epipolar._ROUND1_REFITS] = drawn.get(epipolar._ROUND1_REFITS, 0) + len(act) * C
+        return score(act, seed, n, done, C, *args, **kwargs)
+
+    monkeypatch.setattr(epipolar, "_score_hypotheses", counting)
+    recall = {}
+    for refits in (1, 3):
+        monkeypatch.setattr(epipolar, "_ROUND1_REFITS", refits)
+        fit = epipolar.fit_fundamentals(src, dst, threshold=3.0, seed=0)
+        recall[refits] = float((fit.inliers & truth).sum() / truth.sum())
+    assert drawn[3] < drawn[1]  # 0.78x here (0.84-0.93x for three other scene seeds)
+    assert min(recall.values()) > 0.95

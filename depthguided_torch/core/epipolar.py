@@ -7,11 +7,11 @@ hash of ``(seed, real rows, hypothesis index)``, hypotheses are scored in chunks
 evaluated per problem after every chunk, and the winner is refined by 8-point fits on its
 inliers, each kept where it lowers the truncated squared Sampson error (MSAC score) of all rows.
 
-The search runs in two rounds whatever the batch: the first chunk of every problem and one
-8-point refit of its winner on its inliers (local optimisation: the refit replaces the winner
-where it has more inliers, so the iteration bound starts from a count that the noise of a
-minimal sample does not deflate), then one host read of the chunks each problem may still
-need (its iteration bound only shrinks as its best model improves) and, per group of similar
+The search runs in two rounds whatever the batch: the first chunk of every problem and up to
+three 8-point refits of its winner on its inliers, each from the last (local optimisation: a
+refit replaces the winner where it has more inliers, so the iteration bound starts from a count
+that the noise of a minimal sample does not deflate), then one host read of the chunks each
+problem may still need (its iteration bound only shrinks as its best model improves) and, per group of similar
 need, all those chunks at once, with the
 chunk-by-chunk stopping emulated on the device (:func:`_sequential_winner`): the same models as
 a chunk-by-chunk loop, with a host-sync count that does not grow with the batch, the rows or the
@@ -244,12 +244,13 @@ _SCORE_ELEMENTS_DEVICE = 2**26
 _PRESCORE_ROWS = 256
 _PRESCORE_KEEP = 4
 
-#: 8-point refits of round 1's winner on its inliers (LO-RANSAC's local optimisation). Three
-#: (iterated, each kept where it has more inliers) halve the chunks round 2 needs at 1.2 px of
-#: keypoint noise (verify 0.74-0.81x the time there) but move AdelaideRMF by -0.0007 F1 and the
-#: hard scenes 1000- by -0.0009 (sessions 16 and 17, docs/performance.md): one until the
-#: committed evaluations are regenerated with it
-_ROUND1_REFITS = 1
+#: 8-point refits of round 1's winner on its inliers (LO-RANSAC's local optimisation), iterated,
+#: each kept where it has more inliers: the noisier the keypoints, the more a minimal model
+#: undercounts its inliers and the longer the search that its count bounds. Three instead of one
+#: (session 19, docs/performance.md): at 1.2 px of keypoint noise round 2 needs about half the
+#: chunks (session 16), verify in 2D 0.79-0.83x the time (0.91-0.94x at 0.7 px, 1.02x at 0.3 px);
+#: the hard scenes' F1 within +-0.004 a set (mean +0.0003), AdelaideRMF -0.0007 (one pair)
+_ROUND1_REFITS = 3
 
 
 def _inlier_counts(Fp, src, dst, rows, thr2):

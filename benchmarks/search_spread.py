@@ -31,8 +31,8 @@ import torch
 
 # this checkout's package, not whichever copy is installed (sys.path[0] is benchmarks/)
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from depthguided_torch.core.epipolar import fit_fundamentals, sampson_distance_sq
-from depthguided_torch.evaluation.datasets import load_dataset
+from depthguided_torch.core.epipolar import fit_fundamentals
+from depthguided_torch.evaluation.datasets import load_dataset, sampson_distance
 from depthguided_torch.evaluation.pose import pair_pose
 
 
@@ -45,10 +45,7 @@ def true_fundamental(pair) -> np.ndarray:
 
 def support(F, pair, threshold: float):
     """(inliers within ``threshold`` px of ``F``, true matches among them)."""
-    x0 = torch.from_numpy(np.ascontiguousarray(pair.kpts0, np.float64))[None]
-    x1 = torch.from_numpy(np.ascontiguousarray(pair.kpts1, np.float64))[None]
-    e = sampson_distance_sq(torch.as_tensor(np.asarray(F, np.float64))[None], x0, x1)[0].sqrt().numpy()
-    inl = e <= threshold
+    inl = sampson_distance(np.asarray(pair.kpts0, np.float64), np.asarray(pair.kpts1, np.float64), np.asarray(F, np.float64)) <= threshold
     return int(inl.sum()), int((inl & np.asarray(pair.truth, bool)).sum())
 
 

@@ -301,12 +301,12 @@ def test_bug_lmeds_small_problems_depend_on_padding_width():
 
 
 _PADDING_CASES = [  # found by tests/test_properties.py::test_fit_homographies_batch_and_budget_invariance
-    dict(P=1, K=8, kind="collinear", outliers=0.0, log_scale=0.0, offset=1e3, dtype=torch.float32, density=0.7,
-         threshold=1e4, max_iters=1, extra_pad=0),
-    dict(P=1, K=8, kind="collinear", outliers=0.0, log_scale=0.0, offset=1e3, dtype=torch.float32, density=0.7,
-         threshold=1e-3, max_iters=7, extra_pad=0),
-    dict(P=1, K=34, kind="uniform", outliers=0.7, log_scale=-5.0, offset=1e3, dtype=torch.float64, density=None,
-         threshold=1e-3, max_iters=7, extra_pad=2),
+    {"P": 1, "K": 8, "kind": "collinear", "outliers": 0.0, "log_scale": 0.0, "offset": 1e3, "dtype": torch.float32,
+     "density": 0.7, "threshold": 1e4, "max_iters": 1, "extra_pad": 0},
+    {"P": 1, "K": 8, "kind": "collinear", "outliers": 0.0, "log_scale": 0.0, "offset": 1e3, "dtype": torch.float32,
+     "density": 0.7, "threshold": 1e-3, "max_iters": 7, "extra_pad": 0},
+    {"P": 1, "K": 34, "kind": "uniform", "outliers": 0.7, "log_scale": -5.0, "offset": 1e3, "dtype": torch.float64,
+     "density": None, "threshold": 1e-3, "max_iters": 7, "extra_pad": 2},
 ]
 
 

@@ -110,7 +110,7 @@ def test_knn_within_reads_a_supersets_lists(kind, tree_backend):
     valid[2, 14:] = False  # one with fewer valid points than a list holds: its lists end in filler rows
     for share in (0.95, 0.5, 0.1):  # from every list enough to none
         subset = valid & (torch.rand(B, N, generator=g) < share)
-        for K, k in ((20, 12), (12, 12), (6, 12)):
+        for K, k in ((20, 12), (12, 12), (6, 12), (130, 12)):  # 130: ranks past int8
             lists = knn_indices(pts, valid, K, queries=valid)
             read = knn_within(pts, subset, k, lists)
             own = knn_indices(pts, subset, k, queries=subset)

@@ -260,10 +260,13 @@ def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
     # every group's first k + 1 points, its own members included: slot s lies in the
     # proposal w with cum[w - 1] <= s < cum[w]
     cum = torch.cumsum(_at(count, near_g), 1)
-    slots = torch.arange(k + 1).expand(U, k + 1).contiguous()
-    w = torch.searchsorted(cum, slots, right=True).clamp(max=W - 1)
-    offset = slots - torch.where(w > 0, cum.gather(1, (w - 1).clamp_min(0)), torch.zeros_like(w))
-    first = _at(pi, _at(members, (_at(start, near_g.gather(1, w)) + offset).clamp(max=P - 1)))  # (U, k + 1)
+    # w: the proposals that hold the slots, searchsorted(cum, slots, right=True) (the number of
+    # proposals whose members all come before the slot) read from a histogram of cum capped at
+    # k + 1 (the same integers; a third of searchsorted's time on these short rows)
+    hist = torch.zeros(U, k + 2, dtype=cum.dtype).scatter_add_(1, cum.clamp(max=k + 1), torch.ones((1, 1), dtype=cum.dtype).expand(U, W))
+    w = hist.cumsum(1)[:, : k + 1].clamp_(max=W - 1)
+    offset = torch.arange(k + 1) - torch.cat([torch.zeros_like(cum[:, :1]), cum], 1).gather(1, w)  # cum[w - 1], 0 for w = 0
+    first = _at(pi, _at(members, (_at(start, near_g.gather(1, w)) + offset).clamp_(max=P - 1)))  # (U, k + 1)
     last = w[:, k]  # the proposal that holds the last of them
     gap_near = (dist[:, 1:] - dist[:, :-1]) <= 2.0 * (rel * dist[:, -1:] + margin)  # (U, W - 1)
     j = torch.arange(W - 1)
@@ -271,9 +274,8 @@ def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
     # every point: its group's list without itself (at its rank among the members)
     row = _at(torch.empty_like(perm).scatter_(0, perm, torch.arange(U)), gid)
     rank = torch.empty_like(gid).scatter_(0, members, torch.arange(P)) - _at(start, gid)
-    s = torch.arange(k)[None]
-    pos = row[:, None] * (k + 1) + s + (s >= rank[:, None]).long()
-    return _at(settled, row), _at(first.reshape(-1), pos)
+    full = first.index_select(0, row)  # (P, k + 1): its group's list
+    return _at(settled, row), torch.where(torch.arange(k)[None] >= rank[:, None], full[:, 1:], full[:, :-1])
 
 
 def _knn_tree(points, valid, k, queries, budget):
@@ -572,7 +574,12 @@ def knn_within(points: torch.Tensor, subset: torch.Tensor, k: int, neighbours: t
     inside = torch.gather(subset, 1, neighbours.reshape(B, -1)).view(B, N, K)
     inside &= neighbours != torch.arange(N, device=neighbours.device)[None, :, None]  # a short list's filler may be the point itself
     read = subset & (inside.sum(-1) >= kk)
-    first = torch.sort((~inside).to(torch.int8), dim=-1, stable=True).indices[..., :kk]  # the subset's, in order
+    # the subset's, in order (a stable sort of ~inside, without the sort): the j-th inside entry
+    # of a row goes to slot j - 1, the rest to a spare slot kk (rows not read keep zeros)
+    rank = inside.cumsum(-1, dtype=torch.int8 if K < 128 else torch.int32)
+    slot = torch.where(inside & (rank <= kk), rank - 1, kk).long()
+    first = torch.zeros(B, N, kk + 1, dtype=torch.long, device=neighbours.device).scatter_(
+        -1, slot, torch.arange(K, device=neighbours.device).expand(B, N, K))[..., :kk]
     own = knn_indices(points, subset, k, queries=subset & ~read, **knn_options)  # (the rest; no host read on how many)
     return torch.where(read[..., None], neighbours.gather(-1, first), own)
 

@@ -49,7 +49,7 @@ class KDTree:
 
     Attributes:
         kind: the backend (:func:`backend`), fixed when the tree is built.
-        order: ``(n,)`` long, the rows in an order that keeps neighbours together.
+        order: ``(n,)`` long, the rows in an order that keeps neighbours together (a property).
     """
 
     def __init__(self, points: torch.Tensor, workers: int = 1):
@@ -60,12 +60,23 @@ class KDTree:
             from pykdtree.kdtree import KDTree as _Tree
 
             self._tree = _Tree(self._x, leafsize=16)
-            self.order = torch.from_numpy(_morton_order(self._x))
         else:
             from scipy.spatial import cKDTree
 
             self._tree = cKDTree(self._x, leafsize=16, balanced_tree=False, compact_nodes=False)
-            self.order = torch.from_numpy(self._tree.indices.astype(np.int64, copy=False))
+        self._order = None
+
+    @property
+    def order(self) -> torch.Tensor:
+        """``(n,)`` long, the rows in an order that keeps neighbours together: computed when
+        first asked (a Morton order costs about a tree's build; a search that asks for a few
+        points only never needs it)."""
+        if self._order is None:
+            if self.kind == "pykdtree":
+                self._order = torch.from_numpy(_morton_order(self._x))
+            else:
+                self._order = torch.from_numpy(self._tree.indices.astype(np.int64, copy=False))
+        return self._order
 
     def query(self, queries: torch.Tensor, k: int):
         """The ``k`` (at most ``n``) nearest rows of every query ``(Q, D)`` (float64):

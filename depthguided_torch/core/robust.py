@@ -88,7 +88,12 @@ _IRLS_ITERS = 3
 #: MAGSAC++ re-fits at the threshold before sigma-consensus (none: its IRLS at sigma = threshold
 #: does their work; the same quality on the benchmarks and the dump check)
 _MAGSAC_REFINE_ITERS = 0
-_FIRST_CHUNK = 64  # a performance knob only: results do not depend on chunking
+#: hypotheses per problem of the search's first round (each later round up to ``_ROUND_GROWTH``
+#: times more). Not only a performance knob: the rounds' ends are the checkpoints of the local
+#: optimisation that lowers the iteration bound (:func:`_checkpoints`), so results depend on it
+#: (measured on 1024x200: 32 or 128 instead of 64 changed 7-11 problems' inliers with RANSAC);
+#: they do not depend on how a round is sliced (``chunk_budget``, ``_MAX_CHUNK``)
+_FIRST_CHUNK = 64
 _MAX_CHUNK = 1024
 #: rows of the pre-test that decides which hypotheses are scored on all rows (problems of at
 #: least 4x as many rows)

@@ -262,7 +262,7 @@ def _knn_unique(tree_x, pi, k, groups, rel, margin, workers):
     cum = torch.cumsum(_at(count, near_g), 1)
     # w: the proposals that hold the slots, searchsorted(cum, slots, right=True) (the number of
     # proposals whose members all come before the slot) read from a histogram of cum capped at
-    # k + 1 (the same integers; a third of searchsorted's time on these short rows)
+    # k + 1 (the same integers, in cheaper passes than searchsorted's on these short rows)
     hist = torch.zeros(U, k + 2, dtype=cum.dtype).scatter_add_(1, cum.clamp(max=k + 1), torch.ones((1, 1), dtype=cum.dtype).expand(U, W))
     w = hist.cumsum(1)[:, : k + 1].clamp_(max=W - 1)
     offset = torch.arange(k + 1) - torch.cat([torch.zeros_like(cum[:, :1]), cum], 1).gather(1, w)  # cum[w - 1], 0 for w = 0

@@ -434,8 +434,9 @@ def test_plane_share_bounds_the_homography_search_where_no_plane_dominates(monke
 
 def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
     """Step 4's plain affine fits (is depth sharp?) run on at most ``_GAIN_SAMPLE`` candidates a
-    problem, spread over its candidates, and on a pair with exact depth the sample reaches the
-    verdict of every candidate: the same masks and weights as with no bound."""
+    problem, spread over its candidates, whose local fits come first (a second call fits the
+    others); on a pair with exact depth the sample reaches the verdict of every candidate: the
+    same masks and weights as with no bound."""
     import depthguided_torch.core.filter as filt
     from depthguided_torch.core import consistency
 
@@ -445,18 +446,53 @@ def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
     real = consistency.local_affine_residuals
 
     def spy(*args, **kwargs):
-        seen.append((kwargs["queries"].sum(-1), kwargs["compare_plain"].sum(-1)))
+        plain = kwargs["compare_plain"]
+        seen.append((kwargs["queries"].sum(-1), plain.sum(-1) if isinstance(plain, torch.Tensor) else None))
         return real(*args, **kwargs)
 
     monkeypatch.setattr(consistency, "local_affine_residuals", spy)
     bounded = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
-    (judged, compared), = seen
-    assert (judged > filt._GAIN_SAMPLE).all()  # both views have more candidates than the sample
+    (sampled, compared), (others, none) = seen
+    assert none is None and torch.equal(sampled, compared)  # the sample's fits compare the two models, the others' do not
+    assert (sampled + others > filt._GAIN_SAMPLE).all()  # both views have more candidates than the sample
     assert (compared <= filt._GAIN_SAMPLE).all() and (2 * compared > filt._GAIN_SAMPLE).all()  # every ceil(n / 256)-th
     monkeypatch.setattr(filt, "_GAIN_SAMPLE", 10**9)
     every = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
-    assert (seen[1][1] == seen[1][0]).all()  # no bound: every candidate compared
+    assert torch.equal(seen[2][1], seen[2][0]) and (seen[3][0] == 0).all()  # no bound: every candidate in the first call
     assert torch.equal(bounded.inliers, every.inliers) and torch.equal(bounded.weights, every.weights)
+
+
+def test_abstaining_pairs_fit_no_local_model_beyond_the_sample(monkeypatch):
+    """Step 5 reads the pair's coherence on the sample: in a pair whose matches do not share one
+    local motion (points in a volume, no depth) the local check abstains, so no candidate beyond
+    the sample is fitted, and every candidate of the gate is kept; a coherent pair in the same
+    batch is fitted in full, with the masks it gets alone."""
+    from scenes import volume_scene
+
+    from depthguided_torch.core import consistency
+
+    vol, stereo = volume_scene(noise=0.7), stereo_pair(900, seed=4)
+    n = max(vol["kpts0"].shape[0], stereo["kpts0"].shape[0])
+    pad = lambda x: torch.cat([x, x.new_zeros(n - x.shape[0], 2)])
+    k0 = torch.stack([pad(vol["kpts0"].float()), pad(stereo["kpts0"].float())])
+    k1 = torch.stack([pad(vol["kpts1"].float()), pad(stereo["kpts1"].float())])
+    mask = torch.stack([torch.arange(n) < vol["kpts0"].shape[0], torch.arange(n) < stereo["kpts0"].shape[0]])
+    seen = []
+    real = consistency.local_affine_residuals
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["queries"].sum(-1))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(consistency, "local_affine_residuals", spy)
+    kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0}
+    both = dg.depth_guided_filter(k0, k1, mask=mask, **kw)
+    rest = seen[1]  # (2B,): image 0's view of each pair, then image 1's
+    assert rest[0] == 0 and rest[2] == 0  # the volume pair abstains: nothing beyond its sample
+    assert rest[1] > 0 and rest[3] > 0  # the stereo pair is judged in full
+    alone = dg.depth_guided_filter(stereo["kpts0"], stereo["kpts1"], **kw)
+    assert torch.equal(both.inliers[1, : stereo["kpts0"].shape[0]], alone.inliers)
+    assert vol["kpts0"].shape[0] > 2 * 256  # the sample is a part of the volume pair's candidates
 
 
 def test_seeded_fits_run_only_where_the_first_fit_leaves_seeds_unexplained(monkeypatch):

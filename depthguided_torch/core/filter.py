@@ -538,7 +538,9 @@ def _noise_adaptive_gate(dist_sq: torch.Tensor, valid: torch.Tensor, floor: floa
 #: with the depth model: the pair's median ratio needs a sample, not every match (pairs with
 #: fewer candidates use all of them). 256 (session 14; was 2048): the ragged benchmark batch in
 #: one call 0.92x the time, the six goal datasets' masks and weights bit for bit, 25 of 27 hard
-#: scene runs unchanged and two within 0.0001 F1
+#: scene runs unchanged and two within 0.0001 F1. Step 5 reads the pair's coherence (the median
+#: miss of its neighbours' prediction) on the same sample since session 20, so that a pair where
+#: the local check abstains fits no other candidate's local model
 _GAIN_SAMPLE = 256
 
 
@@ -548,6 +550,16 @@ def _evenly_spaced(where: torch.Tensor, most: int) -> torch.Tensor:
     rank = where.long().cumsum(-1) - 1
     stride = ((where.sum(-1, keepdim=True) + most - 1) // most).clamp_min(1)
     return where & (rank % stride == 0)
+
+
+def _merge_local(first, rest, sample: torch.Tensor):
+    """One :class:`~depthguided_torch.core.consistency.LocalResiduals` ``(B, N)`` of two calls on
+    disjoint queries: ``first``'s rows where ``sample``, ``rest``'s elsewhere (each query's
+    numbers are its own: the same as one call on both). ``plain_err`` (fitted on the sample only)
+    is ``inf`` outside it."""
+    pick = lambda a, b: torch.where(sample[..., None] if a.ndim == 3 else sample, a, b)
+    plain = None if first.plain_err is None else torch.where(sample, first.plain_err, torch.full_like(first.plain_err, float("inf")))
+    return type(first)(*(pick(a, b) for a, b in zip(first[:6], rest[:6])), plain)
 
 
 def _median_over(values: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
@@ -621,13 +633,20 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        local motion (points scattered in depth without sharp depth to model the parallax:
        pycolmap's synthetic scenes, foliage, clutter), so a miss is no evidence: the local check
        abstains and the gate decides. Measured medians: at most 0.27 on the project's datasets,
-       1.6-4.5 on pycolmap's scenes without depth.
+       1.6-4.5 on pycolmap's scenes without depth. The median is read on the sample of step 4
+       (at most ``_GAIN_SAMPLE`` candidates, evenly spaced; all of a smaller pair), whose local
+       fits run first: a pair that abstains fits no other candidate's local model.
 
     The recipe's clustering runs only with ``return_clusters=True`` (it fills ``labels0``/``labels1``,
     ``homographies``, ``cluster_ids``, ...); the kept matches are decided by steps 1-5 either way.
     ``weights`` are soft scores of steps 2 and 3 (see :class:`FilterResult`).
     """
-    from .consistency import knn_within, local_affine_residuals, neighbour_consensus
+    from .consistency import (
+        knn_indices,
+        knn_within,
+        local_affine_residuals,
+        neighbour_consensus,
+    )
     from .epipolar import fit_fundamentals, sampson_distance_sq
     from .geometry import transfer_error_sq
     from .parallax import parallax_depth_consistency
@@ -732,13 +751,29 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
     cand2 = candidates.repeat(2, 1)
     halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
-    sample = _evenly_spaced(candidates, _GAIN_SAMPLE) if with_depth else None  # where step 4 compares the two models
+    # the sample on which steps 4 and 5 read the pair's statistics (evenly spaced, at most
+    # _GAIN_SAMPLE candidates a pair): its local fits come first
+    sample = _evenly_spaced(candidates, _GAIN_SAMPLE)
+    sample2 = sample.repeat(2, 1)
     # without depth both views search the images' own coordinates, as the consensus did over
-    # all matches: the candidates' neighbours are read from its lists where they hold enough
-    local_nn = None if with_depth else knn_within(cat(2), cand2, k, consensus_nn)
-    local2 = local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=cand2, neighbours=local_nn,
-                                    compare_plain=sample.repeat(2, 1) if with_depth else False)
-    local = halves(local2)
+    # all matches: the candidates' neighbours are read from its lists where they hold enough;
+    # with depth one search in pseudo-3D serves both calls below
+    local_nn = knn_indices(cat(2), cand2, k, queries=cand2) if with_depth else knn_within(cat(2), cand2, k, consensus_nn)
+
+    def fit_local(queries, compare_plain):
+        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=queries,
+                                             neighbours=local_nn, compare_plain=compare_plain))
+
+    first = fit_local(sample2, sample2 if with_depth else False)
+    # 5. is the pair's motion locally coherent? Where the typical candidate of the sample misses
+    # its neighbours' prediction by more than coherence_ratio times the tolerance (a scene in
+    # depth without sharp depth to guide it, foliage, wires), a miss is no evidence against a
+    # match: the local check abstains there and the epipolar gate decides, so the other
+    # candidates' local fits are needed only in coherent pairs
+    best_err = torch.minimum(*[torch.where(r.enough, r.err, torch.full_like(r.err, float("inf"))) for r in first])
+    coherent = ~(_median_over(best_err, sample)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
+    rest = fit_local(cand2 & ~sample2 & coherent.repeat(2, 1), False)
+    local = [_merge_local(a, b, sample) for a, b in zip(first, rest)]
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
     # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
     # is blunt, a match is rejected only when it also misses by extrapolation_ratio of its
@@ -756,12 +791,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
         consistent = consistent | (r.enough & (r.err < limit))
         ratio2 = r.err_sq / limit.square().clamp_min(1e-300)
         local_r2 = torch.minimum(local_r2, torch.where(r.enough, ratio2, torch.full_like(ratio2, float("inf"))))
-    # 5. is the pair's motion locally coherent? Where the typical candidate misses its
-    # neighbours' prediction by more than coherence_ratio times the tolerance (a scene in depth
-    # without sharp depth to guide it, foliage, wires), a miss is no evidence against a match:
-    # the local check abstains there and the epipolar gate decides.
-    best_err = torch.minimum(*[torch.where(r.enough, r.err, torch.full_like(r.err, float("inf"))) for r in local])
-    coherent = ~(_median_over(best_err, candidates)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
+    # 5. (the coherence read above) where the pair's motion is not locally coherent the local
+    # check abstains: every candidate is kept
     abstain = ~coherent & candidates
     consistent = consistent | abstain
     local_r2 = torch.where(abstain, torch.zeros_like(local_r2), local_r2)

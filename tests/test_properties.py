@@ -28,13 +28,13 @@ from hypothesis import strategies as st
 import depthguided_torch as dg
 
 EXAMPLES = int(os.environ.get("DG_HYPOTHESIS_EXAMPLES", "30"))
-PROFILE = dict(
-    deadline=None,
-    derandomize=not os.environ.get("DG_HYPOTHESIS_RANDOM"),
-    database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
-    print_blob=True,
-)
+PROFILE = {
+    "deadline": None,
+    "derandomize": not os.environ.get("DG_HYPOTHESIS_RANDOM"),
+    "database": None,
+    "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
+    "print_blob": True,
+}
 DTYPES = [torch.float16, torch.bfloat16, torch.float32, torch.float64]
 KINDS = ["uniform", "duplicates", "collinear", "clustered", "identical", "grid"]
 BAD = [float("nan"), float("inf"), -float("inf")]
@@ -60,7 +60,7 @@ def points(kind: str, P: int, K: int, g: torch.Generator) -> torch.Tensor:
         return centres.gather(1, pick[..., None].expand(-1, -1, 2)) + spread
     if kind == "identical":
         return torch.rand(P, 1, 2, generator=g, dtype=torch.float64).expand(P, K, 2).clone()
-    side = max(int(math.ceil(math.sqrt(max(K, 1)))), 1)  # grid: exact ties everywhere
+    side = max(math.ceil(math.sqrt(max(K, 1))), 1)  # grid: exact ties everywhere
     ij = torch.stack([torch.arange(K) % side, torch.arange(K) // side], -1).to(torch.float64) / side
     return ij[None].expand(P, K, 2).clone()
 

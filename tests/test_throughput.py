@@ -472,6 +472,7 @@ def test_abstaining_pairs_fit_no_local_model_beyond_the_sample(monkeypatch):
     from depthguided_torch.core import consistency
 
     vol, stereo = volume_scene(noise=0.7), stereo_pair(900, seed=4)
+    assert vol["kpts0"].shape[0] > 2 * 256  # the sample is a part of the volume pair's candidates
     n = max(vol["kpts0"].shape[0], stereo["kpts0"].shape[0])
     pad = lambda x: torch.cat([x, x.new_zeros(n - x.shape[0], 2)])
     k0 = torch.stack([pad(vol["kpts0"].float()), pad(stereo["kpts0"].float())])
@@ -492,7 +493,6 @@ def test_abstaining_pairs_fit_no_local_model_beyond_the_sample(monkeypatch):
     assert rest[1] > 0 and rest[3] > 0  # the stereo pair is judged in full
     alone = dg.depth_guided_filter(stereo["kpts0"], stereo["kpts1"], **kw)
     assert torch.equal(both.inliers[1, : stereo["kpts0"].shape[0]], alone.inliers)
-    assert vol["kpts0"].shape[0] > 2 * 256  # the sample is a part of the volume pair's candidates
 
 
 def test_seeded_fits_run_only_where_the_first_fit_leaves_seeds_unexplained(monkeypatch):

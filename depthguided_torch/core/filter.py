@@ -558,8 +558,9 @@ def _merge_local(first, rest, sample: torch.Tensor):
     numbers are its own: the same as one call on both). ``plain_err`` (fitted on the sample only)
     is ``inf`` outside it."""
     pick = lambda a, b: torch.where(sample[..., None] if a.ndim == 3 else sample, a, b)
+    merged = {f: pick(getattr(first, f), getattr(rest, f)) for f in first._fields if f != "plain_err"}
     plain = None if first.plain_err is None else torch.where(sample, first.plain_err, torch.full_like(first.plain_err, float("inf")))
-    return type(first)(*(pick(a, b) for a, b in zip(first[:6], rest[:6])), plain)
+    return type(first)(**merged, plain_err=plain)
 
 
 def _median_over(values: torch.Tensor, where: torch.Tensor) -> torch.Tensor:

@@ -311,11 +311,12 @@ def test_preemptive_scoring_drops_all_but_the_best_of_a_chunk():
     rows = torch.ones_like(mask)
     thr2 = torch.full((1,), 1.5**2, dtype=torch.float64)
     act = torch.zeros(1, dtype=torch.long)
-    Fc, count = epipolar._score_hypotheses(act, 0, n, 0, 64, 64, s, d, src, dst, rows, thr2, to_pixels, torch.float64)
+    features = epipolar._scoring_features(src, dst, rows)
+    Fc, count = epipolar._score_hypotheses(act, 0, n, 0, 64, 64, s, d, features, rows, thr2, to_pixels, torch.float64)
     assert count.shape == (1, 64) and int((count >= 0).sum()) == epipolar._PRESCORE_KEEP
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1)[..., None, None]
-    all_rows = epipolar._inlier_counts(Fp, src, dst, rows, thr2)
+    all_rows = (epipolar.sampson_distance_sq(Fp, src, dst) <= thr2).sum(-1)
     kept = count >= 0
     assert torch.equal(count[kept], all_rows[kept])
 

@@ -70,28 +70,6 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
     return num * num / den.clamp_min(1e-30)
 
 
-#: :func:`_sampson_many`'s weights: for each of the 5 linear forms (rows), which entry of the
-#: flattened ``F`` (9: zero) multiplies each of the 15 point features ``[h0, h1, h1 (x) h0]``
-_SAMPSON_FORMS = (
-    [0, 1, 2] + [9] * 12,  # (F h0)_0
-    [3, 4, 5] + [9] * 12,  # (F h0)_1
-    [9] * 3 + [0, 3, 6] + [9] * 9,  # (F^T h1)_0
-    [9] * 3 + [1, 4, 7] + [9] * 9,  # (F^T h1)_1
-    [9] * 6 + list(range(9)),  # h1^T F h0 = sum_ij F_ij h1_i h0_j
-)
-
-
-_FORMS_ON = {}
-
-
-def _sampson_forms(device) -> torch.Tensor:
-    """:data:`_SAMPSON_FORMS` as a long tensor on ``device`` (cached)."""
-    if device not in _FORMS_ON:
-        with torch.inference_mode(False):
-            _FORMS_ON[device] = torch.tensor(_SAMPSON_FORMS, device=device)
-    return _FORMS_ON[device]
-
-
 def _sampson_features(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """The 15 features ``[h0, h1, h1 (x) h0]`` of every match, ``(P, K, 15)``, in which the
     Sampson numerator and gradient terms are linear (see :func:`_sampson_many`)."""
@@ -103,20 +81,24 @@ def _sampson_features(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
 def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, features: Optional[torch.Tensor] = None) -> torch.Tensor:
     """:func:`sampson_distance_sq` of ``F (P, C, 3, 3)``: the Sampson numerator and the four
     gradient terms are linear in the 15 features ``[h0, h1, h1 (x) h0]`` of a match, so all
-    ``5 C`` forms come from one ``(5C, 15) @ (15, K)`` product per problem (a GEMM, instead of
-    ``C`` tiny ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries).
+    ``5 C`` forms come from three matrix products per problem (GEMMs, instead of ``C`` tiny
+    ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries): the rows of
+    ``F`` on ``h0`` and its columns on ``h1`` (3 features each) and ``F`` itself on ``h1 (x) h0``
+    (9); a third of the multiply-adds of one product of every form on all 15 features.
     ``features``: :func:`_sampson_features` of ``x0``, ``x1`` where the caller scores many
     models on the same matches (then ``x0``, ``x1`` are not read)."""
     P, C = F.shape[:2]
     X = _sampson_features(x0, x1) if features is None else features  # (P, K, 15)
     K = X.shape[1]
-    forms = _sampson_forms(F.device)
-    W = torch.cat([F.flatten(-2), F.new_zeros(P, C, 1)], -1).index_select(-1, forms.reshape(-1)).view(P, C, 5, 15)
-    Y = (W.transpose(1, 2).reshape(P, 5 * C, 15) @ X.transpose(-1, -2)).view(P, 5, C, K)
-    den = Y[:, 0] * Y[:, 0]
-    for i in (1, 2, 3):
-        den.addcmul_(Y[:, i], Y[:, i])
-    num = Y[:, 4]
+    Xt = X.transpose(-1, -2)  # (P, 15, K)
+    f = F.flatten(-2)  # (P, C, 9)
+    rows = f[..., :6].view(P, C, 2, 3).transpose(1, 2).reshape(P, 2 * C, 3)  # (F h0)_0, (F h0)_1
+    cols = torch.stack([f[..., 0::3], f[..., 1::3]], 1).reshape(P, 2 * C, 3)  # (F^T h1)_0, (F^T h1)_1
+    a = (rows @ Xt[:, 0:3]).view(P, 2, C, K)
+    b = (cols @ Xt[:, 3:6]).view(P, 2, C, K)
+    num = f @ Xt[:, 6:15]  # h1^T F h0 = sum_ij F_ij h1_i h0_j
+    den = a[:, 0] * a[:, 0]
+    den.addcmul_(a[:, 1], a[:, 1]).addcmul_(b[:, 0], b[:, 0]).addcmul_(b[:, 1], b[:, 1])
     return num * num / den.clamp_min_(1e-30)
 
 
@@ -253,20 +235,30 @@ _PRESCORE_KEEP = 4
 _ROUND1_REFITS = 3
 
 
-def _inlier_counts(Fp, src, dst, rows, thr2):
-    """Inlier counts ``(A, C)`` of pixel-space ``Fp (A, C, 3, 3)`` on ``src``/``dst (A, K, 2)``."""
-    err = sampson_distance_sq(Fp, src, dst)
-    return torch.count_nonzero((err <= thr2[:, None, None]) & rows[:, None], dim=-1)
+def _scoring_features(src, dst, rows):
+    """:func:`_sampson_features` ``(P, K, 15)`` of the pixel rows ``src``/``dst (P, K, 2)``, NaN
+    where ``rows`` is False: a NaN row's Sampson distance is NaN and counts as no model's inlier,
+    so that counting needs no row mask. Computed once per block; the search's scoring gathers them."""
+    X = _sampson_features(src, dst)
+    return torch.where(rows[..., None], X, torch.full((), float("nan"), dtype=X.dtype, device=X.device))
 
 
-def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed=False):
+def _inlier_counts(Fp, features, thr2):
+    """Inlier counts ``(A, C)`` of pixel-space ``Fp (A, C, 3, 3)`` on the rows of
+    ``features (A, K, 15)`` (:func:`_scoring_features`: NaN rows never count)."""
+    err = _sampson_many(Fp, None, None, features)
+    return torch.count_nonzero(err <= thr2[:, None, None], dim=-1)
+
+
+def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed=False):
     """Hypotheses ``done .. done + C - 1`` of the problems ``act`` (``C / chunk`` chunks of
     ``chunk`` from ``done``): normalised ``F (A, C, 3, 3)`` and their inlier counts ``(A, C)``
     (-1 for a non-finite model, and for the hypotheses that preemptive scoring drops: it keeps
     the best ``_PRESCORE_KEEP`` of every chunk). ``mixed``: the block (wider than
     ``2 * _PRESCORE_ROWS``) also holds problems of at most that many rows, which are scored on
-    all of them as alone (see :func:`_prescore_rows`)."""
-    A, K = len(act), src_c.shape[1]
+    all of them as alone (see :func:`_prescore_rows`). ``feat_c``: the block's
+    :func:`_scoring_features` of its compacted pixel rows (``rows`` real)."""
+    A, K = len(act), feat_c.shape[1]
     idx = _sample_indices(seed, n[act], done, C, m=8, salt=0x68E31DA4)
 
     def g(pts):
@@ -276,14 +268,15 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
     finite = torch.isfinite(Fc).all(-1).all(-1)
-    src_a, dst_a, rows_a, thr2_a = src_c[act], dst_c[act], rows[act], thr2[act]
+    feat_a, thr2_a = feat_c.index_select(0, act), thr2[act]
     if K <= 2 * _PRESCORE_ROWS or chunk <= _PRESCORE_KEEP:
-        count = _inlier_counts(Fp, src_a, dst_a, rows_a, thr2_a)
+        count = _inlier_counts(Fp, feat_a, thr2_a)
         return Fc, torch.where(finite, count, torch.full_like(count, -1))
     t = _PRESCORE_KEEP
-    sub, sub_rows = _prescore_rows(n[act], rows_a, mixed)
-    take = lambda x: x.gather(1, sub[..., None].expand(-1, -1, x.shape[-1]))
-    pre = _inlier_counts(Fp, take(src_a), take(dst_a), sub_rows, thr2_a)
+    sub, sub_rows = _prescore_rows(n[act], rows[act], mixed)
+    feat_sub = feat_a.gather(1, sub[..., None].expand(-1, -1, feat_a.shape[-1]))
+    feat_sub = torch.where(sub_rows[..., None], feat_sub, torch.full((), float("nan"), dtype=feat_sub.dtype, device=feat_sub.device))
+    pre = _inlier_counts(Fp, feat_sub, thr2_a)
     pre = torch.where(finite, pre, torch.full_like(pre, -1))
     nch = -(-C // chunk)
     pad = nch * chunk - C  # the last chunk may be short (max_iters): pads rank last and are dropped
@@ -292,7 +285,7 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, 
     top = (local + chunk * torch.arange(nch, device=act.device)[:, None]).reshape(A, nch * t)
     real = top < C
     top_c = top.clamp(max=C - 1)
-    count_t = _inlier_counts(Fp.gather(1, top_c[..., None, None].expand(-1, -1, 3, 3)), src_a, dst_a, rows_a, thr2_a)
+    count_t = _inlier_counts(Fp.gather(1, top_c[..., None, None].expand(-1, -1, 3, 3)), feat_a, thr2_a)
     count_t = torch.where(finite.gather(1, top_c) & real, count_t, torch.full_like(count_t, -1))
     count = torch.full((A, nch * chunk), -1, dtype=count_t.dtype, device=act.device).scatter(1, top, count_t)
     return Fc, count[:, :C]
@@ -324,14 +317,14 @@ def _scored_per_problem(C: int, K: int, chunk: int, mixed: bool = False) -> int:
     return C * _PRESCORE_ROWS * (2 if mixed else 1) + -(-C // chunk) * _PRESCORE_KEEP * K
 
 
-def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed=False):
+def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed=False):
     """:func:`_score_hypotheses` of the problems ``ids`` in slices of about ``_SCORE_ELEMENTS``
     (problem, hypothesis, row) scores on the CPU (cache-sized temporaries), ``_SCORE_ELEMENTS_DEVICE``
     elsewhere; every problem's numbers are its own either way."""
-    K = src_c.shape[1]
+    K = feat_c.shape[1]
     budget = _SCORE_ELEMENTS if ids.device.type == "cpu" else _SCORE_ELEMENTS_DEVICE
     step = max(1, budget // _scored_per_problem(C, K, chunk, mixed))
-    parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed)
+    parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed)
              for a in range(0, ids.numel(), step)]
     return parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
 
@@ -384,11 +377,12 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
     compact = lambda pts: pts.gather(1, order[..., None].expand(-1, -1, 2))
     sc, dc, src_c, dst_c = compact(s), compact(d), compact(src), compact(dst)
     rows = torch.arange(K, device=device)[None] < n[:, None]
+    feat_c = _scoring_features(src_c, dst_c, rows)
     thr2 = torch.full((P,), float(threshold) ** 2, dtype=dtype, device=device)
     to_pixels = lambda Fn, a: T1[a].transpose(-1, -2)[:, None] @ Fn @ T0[a][:, None]
     best_F = torch.zeros(P, 3, 3, dtype=torch.float64, device=device)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
-    score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, src_c, dst_c, rows, thr2, to_pixels, dtype, mixed)
+    score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed)
     bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
     everyone = torch.arange(P, device=device)
 

@@ -8,6 +8,9 @@ relative) and imported beside this one. Every call of the two is checked for equ
     git worktree add /tmp/old <commit> --detach
     python benchmarks/bench_ab.py --ref /tmp/old --repeats 12
 
+``--fundamentals 16x1300@1.2,1x1000@0.5`` adds ``fit_fundamentals`` alone on batches of stereo
+pairs (P pairs of N matches at a keypoint noise), checked for the same inliers and models.
+
 ``--verify-images N`` adds ``verify_colmap_database`` on a pycolmap-generated scene of N images
 (2D mode and exact depth; needs the ``[sfm]`` extra), each call on a fresh copy of its database,
 checked for the same kept matches.
@@ -80,6 +83,26 @@ def _verify_cases(images: int, noise: float = 0.7):
             f"{label} depth": lambda m: verify(m, lambda name, kpts, wh: depth[name])}
 
 
+def _fundamental_cases(spec: str):
+    """``fit_fundamentals`` alone (at 2 px, the 2D mode's gate) on batches of ``PxN@NOISE`` stereo
+    pairs (``16x1300@1.2``: a verify batch's shape at 1.2 px), 45 % outliers; each returns the
+    inlier masks and the models."""
+    cases = {}
+    for item in (v for v in spec.split(",") if v):
+        shape, noise = item.split("@")
+        P, N = (int(v) for v in shape.split("x"))
+        ps = [stereo_pair(N, outliers=0.45, seed=10 + i, noise=float(noise)) for i in range(P)]
+        k0 = torch.stack([torch.from_numpy(p["kpts0"]) for p in ps]).float()
+        k1 = torch.stack([torch.from_numpy(p["kpts1"]) for p in ps]).float()
+
+        def fit(m, k0=k0, k1=k1):
+            r = importlib.import_module(m.__name__ + ".core.epipolar").fit_fundamentals(k0, k1, threshold=2.0, seed=0)
+            return [r.inliers, r.F]
+
+        cases[f"fit_fundamentals {item} px"] = fit
+    return cases
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ref", required=True, help="a checkout of the older commit")
@@ -87,6 +110,7 @@ def main(argv=None):
     ap.add_argument("--ragged", type=int, default=32, help="pairs of 100-2000 matches in one call and one call each (0: none)")
     ap.add_argument("--verify-images", type=int, default=0, help="a pycolmap scene of this many images for verify (0: none)")
     ap.add_argument("--verify-noise", type=float, nargs="+", default=[0.7], help="keypoint noise (px) of the verify scenes, one scene each")
+    ap.add_argument("--fundamentals", default="", help="fit_fundamentals alone on PxN@NOISE batches, comma-separated (e.g. 16x1300@1.2)")
     ap.add_argument("--repeats", type=int, default=12)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_ab.json"))
@@ -108,6 +132,7 @@ def main(argv=None):
         cases[f"ragged-{args.ragged} each"] = lambda m: [m.depth_guided_filter(
             a, b, point_depth0=x, point_depth1=y, strategy="epipolar_local", method="magsac++", seed=0).inliers for a, b, x, y in per]
 
+    cases.update(_fundamental_cases(args.fundamentals))
     if args.verify_images:
         for noise in args.verify_noise:
             cases.update(_verify_cases(args.verify_images, noise))

@@ -321,6 +321,71 @@ def test_preemptive_scoring_drops_all_but_the_best_of_a_chunk():
     assert torch.equal(count[kept], all_rows[kept])
 
 
+def _planned_chunks(monkeypatch):
+    """The chunks round 2 of ``fit_fundamentals`` plans, per call (a list the fits append to)."""
+    from depthguided_torch.core import epipolar
+
+    planned, real = [], epipolar._plan_round
+    monkeypatch.setattr(epipolar, "_plan_round", lambda need, device: planned.append(sum(need)) or real(need, device))
+    return planned
+
+
+def test_noise_aware_bound_stops_a_noisy_search_earlier_and_leaves_a_quiet_one_alone(monkeypatch):
+    """``bound_sigmas``: at 1.2 px of keypoint noise a 2 px threshold undercounts the inliers, and
+    the bound from the count at the pair's noise-adaptive gate plans fewer hypotheses while the
+    models explain the true matches as well; at 0.2 px the gate is the threshold: the same models, bit for bit."""
+    from depthguided_torch.core.epipolar import sampson_distance_sq
+
+    planned = _planned_chunks(monkeypatch)
+    noisy = [stereo_pair(1000, outliers=0.45, seed=s, noise=1.2) for s in (11, 12, 13)]
+    k0, k1 = torch.stack([p["kpts0"] for p in noisy]).float(), torch.stack([p["kpts1"] for p in noisy]).float()
+    truth = torch.stack([torch.as_tensor(p["truth"]) for p in noisy]).bool()
+    full = fit_fundamentals(k0, k1, threshold=2.0, seed=0)
+    short = fit_fundamentals(k0, k1, threshold=2.0, seed=0, bound_sigmas=3.0)
+    assert full.success.all() and short.success.all()
+    assert planned[1] <= 0.75 * planned[0], planned  # 93 -> 61 chunks when written
+    # the shorter search's models explain the true matches about as well (within 3 px)
+    held = [((sampson_distance_sq(f.F.double(), k0.double(), k1.double()) <= 9.0) & truth).sum(-1) for f in (full, short)]
+    assert (held[1] >= 0.97 * held[0]).all(), held
+    quiet = [stereo_pair(1000, outliers=0.45, seed=s, noise=0.2) for s in (11, 12)]
+    q0, q1 = torch.stack([p["kpts0"] for p in quiet]).float(), torch.stack([p["kpts1"] for p in quiet]).float()
+    a, b = fit_fundamentals(q0, q1, threshold=2.0, seed=0), fit_fundamentals(q0, q1, threshold=2.0, seed=0, bound_sigmas=3.0)
+    assert torch.equal(a.F, b.F) and torch.equal(a.inliers, b.inliers)
+    with pytest.raises(ValueError, match="bound_sigmas"):
+        fit_fundamentals(q0, q1, bound_sigmas=-1.0)
+
+
+def test_search_noise_bound_is_off_in_the_filter_and_on_in_verify(monkeypatch):
+    """The filter's option reaches both fundamental-matrix fits as the gate's ``noise_sigmas``
+    (3 in the 2D mode, as set with depth); off (the filter's default) the bound is at the fixed
+    gate; verify turns it on unless ``filter_conf`` says otherwise; it must be a bool."""
+    from depthguided_torch.core import epipolar
+    from depthguided_torch.sfm.verify import PairInput, verify_pairs
+
+    seen = []
+    real = epipolar.fit_fundamentals
+    monkeypatch.setattr(epipolar, "fit_fundamentals", lambda *a, **k: seen.append(k["bound_sigmas"]) or real(*a, **k))
+    p = stereo_pair(300, seed=5)
+    dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", seed=0, seed_cover=2.0)
+    assert seen == [0.0, 0.0]
+    seen.clear()
+    dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", seed=0, seed_cover=2.0, search_noise_bound=True)
+    assert seen == [3.0, 3.0]  # the 2D mode's noise_sigmas
+    seen.clear()
+    dg.depth_guided_filter(p["kpts0"], p["kpts1"], point_depth0=p["depth0"], point_depth1=p["depth1"], strategy="epipolar_local",
+                           seed=0, search_noise_bound=True, noise_sigmas=2.5)
+    assert seen and set(seen) == {2.5}
+    pair = PairInput(p["kpts0"].numpy(), p["kpts1"].numpy(), np.stack([np.arange(300)] * 2, 1))
+    seen.clear()
+    verify_pairs([pair], device="cpu")
+    assert seen and set(seen) == {3.0}
+    seen.clear()
+    verify_pairs([pair], device="cpu", filter_conf={"search_noise_bound": False})
+    assert seen and set(seen) == {0.0}
+    with pytest.raises(ValueError, match="search_noise_bound"):
+        dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", search_noise_bound=1)
+
+
 def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     """The global homography of epipolar_local runs at most ``plane_iters`` hypotheses (it
     serves the planar test; default: ``max_iters``); ``max_iters`` still bounds the fundamental

@@ -7,7 +7,7 @@ import torch
 from scenes import volume_scene
 
 import depthguided_torch as dg
-from depthguided_torch.core.filter import _noise_adaptive_gate
+from depthguided_torch.core.noise import noise_adaptive_gate
 from depthguided_torch.evaluation.metrics import pair_metrics
 
 
@@ -54,15 +54,15 @@ def test_noise_estimate_recovers_sigma_and_respects_floor_and_cap():
         rows.append(torch.cat([inl, out]))
     d2 = torch.stack(rows).double().square()
     valid = torch.ones_like(d2, dtype=torch.bool)
-    gate, est = _noise_adaptive_gate(d2, valid, 1.5, 3.0, 3.5)
+    gate, est = noise_adaptive_gate(d2, valid, 1.5, 3.0, 3.5)
     assert torch.allclose(est[:, 0], torch.tensor([0.3, 0.7, 1.2], dtype=torch.float64), rtol=0.05)  # measured: 0.301, 0.692, 1.202
     assert gate[0, 0] == 1.5  # the floor holds at low noise
     assert torch.allclose(gate[1:, 0], 3.5 * est[1:, 0])
-    huge, _ = _noise_adaptive_gate((5.0 * torch.randn(1, 2000, generator=g)).double().square(), torch.ones(1, 2000, dtype=torch.bool), 1.5, 3.0, 3.5)
+    huge, _ = noise_adaptive_gate((5.0 * torch.randn(1, 2000, generator=g)).double().square(), torch.ones(1, 2000, dtype=torch.bool), 1.5, 3.0, 3.5)
     assert huge[0, 0] == pytest.approx(4.5)  # at most 1.5 x the threshold, as COLMAP's 4 px
-    fixed, zero = _noise_adaptive_gate(d2, valid, 1.5, 3.0, 0.0)
+    fixed, zero = noise_adaptive_gate(d2, valid, 1.5, 3.0, 0.0)
     assert torch.all(fixed == 1.5) and torch.all(zero == 0)
-    empty, _ = _noise_adaptive_gate(d2, torch.zeros_like(valid), 1.5, 3.0, 3.5)
+    empty, _ = noise_adaptive_gate(d2, torch.zeros_like(valid), 1.5, 3.0, 3.5)
     assert torch.all(empty >= 1.5) and torch.all(torch.isfinite(empty))
 
 

@@ -30,6 +30,7 @@ import torch
 
 from .check import InvalidInputError, check_positive, describe
 from .geometry import apply_transform, normalization_transform
+from .noise import noise_adaptive_gate
 from .robust import _iteration_bound, _resolve_seed, _sample_indices
 
 __all__ = ["FundamentalFit", "fit_fundamentals", "sampson_distance_sq"]
@@ -155,6 +156,7 @@ def fit_fundamentals(
     max_iters: int = 2000,
     seed: Union[None, int, torch.Generator] = None,
     chunk: int = 64,
+    bound_sigmas: float = 0.0,
 ) -> FundamentalFit:
     """Robust fundamental matrices of ``P`` problems ``(P, K, 2)`` at once (see module doc).
 
@@ -162,16 +164,27 @@ def fit_fundamentals(
     fail (``success=False``, zero ``F``, no inliers). Problems of very different sizes are fitted
     in blocks of similar size on their compacted real rows (a ragged batch is not padded to its
     largest problem); a problem's result does not depend on the rest of the batch.
+
+    ``bound_sigmas``: 0 (default) bounds the search by the inliers within ``threshold``. Above 0,
+    round 2's iteration bound counts round 1's model's inliers within the problem's
+    noise-adaptive gate instead (:func:`~depthguided_torch.core.noise.noise_adaptive_gate`:
+    ``bound_sigmas`` times the keypoint noise estimated from that model's Sampson distances, at
+    least ``threshold``, at most 2.25 ``threshold``); models are still scored at ``threshold``.
+    A threshold that is tight for the keypoints' noise undercounts the inliers, and the bound
+    grows with the inverse 8th power of their share (at 1.2 px of noise and a 2 px threshold
+    several times the hypotheses an all-inlier sample needs). Where the noise is low the gate
+    is ``threshold``: the same models as with 0.
     """
     if not isinstance(src, torch.Tensor) or src.ndim != 3 or src.shape[-1] != 2 or src.shape != getattr(dst, "shape", None):
         raise InvalidInputError(f"src and dst must be tensors of the same shape (P, K, 2), got {describe(src)} and {describe(dst)}")
     check_positive("threshold", threshold)
+    check_positive("bound_sigmas", bound_sigmas, allow_zero=True)
     seed = _resolve_seed(seed)
     P, K, _ = src.shape
     device = src.device
     dtype = torch.float64 if src.dtype == torch.float64 else torch.float32
     mask = torch.ones(P, K, dtype=torch.bool, device=device) if mask is None else mask
-    kw = dict(threshold=threshold, confidence=confidence, max_iters=max_iters, seed=seed, chunk=chunk)
+    kw = dict(threshold=threshold, confidence=confidence, max_iters=max_iters, seed=seed, chunk=chunk, bound_sigmas=bound_sigmas)
     n_cpu = mask.sum(-1).cpu()  # one host sync: the block plan
     blocks = _plan_blocks(n_cpu)
     if len(blocks) == 1 and len(blocks[0][0]) == P and blocks[0][1] == K:
@@ -363,7 +376,7 @@ def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of):
     return final, torch.where(improved[:, None, None], F_new, best_F)
 
 
-def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk, mixed=False) -> FundamentalFit:
+def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk, bound_sigmas=0.0, mixed=False) -> FundamentalFit:
     P, K, _ = src.shape
     device = src.device
     dtype = torch.float64 if src.dtype == torch.float64 else torch.float32
@@ -413,8 +426,15 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
             if step + 1 < _ROUND1_REFITS:  # the next refit's inliers
                 inl = torch.where(better[:, None], inl_lo, inl)
         # round 2: the chunks a problem may still need (its bound only shrinks as its best
-        # model improves), planned from one host read
-        need = torch.ceil((bound_of(best, n) - done).clamp_min(0) / chunk).long()
+        # model improves), planned from one host read; with bound_sigmas, from the count of
+        # round 1's model's inliers at the problem's noise-adaptive gate
+        bound_count = best
+        if bound_sigmas:
+            err = sampson_distance_sq(pix(best_F.to(dtype)), src, dst).double()
+            gate, _ = noise_adaptive_gate(err, mask, float(threshold), 1.5 * float(threshold), float(bound_sigmas))
+            wide = ((err <= gate.square()) & mask).sum(-1)
+            bound_count = torch.where(best >= 8, torch.maximum(best, wide), best)
+        need = torch.ceil((bound_of(bound_count, n) - done).clamp_min(0) / chunk).long()
         groups = _plan_round(need.tolist(), device) if done < max_iters else []
         for ids, chunks in groups:
             Fc, count = score(ids, done, min(chunks * chunk, max_iters - done))

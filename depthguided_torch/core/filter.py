@@ -30,6 +30,7 @@ from torch import nn
 from .check import InvalidInputError, check_choice, check_positive, describe
 from .clustering import ClusterPack, dbscan_labels, pack_clusters
 from .lifting import as_depth_batch, depth_range_of_maps, lift_points, normalize_depth, sample_depth
+from .noise import median_over, noise_adaptive_gate
 from .robust import METHODS, fit_homographies
 
 __all__ = ["STRATEGIES", "FilterResult", "DepthGuidedFilter", "depth_guided_filter", "default_conf"]
@@ -69,6 +70,7 @@ default_conf = {
     "seed_shared": 2,  # shared neighbours that make a seed
     "seed_cover": 0.9,  # the seeded global fits run only for pairs whose all-matches fundamental matrix explains less than this share of the seeds within the pair's noise-adaptive gate (see noise_sigmas; the seeded search samples and scores the seeds only: it would find that model again); above 1: every pair
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
+    "search_noise_bound": False,  # the fundamental matrix's search stops by its first model's inliers within the pair's noise-adaptive gate (noise_sigmas) instead of within f_threshold, which noisy keypoints undercount (core.epipolar.fit_fundamentals' bound_sigmas; models are still scored at f_threshold): fewer hypotheses where keypoints are noisy (verify at 1.2 px 0.79x the time) at a small cost in recall at 1.5 px of noise and more (about 1 point at 2-3 px); verify turns it on
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
     "plane_share": 0.5,  # the global homography's search stops once a plane explaining this share of the fundamental matrix's inliers would have been found (with confidence); a plane explaining less makes no pair planar (planar_ratio, COLMAP's 0.8 for PLANAR); 0 = search up to plane_iters
@@ -179,6 +181,8 @@ def _check_conf(conf: dict) -> dict:
     pr = conf["planar_ratio"]
     if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1):
         raise InvalidInputError(f"planar_ratio must be None or a number in (0, 1], got {pr!r}")
+    if not isinstance(conf["search_noise_bound"], bool):
+        raise InvalidInputError(f"search_noise_bound must be a bool, got {describe(conf['search_noise_bound'])}")
     if not isinstance(conf["return_clusters"], bool):
         raise InvalidInputError(f"return_clusters must be a bool, got {describe(conf['return_clusters'])}")
     if not isinstance(conf["local"], bool):
@@ -507,33 +511,6 @@ def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, 
     return FundamentalFit(F, inl, inl.sum(-1), success), err2, share
 
 
-def _noise_adaptive_gate(dist_sq: torch.Tensor, valid: torch.Tensor, floor: float, start: float,
-                         sigmas: float) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Per pair, the epipolar gate in px and the noise estimate, both ``(B, 1)``: the gate is at
-    least ``floor`` and ``sigmas`` times the pair's keypoint noise, estimated from the Sampson
-    distances of its matches.
-
-    Under isotropic keypoint noise sigma (both images), a true match's Sampson distance is
-    about ``|N(0, sigma^2)|``; the estimate is the MAD scale (1.4826 x median) of the distances
-    inside a band that starts at ``start`` px and then narrows to 3.5 estimated sigmas
-    (outliers fall in a narrow band around the epipolar lines rarely). The gate grows to at
-    most ``1.5 * start`` (COLMAP's default ``max_error`` is 4 px). ``sigmas = 0``: fixed.
-    """
-    n = dist_sq.shape[0]
-    gate = torch.full((n, 1), float(floor), dtype=torch.float64, device=dist_sq.device)
-    if sigmas == 0 or dist_sq.shape[-1] == 0:
-        return gate, torch.zeros_like(gate)
-    d = dist_sq.double().clamp_min(0).sqrt()
-    band = torch.full((n, 1), float(start), dtype=torch.float64, device=dist_sq.device)
-    sigma = band / 3.5
-    for _ in range(3):
-        med = _median_over(d, valid & (d < band))[:, None]
-        sigma = torch.where(torch.isfinite(med), 1.4826 * med, sigma)
-        band = (3.5 * sigma).clamp(min=floor / 3.0, max=3.0 * start)
-    sigma = sigma.clamp(max=1.5 * start / sigmas)
-    return torch.maximum(gate, sigmas * sigma), sigma
-
-
 #: candidates per problem at most on which "is depth sharp?" compares the plain affine model
 #: with the depth model: the pair's median ratio needs a sample, not every match (pairs with
 #: fewer candidates use all of them). 256 (session 14; was 2048): the ragged benchmark batch in
@@ -561,13 +538,6 @@ def _merge_local(first, rest, sample: torch.Tensor):
     merged = {f: pick(getattr(first, f), getattr(rest, f)) for f in first._fields if f != "plain_err"}
     plain = None if first.plain_err is None else torch.where(sample, first.plain_err, torch.full_like(first.plain_err, float("inf")))
     return type(first)(**merged, plain_err=plain)
-
-
-def _median_over(values: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
-    """Per row of ``(B, N)`` values, the median over ``where`` (NaN for an empty row)."""
-    if values.shape[-1] == 0:
-        return values.new_full(values.shape[:-1], float("nan"))
-    return torch.where(where, values, torch.full_like(values, float("nan"))).nanmedian(-1).values
 
 
 def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1, point_depth0, point_depth1, t_start) -> FilterResult:
@@ -671,15 +641,16 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     seeds = mask & (shared >= conf["seed_shared"])
     seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
-    f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"]}
-    epi_all = fit_fundamentals(kpts0, kpts1, mask, **f_kw)
     sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
+    f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"],
+            "bound_sigmas": sigmas if conf["search_noise_bound"] else 0.0}
+    epi_all = fit_fundamentals(kpts0, kpts1, mask, **f_kw)
     # the seeded fits only where the all-matches model leaves seeds unexplained at the pair's
     # noise-adaptive gate (see seed_cover); elsewhere the seeded half copies the all-matches
     # fits (ties go to them: the same result)
     err_all = sampson_distance_sq(epi_all.F.double(), kpts0.double(), kpts1.double())
     ok_all = mask & epi_all.success[:, None]
-    gate_all, _ = _noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
+    gate_all, _ = noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
     explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)  # the fit's own inliers: at low noise exactly as before
     cover = (explained & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
     reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
@@ -725,7 +696,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
     seeded_h = _best_of_two(h_inl2, B)[:, None]
     h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
-    gate, sigma = _noise_adaptive_gate(f_err, f_ok, f_thr, thr, sigmas)  # (B, 1) px
+    gate, sigma = noise_adaptive_gate(f_err, f_ok, f_thr, thr, sigmas)  # (B, 1) px
     # the local tolerance follows the noise too: a true match misses its neighbours' prediction
     # by the noise of its own keypoints and theirs (about sqrt(2) sigma per axis)
     tol = torch.maximum(torch.full_like(gate, tol), 1.5 * sigmas * sigma)
@@ -772,7 +743,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # match: the local check abstains there and the epipolar gate decides, so the other
     # candidates' local fits are needed only in coherent pairs
     best_err = torch.minimum(*[torch.where(r.enough, r.err, torch.full_like(r.err, float("inf"))) for r in first])
-    coherent = ~(_median_over(best_err, sample)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
+    coherent = ~(median_over(best_err, sample)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
     rest = fit_local(cand2 & ~sample2 & coherent.repeat(2, 1), False)
     local = [_merge_local(a, b, sample) for a, b in zip(first, rest)]
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
@@ -781,7 +752,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # neighbourhood radius: isolated true matches survive, decisive outliers do not.
     slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
     if with_depth:
-        gain = torch.stack([_median_over(r.plain_err, sample) / _median_over(r.err, sample).clamp_min(1e-9)
+        gain = torch.stack([median_over(r.plain_err, sample) / median_over(r.err, sample).clamp_min(1e-9)
                             for r in local]).mean(0)  # plain affine maps on the same neighbourhoods
         blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
         slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]

@@ -9,6 +9,15 @@ in one call (pairs with depth and pairs without in two calls), and the models of
 taken or fitted in one batched call each. The drivers (:mod:`.drivers`) and the Ray actors of
 a scaled-out run call it on their own batches.
 
+The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but one:
+``search_noise_bound=True`` (:data:`VERIFY_FILTER_DEFAULTS`; ``filter_conf`` may set it back), so
+that the fundamental matrix's search stops by the inliers within the pair's noise-adaptive gate
+rather than within its fixed one, which noisy keypoints undercount (2 px in the 2D mode: at 1.2 px
+of noise round 2 planned 655 chunks of hypotheses on a 12-image scene, 332 with it). On pycolmap's
+scenes at 1.2 px verification takes 0.79x the time with it, recall 0.9950 against 0.9955 and the
+same precision; at 0.3 and 0.7 px the same matches (docs/performance.md, session 21). The filter
+keeps the longer search by default: at 2-3 px of noise it keeps about one point more recall.
+
 How the two-view geometry is decided, mirroring COLMAP's estimator
 (``EstimateUncalibratedTwoViewGeometry`` / ``EstimateCalibratedTwoViewGeometry`` in
 ``colmap/estimators/two_view_geometry.cc``) on the filter's kept matches:
@@ -55,6 +64,9 @@ from ..core.geometry import cross_matrix
 from .errors import BadMatchesError, SfmInputError
 
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
+
+#: the filter options :func:`verify_pairs` sets where ``filter_conf`` does not (see the module doc)
+VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True}
 
 #: the two-view configurations :func:`verify_pairs` reports (names of ``pycolmap.TwoViewGeometryConfiguration``)
 CONFIGS = ("DEGENERATE", "CALIBRATED", "UNCALIBRATED", "PLANAR_OR_PANORAMIC")
@@ -363,7 +375,8 @@ def verify_pairs(
         device: where the filter runs (None: CUDA when available, else the CPU).
         min_num_inliers: fewer kept matches make the pair ``DEGENERATE`` (COLMAP's default 15).
         min_E_F_inlier_ratio, max_H_inlier_ratio: COLMAP's configuration rules (defaults as COLMAP's).
-        filter_conf: further filter options (unknown ones are errors).
+        filter_conf: further filter options (unknown ones are errors); :data:`VERIFY_FILTER_DEFAULTS`
+            where it does not set them.
 
     Returns:
         one :class:`PairVerification` per pair, in order.
@@ -374,7 +387,7 @@ def verify_pairs(
     """
     from ..core.check import check_positive
 
-    conf = dict(filter_conf or {})
+    conf = {**VERIFY_FILTER_DEFAULTS, **(filter_conf or {})}
     for key in ("strategy", "method", "threshold", "seed"):
         if key in conf:
             raise SfmInputError(f"filter_conf must not hold {key!r}: pass it as the argument {key}=")

@@ -8,7 +8,11 @@ import torch
 
 import depthguided_torch as dg
 from depthguided_torch.cli import main
-from depthguided_torch.evaluation.datasets import disparity_labels, disparity_to_depth, load_motorcycle
+from depthguided_torch.evaluation.datasets import (
+    disparity_labels,
+    disparity_to_depth,
+    load_motorcycle,
+)
 from depthguided_torch.evaluation.metrics import pair_metrics
 from depthguided_torch.matching.images import image_to_tensor
 

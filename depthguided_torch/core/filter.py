@@ -29,7 +29,13 @@ from torch import nn
 
 from .check import InvalidInputError, check_choice, check_positive, describe
 from .clustering import ClusterPack, dbscan_labels, pack_clusters
-from .lifting import as_depth_batch, depth_range_of_maps, lift_points, normalize_depth, sample_depth
+from .lifting import (
+    as_depth_batch,
+    depth_range_of_maps,
+    lift_points,
+    normalize_depth,
+    sample_depth,
+)
 from .noise import median_over, noise_adaptive_gate
 from .robust import METHODS, fit_homographies
 

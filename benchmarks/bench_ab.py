@@ -72,7 +72,7 @@ def _verify_cases(images: int, noise: float = 0.7):
         path = os.path.join(folder, f"{next(copies)}.db")
         shutil.copy(base, path)
         m.verify_colmap_database(path, strategy="epipolar_local", method="magsac++", threshold=3.0, batch_size=16,
-                                 progress=False, point_depth=point_depth)
+                                 progress=False, point_depth=point_depth, processes=1)  # in this process: paired timing
         with pycolmap.Database.open(path) as db:
             ids, geometries = db.read_two_view_geometries()
         os.remove(path)

@@ -1,5 +1,6 @@
-"""Verification in a pool of CPU processes (``processes > 1``): the in-process run's results, bit
-for bit, in both driver modes; errors in a worker reach the caller; the options' rules."""
+"""Verification in a pool of CPU processes (``processes > 1``, and the default ``processes=None``
+where it makes one): the in-process run's results, bit for bit, in both driver modes; errors in
+a worker reach the caller; the options' rules."""
 
 import os
 from concurrent.futures.process import BrokenProcessPool
@@ -16,7 +17,7 @@ from test_sfm_hloc import _group, _hloc_files, _keys
 import depthguided_torch as dg
 from depthguided_torch.cli import main as cli_main
 from depthguided_torch.sfm.errors import BadMatchesError, SfmInputError
-from depthguided_torch.sfm.processes import processes_device, verified_batches
+from depthguided_torch.sfm.processes import auto_processes, processes_device, verified_batches
 from depthguided_torch.sfm.verify import PairInput
 
 OPTS = {"progress": False, "batch_size": 3}
@@ -38,7 +39,7 @@ def test_database_verified_in_processes_equals_the_in_process_run(tmp_path):
     one, two = tmp_path / "one.db", tmp_path / "two.db"
     synthetic_database(one, images=5, points=150)
     two.write_bytes(one.read_bytes())
-    s1 = dg.verify_colmap_database(one, device="cpu", **OPTS)
+    s1 = dg.verify_colmap_database(one, device="cpu", processes=1, **OPTS)
     s2 = dg.verify_colmap_database(two, processes=2, **OPTS)  # device None: the CPU with processes > 1
     assert (s2.pairs, s2.verified, s2.skipped) == (s1.pairs, s1.verified, s1.skipped) == (10, 10, 0)
     assert s2.configs == s1.configs
@@ -52,7 +53,7 @@ def test_database_verified_in_processes_equals_the_in_process_run(tmp_path):
 def test_hloc_verified_in_processes_equals_the_in_process_run(tmp_path):
     features, matches, pairs, *_ = _hloc_files(tmp_path, images=4, points=100)
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
-    dg.verify_hloc(features, matches, pairs, one, device="cpu", **OPTS)
+    dg.verify_hloc(features, matches, pairs, one, device="cpu", processes=1, **OPTS)
     dg.verify_hloc(features, matches, pairs, two, device="cpu", processes=2, **OPTS)
     assert _keys(one) == _keys(two) and _keys(one)
     for key in _keys(one):
@@ -110,6 +111,41 @@ def test_a_dead_worker_stops_the_run_with_an_error(monkeypatch):
         list(verified_batches(batches, lambda b: b, device="cpu", processes=2, seed=0))
 
 
+def test_the_default_verifies_in_one_worker_per_torch_thread_on_the_cpu(monkeypatch, tmp_path):
+    """processes=None: a pool of min(torch threads, batches) forked workers on the CPU (Linux),
+    with the in-process run's results; 1 where workers would be spawned or for one batch."""
+    from depthguided_torch.sfm import drivers, processes
+
+    monkeypatch.setattr(processes.torch, "get_num_threads", lambda: 3)
+    assert auto_processes(2, "cpu", 10) == 2  # given: as given
+    assert auto_processes(None, "cpu", 1) == 1  # one batch: no pool
+    if processes.start_method() == "fork":
+        assert auto_processes(None, "cpu", 10) == 3  # one per torch thread
+        assert auto_processes(None, "cpu", 2) == 2  # at most one per batch
+        assert auto_processes(None, None, 10) == (1 if processes.torch.cuda.is_available() else 3)
+    monkeypatch.setattr(processes, "start_method", lambda: "spawn")
+    assert auto_processes(None, "cpu", 10) == 1  # spawned workers re-import torch: not by default
+    monkeypatch.undo()
+    if processes.start_method() != "fork":
+        return
+    monkeypatch.setattr(processes.torch, "get_num_threads", lambda: 2)
+    used = []
+    original = drivers.verified_batches
+
+    def recording(*args, processes, **kwargs):
+        used.append(processes)
+        return original(*args, processes=processes, **kwargs)
+
+    monkeypatch.setattr(drivers, "verified_batches", recording)
+    one, two = tmp_path / "one.db", tmp_path / "two.db"
+    synthetic_database(one, images=4, points=100)  # 6 pairs: 2 batches of 3
+    two.write_bytes(one.read_bytes())
+    dg.verify_colmap_database(one, device="cpu", processes=1, **OPTS)
+    dg.verify_colmap_database(two, device="cpu", **OPTS)
+    assert used == [1, 2]
+    _same_geometries(one, two)
+
+
 def test_processes_rules():
     assert processes_device(2, None).type == "cpu"
     assert processes_device(3, "cpu").type == "cpu"
@@ -126,6 +162,7 @@ def test_processes_rules():
 
 @pytest.mark.parametrize("args, message", [
     (["verify", "x.db", "--processes", "0"], "--processes must be at least 1"),
+    (["verify", "x.db", "--processes", "two"], "--processes must be 'auto' or a whole number, got 'two'"),
     (["verify", "--features", "f.h5", "--matches", "m.h5", "--pairs", "p.txt", "--out", "o.h5", "--processes", "2", "--ray"],
      "--processes runs a local pool"),
 ])

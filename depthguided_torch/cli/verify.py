@@ -19,8 +19,9 @@ def add_sfm_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth-family", default="auto", help="depth-anything-v2, midas, depth-pro or auto")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--batch-size", type=int, default=16, help="pairs per batch")
-    p.add_argument("--processes", type=int, default=1,
-                   help="CPU processes verifying batches side by side, one per core (default 1; more than 1 runs on the CPU)")
+    p.add_argument("--processes", default="auto",
+                   help="CPU processes verifying batches side by side (default auto: one per torch thread when verifying "
+                        "on the CPU on Linux, else 1; more than 1 runs on the CPU)")
     p.add_argument("--min-num-inliers", type=int, default=15, help="fewer kept matches make a pair DEGENERATE")
     p.add_argument("--overwrite", action="store_true", help="re-verify pairs verified before (default: keep them)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -34,8 +35,7 @@ def sfm_options_from_args(args) -> dict:
         raise CLIError("give --depth-dir or --depth-model, not both")
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be at least 1, got {args.batch_size}")
-    if args.processes < 1:
-        raise CLIError(f"--processes must be at least 1, got {args.processes}")
+    processes = None if args.processes == "auto" else _processes_count(args.processes)
     if args.min_num_inliers < 0:
         raise CLIError(f"--min-num-inliers must be at least 0, got {args.min_num_inliers}")
     filter_conf = {"depth_range": args.depth_range, "min_samples": args.min_samples, "local": args.local}
@@ -43,8 +43,18 @@ def sfm_options_from_args(args) -> dict:
         filter_conf["eps"] = args.eps
     return {"depth_dir": args.depth_dir, "depth_model": args.depth_model, "depth_family": args.depth_family,
                 "strategy": args.strategy, "method": args.method, "threshold": args.threshold, "device": args.device,
-                "batch_size": args.batch_size, "processes": args.processes, "min_num_inliers": args.min_num_inliers,
+                "batch_size": args.batch_size, "processes": processes, "min_num_inliers": args.min_num_inliers,
                 "overwrite": args.overwrite, "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
+
+
+def _processes_count(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise CLIError(f"--processes must be 'auto' or a whole number, got {value!r}") from None
+    if n < 1:
+        raise CLIError(f"--processes must be at least 1, got {value}")
+    return n
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -74,7 +84,7 @@ def run(args) -> int:
     if args.depth_model is not None and args.image_dir is None:
         raise CLIError("--depth-model needs --image-dir (the folder of the images it runs on)")
     on_ray = wants_ray(args)
-    if on_ray and args.processes != 1:
+    if on_ray and options["processes"] not in (None, 1):
         raise CLIError("--processes runs a local pool; on Ray, --workers sets how many verify side by side")
     if on_ray and args.database is not None:
         raise CLIError("--ray and --ray-address run hloc mode (--features/--matches/--pairs/--out); "

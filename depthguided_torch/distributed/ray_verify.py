@@ -158,7 +158,7 @@ def verify_hloc_on_ray(
     from ..sfm.errors import SfmInputError
 
     opts = VerifyOptions.parse(options, "verify_hloc_on_ray", progress=False)
-    if opts.processes != 1:
+    if opts.processes not in (None, 1):
         raise SfmInputError(f"processes={opts.processes}: on Ray the workers (workers=) verify side by side, each in its own process")
     t0 = time.perf_counter()
     if address is not None:  # an unreachable cluster is reported before the inputs are read

@@ -1,7 +1,7 @@
 """The two verification drivers: a COLMAP database in place, and hloc match files to a new file.
 
 Both read the pairs, verify them in batches with :func:`.verify.verify_pairs` (on the device, or
-in a pool of CPU processes with ``processes > 1``: :mod:`.processes`), and write the results;
+in a pool of CPU processes, the default on the CPU: :mod:`.processes`), and write the results;
 both resume: work already done is kept unless ``overwrite=True``.
 
 - :func:`verify_colmap_database` writes one ``pycolmap.TwoViewGeometry`` per pair. Pairs that
@@ -24,9 +24,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import MissingKeypointsError, MissingMatchesError, SfmInputError, UnknownImageError
+from .errors import (
+    MissingKeypointsError,
+    MissingMatchesError,
+    SfmInputError,
+    UnknownImageError,
+)
 from .options import VerifyOptions, check_depth_choice
-from .processes import processes_device, verified_batches
+from .processes import auto_processes, processes_device, verified_batches
 from .verify import CONFIGS, PairInput, resolve_device
 
 __all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "progress_bar",
@@ -237,8 +242,9 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             (width, height)) -> (N,)`` depth per keypoint), ``depth_family``; the filter's
             ``strategy`` (``"epipolar_local"``), ``method`` (``"magsac++"``), ``threshold`` (3 px),
             ``seed`` (0), ``filter_conf``; ``device`` (None: CUDA when available); ``batch_size``
-            (16 pairs); ``processes`` (1: in this process; more: a pool of CPU processes verifying
-            batches side by side, bit-identical results, see :mod:`.processes`);
+            (16 pairs); ``processes`` (None: one per torch thread on the CPU where workers fork,
+            else 1; 1: in this process; more: a pool of CPU processes verifying batches side by
+            side; bit-identical results either way, see :mod:`.processes`);
             ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``, written with
             no inliers); ``overwrite`` (re-verify pairs that already have a two-view
             geometry; default: skip them); ``progress`` (a tqdm bar). Unknown options are errors.
@@ -258,7 +264,7 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
 
     opts = VerifyOptions.parse(options, "verify_colmap_database")
     t0 = time.perf_counter()
-    dev = processes_device(opts.processes, opts.device)
+    dev = processes_device(opts.processes or 1, opts.device)
     depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
     db = colmap_db.open_database(database)
     summary = VerifySummary(out=os.fspath(database))
@@ -314,7 +320,8 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
                 return inputs
 
             batches = _batches(todo, [matched[k] for k in todo], opts.batch_size)
-            for batch, results in verified_batches(batches, read, device=dev, processes=opts.processes, **opts.verify_kwargs()):
+            workers = auto_processes(opts.processes, dev, len(batches))
+            for batch, results in verified_batches(batches, read, device=dev, processes=workers, **opts.verify_kwargs()):
                 records = [colmap_db.GeometryRecord(a, b, r.config, r.inlier_matches, r.F, r.E, r.H)
                            for (a, b), r in zip(batch, results)]
                 colmap_db.write_geometries(db, records, overwrite=opts.overwrite)
@@ -356,7 +363,7 @@ def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
 
     opts = VerifyOptions.parse(options, "verify_hloc")
     t0 = time.perf_counter()
-    dev = processes_device(opts.processes, opts.device)
+    dev = processes_device(opts.processes or 1, opts.device)
     out = os.fspath(out)
     plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size, depth_dir=opts.depth_dir)
     depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
@@ -379,7 +386,8 @@ def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
                     groups.append(hms)
                     return inputs
 
-                for batch, results in verified_batches(plan.batches, read, device=dev, processes=opts.processes, **opts.verify_kwargs()):
+                workers = auto_processes(opts.processes, dev, len(plan.batches))
+                for batch, results in verified_batches(plan.batches, read, device=dev, processes=workers, **opts.verify_kwargs()):
                     for hm, r in zip(groups.popleft(), results):
                         writer.add(hm.group, *hloc_io.filtered_matches(hm, r.inlier_mask))
                     summary.add(results)

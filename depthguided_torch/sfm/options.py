@@ -49,7 +49,7 @@ class VerifyOptions:
     filter_conf: dict | None = None  # further filter options (depthguided_torch.default_conf; not strategy, method, threshold, seed)
     device: Any = None  # where the filter runs: None = CUDA when available, else the CPU (the CPU with processes > 1)
     batch_size: int = 16  # pairs per batch
-    processes: int = 1  # CPU processes verifying batches side by side (> 1: a local pool, the CPU only; see .processes)
+    processes: int | None = None  # CPU processes verifying batches side by side: None = one per torch thread where the run is on the CPU and workers fork (Linux), else 1; > 1: a local pool, the CPU only (see .processes)
     min_num_inliers: int = 15  # fewer kept matches make a pair DEGENERATE (COLMAP's default)
     overwrite: bool = False  # re-verify pairs verified before (default: keep them; resume)
     progress: bool = True  # show a progress bar (tqdm)
@@ -60,7 +60,8 @@ class VerifyOptions:
 
         check_depth_choice(self.depth_dir, self.depth_model, self.point_depth)
         check_positive("batch_size", self.batch_size, integer=True)
-        check_positive("processes", self.processes, integer=True)
+        if self.processes is not None:
+            check_positive("processes", self.processes, integer=True)
         check_positive("min_num_inliers", self.min_num_inliers, integer=True, allow_zero=True)
         for key in ("overwrite", "progress"):
             if not isinstance(getattr(self, key), bool):

@@ -19,6 +19,11 @@ Workers are forked on Linux (they start in milliseconds: no re-import of torch; 
 ``os._exit``, so the parent's open database and HDF5 files are never touched by them), spawned
 elsewhere, and run on the CPU only: CUDA cannot be used in a forked process, and one GPU is fed
 better by one process's batches.
+
+``processes=None`` (the drivers' default, :func:`auto_processes`) is a pool of one worker per
+torch thread (``torch.get_num_threads()``: the cores one process would use, so the run takes no
+more of the machine than the in-process one) where the run verifies on the CPU and the workers
+fork, at most one per batch; 1 on a GPU, where workers would be spawned, or for a single batch.
 """
 
 from __future__ import annotations
@@ -34,10 +39,21 @@ import torch
 from .errors import SfmInputError
 from .verify import PairInput, PairVerification, resolve_device, verify_pairs
 
-__all__ = ["processes_device", "verified_batches"]
+__all__ = ["auto_processes", "processes_device", "verified_batches"]
 
 #: batches read ahead per worker (each is read while the workers verify the ones before)
 _AHEAD = 2
+
+
+def auto_processes(processes: int | None, device, batches: int) -> int:
+    """The workers of a run of ``batches`` batches: ``processes`` where given; for None one per
+    torch thread where the run verifies on the CPU (``device`` None without CUDA, or a CPU
+    device) and workers fork (:func:`start_method`), at most ``batches``; else 1."""
+    if processes is not None:
+        return processes
+    if start_method() != "fork" or resolve_device(device).type != "cpu":
+        return 1
+    return max(1, min(torch.get_num_threads(), batches))
 
 
 def processes_device(processes: int, device) -> torch.device:

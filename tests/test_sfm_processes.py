@@ -169,3 +169,18 @@ def test_processes_rules():
 def test_cli_refuses_bad_processes(args, message, capsys):
     assert cli_main(args) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_batching_benchmark_runs_and_writes_its_table(tmp_path, capsys):
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("bench_verify_batches.py", "bench_verify_batches")
+    out = tmp_path / "b.json"
+    assert bench.main(["--points", "40", "--images", "4", "--repeats", "1", "--out", str(out)]) == 0
+    import json
+
+    got = json.loads(out.read_text())
+    (row,) = got["rows"]
+    assert row["pairs"] == 6 and row["matches_per_pair"] > 0
+    assert len(row["median_s"]) == 5 and all(v > 0 for v in row["median_s"].values())
+    assert "matches a pair" in capsys.readouterr().out

@@ -268,6 +268,8 @@ def test_verification_options_are_defined_once_and_checked_first(tmp_path):
             calls[name](filter_conf={"threshold": 2.0})
         with pytest.raises(ValueError, match="batch_size"):
             calls[name](batch_size=0)
+        with pytest.raises(ValueError, match="batch_matches"):
+            calls[name](batch_matches=0)
         with pytest.raises(SfmInputError, match="strategy"):
             calls[name](strategy="best")
         with pytest.raises(SfmInputError, match="one depth source"):
@@ -304,3 +306,50 @@ def test_the_essential_refinement_stops_at_the_minimum_of_a_full_run(monkeypatch
     assert torch.allclose(E * sign, E_full, atol=1e-5)
     assert torch.all((cost(E) - cost(E_full)).abs() <= 1e-9 * cost(E_full))
     assert e_in.sum() > 0.95 * inliers.sum()
+
+
+@pytest.mark.slow
+def test_a_pairs_essential_matrix_does_not_depend_on_its_batch(tmp_path):
+    """The refinement of E runs until each pair has converged (up to ``_LM_ITERS`` steps): on
+    this scene a pair whose linear E starts far from the minimum needed 12-15 steps, and with at
+    most 10 its E was 1.8 degrees off in one batching (batches of 16) and 0.03 in others."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from depthguided_torch import verify_colmap_database
+    from depthguided_torch.evaluation.colmap_scenes import exact_depth, synthetic_database
+
+    base = tmp_path / "base.db"
+    rec = synthetic_database(str(base), images=12, points=900, inlier_ratio=0.55, noise=0.7, seed=2)
+    depth = exact_depth(rec)
+    found = []
+    for name, batching in (("sixteen", {"batch_size": 16, "batch_matches": 10**9}), ("alone", {"batch_size": 1})):
+        path = tmp_path / f"{name}.db"
+        path.write_bytes(base.read_bytes())
+        verify_colmap_database(path, point_depth=lambda n, k, wh: depth[n], processes=1, progress=False, **batching)
+        with pycolmap.Database.open(str(path)) as db:
+            ids, geometries = db.read_two_view_geometries()
+        found.append({i: g for i, g in zip(ids, geometries)})
+    sixteen, alone = found
+    assert set(sixteen) == set(alone) and len(alone) == 66
+    for i, g in alone.items():
+        h = sixteen[i]
+        np.testing.assert_array_equal(np.asarray(g.inlier_matches), np.asarray(h.inlier_matches))
+        E, E2 = np.asarray(g.E), np.asarray(h.E)
+        assert min(np.abs(E - E2).max(), np.abs(E + E2).max()) < 1e-6, i
+
+
+def test_batches_hold_at_most_batch_size_pairs_and_batch_matches_matches():
+    """Small pairs share a batch (its call's fixed cost is most of theirs), a pair above the budget
+    is a batch of its own, and a pool's workers get two batches each where the pairs allow."""
+    from depthguided_torch.sfm.drivers import _batches
+
+    items, counts = list(range(10)), [100, 5000, 300, 300, 20000, 50, 50, 7000, 900, 10]
+    batches = _batches(items, counts, batch_size=3, batch_matches=8000)
+    assert sorted(i for b in batches for i in b) == items  # every pair once
+    for b in batches:
+        assert 1 <= len(b) <= 3 and (len(b) == 1 or sum(counts[i] for i in b) <= 8000)
+    assert [4] in batches and [1] not in batches  # 20000 alone; 5000 shares
+    assert len(_batches(list(range(100)), [50] * 100, 256, 20000)) == 1
+    assert [len(b) for b in _batches(list(range(100)), [50] * 100, 256, 20000, workers=2)] == [25] * 4
+    assert [len(b) for b in _batches(list(range(40)), [1300] * 40, 256, 20000)] == [15, 15, 10]
+    with pytest.raises(ValueError, match="batch_matches"):
+        _batches(items, counts, 3, 0)

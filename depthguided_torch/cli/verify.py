@@ -18,7 +18,9 @@ def add_sfm_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth-model", help="ONNX monocular depth model run over --image-dir")
     p.add_argument("--depth-family", default="auto", help="depth-anything-v2, midas, depth-pro or auto")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-    p.add_argument("--batch-size", type=int, default=16, help="pairs per batch")
+    p.add_argument("--batch-size", type=int, default=256, help="pairs per batch at most")
+    p.add_argument("--batch-matches", type=int, default=20000,
+                   help="putative matches per batch at most (a pair with more is a batch of its own)")
     p.add_argument("--processes", default="auto",
                    help="CPU processes verifying batches side by side (default auto: one per torch thread when verifying "
                         "on the CPU on Linux, else 1; more than 1 runs on the CPU)")
@@ -35,6 +37,8 @@ def sfm_options_from_args(args) -> dict:
         raise CLIError("give --depth-dir or --depth-model, not both")
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be at least 1, got {args.batch_size}")
+    if args.batch_matches < 1:
+        raise CLIError(f"--batch-matches must be at least 1, got {args.batch_matches}")
     processes = None if args.processes == "auto" else _processes_count(args.processes)
     if args.min_num_inliers < 0:
         raise CLIError(f"--min-num-inliers must be at least 0, got {args.min_num_inliers}")
@@ -43,7 +47,7 @@ def sfm_options_from_args(args) -> dict:
         filter_conf["eps"] = args.eps
     return {"depth_dir": args.depth_dir, "depth_model": args.depth_model, "depth_family": args.depth_family,
                 "strategy": args.strategy, "method": args.method, "threshold": args.threshold, "device": args.device,
-                "batch_size": args.batch_size, "processes": processes, "min_num_inliers": args.min_num_inliers,
+                "batch_size": args.batch_size, "batch_matches": args.batch_matches, "processes": processes, "min_num_inliers": args.min_num_inliers,
                 "overwrite": args.overwrite, "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
 
 

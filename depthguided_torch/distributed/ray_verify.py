@@ -154,7 +154,7 @@ def verify_hloc_on_ray(
     import dataclasses
 
     from ..sfm import hloc_io
-    from ..sfm.drivers import VerifySummary, plan_hloc, progress_bar
+    from ..sfm.drivers import VerifySummary, plan_hloc, planning_workers, progress_bar
     from ..sfm.errors import SfmInputError
 
     opts = VerifyOptions.parse(options, "verify_hloc_on_ray", progress=False)
@@ -176,7 +176,8 @@ def verify_hloc_on_ray(
             raise SfmInputError(f"a depth model needs image_dir, the folder of the images; got {opts.image_dir!r}")
 
     # 1. the local driver's plan: checks, resume, batches
-    plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size, depth_dir=opts.depth_dir)
+    plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size,
+                     batch_matches=opts.batch_matches, workers=planning_workers(opts.device), depth_dir=opts.depth_dir)
     summary = VerifySummary(pairs=plan.pairs, skipped=plan.skipped, out=out)
     batches = plan.batches
 

@@ -34,7 +34,7 @@ from .options import VerifyOptions, check_depth_choice
 from .processes import auto_processes, processes_device, verified_batches
 from .verify import CONFIGS, PairInput, resolve_device
 
-__all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "progress_bar",
+__all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "planning_workers", "progress_bar",
            "verify_colmap_database", "verify_hloc"]
 
 
@@ -134,17 +134,54 @@ class ImageCache:
         return kpts, d
 
 
-def _batches(items: list, counts: list[int], batch_size: int) -> list[list]:
-    """Batches of ``batch_size``; within windows of 8 batches the pairs are sorted by match count
-    (less padding, while images stay local for the caches)."""
+#: batches of a window: the pairs of this many batches' worth are sorted by match count together
+_WINDOW_BATCHES = 8
+
+
+def planning_workers(device) -> int:
+    """The workers a run's batches are planned for (:func:`_batches`): this machine's default
+    pool for ``device`` (:func:`~.processes.auto_processes` with ``processes=None``: one per
+    torch thread on the CPU where workers fork, else 1), whatever ``processes`` the run uses, so
+    that ``processes=1``, ``N`` and Ray verify the same batches: the same results bit for bit (a
+    pair's E depends on its batch-mates by rounding)."""
+    import torch
+
+    try:
+        kind = ("cuda" if torch.cuda.is_available() else "cpu") if device is None else torch.device(device).type
+    except (RuntimeError, TypeError):  # not a device: the run's own check names it
+        return 1
+    return auto_processes(None, "cpu", 2**31) if kind == "cpu" else 1
+
+
+def _batches(items: list, counts: list[int], batch_size: int, batch_matches: int, workers: int = 1) -> list[list]:
+    """Batches of at most ``batch_size`` pairs and ``batch_matches`` putative matches (a larger
+    pair is a batch of its own): many small pairs share a call, whose fixed cost is most of
+    theirs. With ``workers`` > 1 the budget is lowered to give every worker two batches at least
+    where the pairs allow. Within windows of ``_WINDOW_BATCHES`` batches' worth the pairs are
+    sorted by match count (less padding, while images stay local for the caches)."""
     from ..core.check import check_positive
 
     check_positive("batch_size", batch_size, integer=True)
+    check_positive("batch_matches", batch_matches, integer=True)
+    if workers > 1:
+        batch_matches = max(1, min(batch_matches, -(-sum(counts) // (2 * workers))))
     out = []
-    window = 8 * batch_size
-    for start in range(0, len(items), window):
-        order = sorted(range(start, min(start + window, len(items))), key=lambda i: counts[i])
-        out.extend([[items[i] for i in order[j:j + batch_size]] for j in range(0, len(order), batch_size)])
+    start = 0
+    while start < len(items):
+        end, total = start, 0
+        while end < len(items) and end - start < _WINDOW_BATCHES * batch_size and (
+                end == start or total + counts[end] <= _WINDOW_BATCHES * batch_matches):
+            total += counts[end]
+            end += 1
+        batch, size = [], 0
+        for i in sorted(range(start, end), key=lambda i: counts[i]):
+            if batch and (len(batch) == batch_size or size + counts[i] > batch_matches):
+                out.append(batch)
+                batch, size = [], 0
+            batch.append(items[i])
+            size += counts[i]
+        out.append(batch)
+        start = end
     return out
 
 
@@ -168,14 +205,16 @@ class HlocPlan:
     batches: list[list[tuple[str, str, str]]]
 
 
-def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = 16, depth_dir=None) -> HlocPlan:
+def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = 256, batch_matches: int = 20000,
+              workers: int = 1, depth_dir=None) -> HlocPlan:
     """Plan a run in hloc mode (:func:`verify_hloc` and its Ray form), checking everything first.
 
     Checks: the input files exist, ``out`` is not ``matches``, every image of a pair is in
     ``features`` with keypoints, every pair is in ``matches`` (found as hloc's ``find_pair``), its
     match indices fit the keypoints, and ``depth_dir`` (a folder of depth maps, or None) has a
     map of every image. Pairs already in an existing ``out`` are kept unless ``overwrite``.
-    Reads keypoint counts and matches only (no depth is computed).
+    Reads keypoint counts and matches only (no depth is computed). The batches: see
+    :func:`_batches` (``workers``: how many verify them side by side).
 
     Raises:
         SfmInputError, UnknownImageError, MissingKeypointsError, MissingMatchesError,
@@ -226,7 +265,7 @@ def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_s
     finally:
         ffile.close()
         mfile.close()
-    return HlocPlan(len(pair_list), todo, keep, len(plan) - len(todo), _batches(todo, counts, batch_size))
+    return HlocPlan(len(pair_list), todo, keep, len(plan) - len(todo), _batches(todo, counts, batch_size, batch_matches, workers))
 
 
 def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
@@ -319,7 +358,7 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
                     inputs.append(PairInput(k0, k1, m, d0, d1, K[ia.camera_id], K[ib.camera_id], name=f"{ia.name} {ib.name}"))
                 return inputs
 
-            batches = _batches(todo, [matched[k] for k in todo], opts.batch_size)
+            batches = _batches(todo, [matched[k] for k in todo], opts.batch_size, opts.batch_matches, planning_workers(opts.device))
             workers = auto_processes(opts.processes, dev, len(batches))
             for batch, results in verified_batches(batches, read, device=dev, processes=workers, **opts.verify_kwargs()):
                 records = [colmap_db.GeometryRecord(a, b, r.config, r.inlier_matches, r.F, r.E, r.H)
@@ -365,7 +404,8 @@ def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
     t0 = time.perf_counter()
     dev = processes_device(opts.processes or 1, opts.device)
     out = os.fspath(out)
-    plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size, depth_dir=opts.depth_dir)
+    plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size,
+                     batch_matches=opts.batch_matches, workers=planning_workers(opts.device), depth_dir=opts.depth_dir)
     depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
     summary = VerifySummary(pairs=plan.pairs, skipped=plan.skipped, out=out)
     ffile = hloc_io.open_h5(features, "features file")

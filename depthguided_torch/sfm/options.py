@@ -48,7 +48,8 @@ class VerifyOptions:
     seed: int | None = 0  # the filter's seed (an int: reproducible results)
     filter_conf: dict | None = None  # further filter options (depthguided_torch.default_conf; not strategy, method, threshold, seed)
     device: Any = None  # where the filter runs: None = CUDA when available, else the CPU (the CPU with processes > 1)
-    batch_size: int = 16  # pairs per batch
+    batch_size: int = 256  # pairs per batch at most
+    batch_matches: int = 20000  # putative matches per batch at most (a pair with more is a batch of its own): about 16 pairs of 1,300 matches, 100-250 small ones
     processes: int | None = None  # CPU processes verifying batches side by side: None = one per torch thread where the run is on the CPU and workers fork (Linux), else 1; > 1: a local pool, the CPU only (see .processes)
     min_num_inliers: int = 15  # fewer kept matches make a pair DEGENERATE (COLMAP's default)
     overwrite: bool = False  # re-verify pairs verified before (default: keep them; resume)
@@ -60,6 +61,7 @@ class VerifyOptions:
 
         check_depth_choice(self.depth_dir, self.depth_model, self.point_depth)
         check_positive("batch_size", self.batch_size, integer=True)
+        check_positive("batch_matches", self.batch_matches, integer=True)
         if self.processes is not None:
             check_positive("processes", self.processes, integer=True)
         check_positive("min_num_inliers", self.min_num_inliers, integer=True, allow_zero=True)

@@ -265,21 +265,27 @@ def _pose_from_essential(E: torch.Tensor):
     return U @ W @ Vh, U[..., 2]
 
 
-#: Levenberg-Marquardt of :func:`_refine_essential` stops once every pair's proposed step is below
+#: Levenberg-Marquardt of :func:`_refine_essential` stops a pair once its proposed step is below
 #: this (radians of rotation, units of the unit translation's tangent plane): the size of the
 #: finite-difference probes of its Jacobian, below which steps are rounding (measured on
 #: pycolmap's scenes: steps fall to 1e-7 after 5-7 iterations, then wander at 1e-9 to 1e-11;
 #: on their 12-image scenes at 0.7 and 1.2 px the stopped and the 10-iteration E agree to 5e-8,
 #: with the same inliers and configurations on every pair)
 _LM_STEP_TOL = 1e-7
+#: steps at most: a pair that has not converged by then keeps its last model. 10 (before session
+#: 22) left a pair of a 12-image scene 1.76 degrees off (0.03 when verified alone or in another
+#: batch: its damping's path differs by the rounding of its batch's sums); with 30 every
+#: batching of that scene gave the same E to 6e-8
+_LM_ITERS = 30
 
 
-def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
+def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
     """Levenberg-Marquardt on the essential manifold (rotation and unit translation, 5 dof),
     minimising the weighted squared Sampson distances in pixels; batched over pairs (and the
     five finite-difference directions of the Jacobian evaluated in one call). At most
-    ``iterations`` steps; it stops earlier once every pair's step is below ``_LM_STEP_TOL``
-    (one host read per step, whatever the batch)."""
+    ``iterations`` steps; a pair stops once its step is below ``_LM_STEP_TOL`` (it keeps that
+    model while the others go on: its result does not depend on its batch-mates), the batch once
+    every pair has (one host read per step, whatever the batch)."""
     from ..core.epipolar import _sampson_features, _sampson_many
 
     K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
@@ -310,6 +316,7 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
     eps = 1e-7
     probes = (eps * torch.eye(5, dtype=E.dtype, device=E.device)).expand(P, 5, 5)
     r0 = cost_terms(R[:, None], t[:, None])[:, 0].clamp_min(0).sqrt()
+    done = torch.zeros(P, dtype=torch.bool, device=E.device)
     for _ in range(iterations):
         cost = (r0 * r0).sum(-1)
         J = ((cost_terms(*perturb(R, t, probes)).clamp_min(0).sqrt() - r0[:, None]) / eps).transpose(-1, -2)  # (P, K, 5)
@@ -317,13 +324,14 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = 10):
         g = (J * r0[..., None]).sum(-2)
         A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
         step = -torch.linalg.solve(A, g[..., None])[..., 0]
-        if not bool((step.abs().amax(-1) > _LM_STEP_TOL).any()):  # every pair has converged (NaN steps count as done)
+        done = done | ~(step.abs().amax(-1) > _LM_STEP_TOL)  # converged (NaN steps count as done)
+        if bool(done.all()):
             break
         R2, t2 = perturb(R, t, step[:, None])
         terms2 = cost_terms(R2, t2)[:, 0]
         cost2 = terms2.sum(-1)
         R2, t2 = R2[:, 0], t2[:, 0]
-        better = torch.isfinite(cost2) & (cost2 < cost)
+        better = ~done & torch.isfinite(cost2) & (cost2 < cost)
         R = torch.where(better[:, None, None], R2, R)
         t = torch.where(better[:, None], t2, t)
         r0 = torch.where(better[:, None], terms2.clamp_min(0).sqrt(), r0)  # the residuals of (R, t)

@@ -59,14 +59,14 @@ def main(argv=None) -> int:
             with open(pairs_txt, "w") as f:
                 f.writelines(f"{a} {b}\n" for i, a in enumerate(names) for b in names[i + 1:])
 
-            def ours(**kw):
+            def ours(base=base, **kw):
                 path = os.path.join(work, "ours.db")
                 shutil.copy(base, path)
                 t = time.perf_counter()
                 summary = dg.verify_colmap_database(path, progress=False, **kw)
                 return time.perf_counter() - t, summary
 
-            def colmap():
+            def colmap(base=base, pairs_txt=pairs_txt):
                 path = os.path.join(work, "colmap.db")
                 shutil.copy(base, path)
                 t = time.perf_counter()

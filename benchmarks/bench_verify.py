@@ -156,7 +156,8 @@ def run_level(noise: float, args, work: str) -> dict:
             extra = {}
         else:
             s = dg.verify_colmap_database(
-                path, strategy=spec["strategy"], method="magsac++", threshold=3.0, device=args.device, batch_size=args.batch_size,
+                path, strategy=spec["strategy"], method="magsac++", threshold=3.0, device=args.device,
+                **({} if args.batch_size is None else {"batch_size": args.batch_size}),
                 point_depth=(lambda name, kpts, wh: depth[name]) if spec["depth"] else None, progress=False, processes=processes)
             extra = {"configs": s.configs, "degenerate": s.degenerate}
         seconds = time.perf_counter() - t
@@ -198,7 +199,7 @@ def main(argv=None) -> int:
     p.add_argument("--inlier-ratio", type=float, default=0.55)
     p.add_argument("--noise", type=float, nargs="+", default=[0.3, 0.7, 1.2])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=None, help="pairs per batch at most (default: the library's batches)")
     p.add_argument("--processes", type=int, default=2, help="also run the epipolar_local rows in this many CPU processes (1: not)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_verify.json"))

@@ -123,6 +123,11 @@ def test_the_default_verifies_in_one_worker_per_torch_thread_on_the_cpu(monkeypa
         assert auto_processes(None, "cpu", 10) == 3  # one per torch thread
         assert auto_processes(None, "cpu", 2) == 2  # at most one per batch
         assert auto_processes(None, None, 10) == (1 if processes.torch.cuda.is_available() else 3)
+        from types import SimpleNamespace
+
+        with monkeypatch.context() as m:  # a multiprocessing.Pool worker may not start processes
+            m.setattr(processes.multiprocessing, "current_process", lambda: SimpleNamespace(daemon=True))
+            assert auto_processes(None, "cpu", 10) == 1
     monkeypatch.setattr(processes, "start_method", lambda: "spawn")
     assert auto_processes(None, "cpu", 10) == 1  # spawned workers re-import torch: not by default
     monkeypatch.undo()

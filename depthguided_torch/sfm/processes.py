@@ -23,7 +23,8 @@ better by one process's batches.
 ``processes=None`` (the drivers' default, :func:`auto_processes`) is a pool of one worker per
 torch thread (``torch.get_num_threads()``: the cores one process would use, so the run takes no
 more of the machine than the in-process one) where the run verifies on the CPU and the workers
-fork, at most one per batch; 1 on a GPU, where workers would be spawned, or for a single batch.
+fork, at most one per batch; 1 on a GPU, where workers would be spawned, in a daemonic process (a
+``multiprocessing.Pool`` worker may not start processes), or for a single batch.
 """
 
 from __future__ import annotations
@@ -48,11 +49,12 @@ _AHEAD = 2
 def auto_processes(processes: int | None, device, batches: int) -> int:
     """The workers of a run of ``batches`` batches: ``processes`` where given; for None one per
     torch thread where the run verifies on the CPU (``device`` None without CUDA, or a CPU
-    device) and workers fork (:func:`start_method`), at most ``batches``; else 1."""
+    device) and workers fork (:func:`start_method`), at most ``batches``; else 1 (also in a
+    daemonic process, which may not start any)."""
     if processes is not None:
         return processes
-    if start_method() != "fork" or resolve_device(device).type != "cpu":
-        return 1
+    if start_method() != "fork" or resolve_device(device).type != "cpu" or multiprocessing.current_process().daemon:
+        return 1  # (a daemonic process, e.g. a multiprocessing.Pool worker, may not start workers)
     return max(1, min(torch.get_num_threads(), batches))
 
 

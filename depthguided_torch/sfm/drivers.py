@@ -281,7 +281,8 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             (width, height)) -> (N,)`` depth per keypoint), ``depth_family``; the filter's
             ``strategy`` (``"epipolar_local"``), ``method`` (``"magsac++"``), ``threshold`` (3 px),
             ``seed`` (0), ``filter_conf``; ``device`` (None: CUDA when available); ``batch_size``
-            (16 pairs); ``processes`` (None: one per torch thread on the CPU where workers fork,
+            (256 pairs a batch at most) and ``batch_matches`` (20,000 putative matches a batch at
+            most, see :func:`_batches`); ``processes`` (None: one per torch thread on the CPU where workers fork,
             else 1; 1: in this process; more: a pool of CPU processes verifying batches side by
             side; bit-identical results either way, see :mod:`.processes`);
             ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``, written with

@@ -273,9 +273,9 @@ def _pose_from_essential(E: torch.Tensor):
 #: with the same inliers and configurations on every pair)
 _LM_STEP_TOL = 1e-7
 #: steps at most: a pair that has not converged by then keeps its last model. 10 (before session
-#: 22) left a pair of a 12-image scene 1.76 degrees off (0.03 when verified alone or in another
-#: batch: its damping's path differs by the rounding of its batch's sums); with 30 every
-#: batching of that scene gave the same E to 6e-8
+#: 22) left a pair of a 12-image scene 1.76 degrees off in batches of 16 (0.03 alone or in other
+#: batchings): its linear start differs by the rounding of its batch's sums, and from the one of
+#: that batch it needs 12-15 steps; with 30 every batching of that scene gave the same E to 6e-8
 _LM_ITERS = 30
 
 

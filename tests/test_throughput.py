@@ -355,6 +355,22 @@ def test_noise_aware_bound_stops_a_noisy_search_earlier_and_leaves_a_quiet_one_a
         fit_fundamentals(q0, q1, bound_sigmas=-1.0)
 
 
+def test_a_noise_bounded_search_does_not_depend_on_its_batch():
+    """With ``bound_sigmas`` a problem's plan (from the wide count) may end before the bound of
+    its threshold count; it must stop there, not run on to the largest need of its round-2 group
+    (session 21's code did: one pair of a verify batch at 1.2 px kept 159 other inliers than
+    alone). Pairs of different noise and outlier shares need different chunks."""
+    g = torch.Generator().manual_seed(22)  # a batch where session 21's code differed (its pair 1)
+    specs = [(320 + i, float(torch.rand(1, generator=g) * 0.5 + 0.25), float(torch.rand(1, generator=g) + 0.8)) for i in range(6)]
+    pairs = [stereo_pair(600, outliers=o, seed=s, noise=z) for s, o, z in specs]
+    k0, k1 = torch.stack([p["kpts0"] for p in pairs]).float(), torch.stack([p["kpts1"] for p in pairs]).float()
+    for sigmas in (0.0, 3.0):
+        together = fit_fundamentals(k0, k1, threshold=2.0, seed=0, bound_sigmas=sigmas)
+        for j in range(len(pairs)):
+            alone = fit_fundamentals(k0[j:j + 1], k1[j:j + 1], threshold=2.0, seed=0, bound_sigmas=sigmas)
+            assert torch.equal(together.F[j], alone.F[0]) and torch.equal(together.inliers[j], alone.inliers[0]), (sigmas, j)
+
+
 def test_search_noise_bound_is_off_in_the_filter_and_on_in_verify(monkeypatch):
     """The filter's option reaches both fundamental-matrix fits as the gate's ``noise_sigmas``
     (3 in the 2D mode, as set with depth); off (the filter's default) the bound is at the fixed

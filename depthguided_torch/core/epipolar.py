@@ -353,11 +353,13 @@ def _plan_round(need, device):
     return [(torch.tensor(ps, device=device), max(need[p] for p in ps)) for _, ps in sorted(classes.items())]
 
 
-def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of):
+def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of, own=None):
     """The best model after the chunks of ``Fc (G, C, 3, 3)`` / ``count (G, C)`` (hypotheses
     from ``done``), exactly as a chunk-by-chunk search would end: a chunk's best replaces the
     model where it has more inliers, and a problem stops after the first chunk at which its
-    iteration bound is reached (later chunks are ignored). No host syncs."""
+    iteration bound is reached, or after its own ``own (G,)`` chunks of the plan (later chunks
+    are ignored: they were evaluated only because the problem's group runs its largest need, and
+    reading them would make a problem's result depend on its batch-mates). No host syncs."""
     G, C = count.shape
     nch = -(-C // chunk)
     pad = nch * chunk - C
@@ -366,6 +368,8 @@ def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of):
     run = torch.cummax(torch.maximum(cb, best[:, None]), dim=1).values  # the best after each chunk
     done_c = torch.clamp(done + chunk * (torch.arange(nch, device=count.device) + 1), max=done + C)
     stop = bound_of(run, n[:, None]) <= done_c
+    if own is not None:  # the bound stops a problem by its own plan but with bound_sigmas (see _fit_block)
+        stop = stop | (torch.arange(1, nch + 1, device=count.device)[None] >= own[:, None])
     last = torch.where(stop.any(1), stop.int().argmax(1), torch.full_like(best, nch - 1))
     cb = torch.where(torch.arange(nch, device=count.device)[None] <= last[:, None], cb, torch.full_like(cb, -2))
     final = torch.maximum(best, cb.amax(1))
@@ -438,7 +442,7 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
         groups = _plan_round(need.tolist(), device) if done < max_iters else []
         for ids, chunks in groups:
             Fc, count = score(ids, done, min(chunks * chunk, max_iters - done))
-            best[ids], best_F[ids] = _sequential_winner(Fc, count, best[ids], best_F[ids], n[ids], done, chunk, bound_of)
+            best[ids], best_F[ids] = _sequential_winner(Fc, count, best[ids], best_F[ids], n[ids], done, chunk, bound_of, need[ids])
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows
     F = pix(best_F.to(dtype))

@@ -368,7 +368,7 @@ def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of, own=No
     run = torch.cummax(torch.maximum(cb, best[:, None]), dim=1).values  # the best after each chunk
     done_c = torch.clamp(done + chunk * (torch.arange(nch, device=count.device) + 1), max=done + C)
     stop = bound_of(run, n[:, None]) <= done_c
-    if own is not None:  # the bound stops a problem by its own plan but with bound_sigmas (see _fit_block)
+    if own is not None:  # without bound_sigmas the bound stops a problem within its plan; with it the plan may end first
         stop = stop | (torch.arange(1, nch + 1, device=count.device)[None] >= own[:, None])
     last = torch.where(stop.any(1), stop.int().argmax(1), torch.full_like(best, nch - 1))
     cb = torch.where(torch.arange(nch, device=count.device)[None] <= last[:, None], cb, torch.full_like(cb, -2))

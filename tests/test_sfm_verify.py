@@ -315,7 +315,10 @@ def test_a_pairs_essential_matrix_does_not_depend_on_its_batch(tmp_path):
     most 10 its E was 1.8 degrees off in one batching (batches of 16) and 0.03 in others."""
     pycolmap = pytest.importorskip("pycolmap")
     from depthguided_torch import verify_colmap_database
-    from depthguided_torch.evaluation.colmap_scenes import exact_depth, synthetic_database
+    from depthguided_torch.evaluation.colmap_scenes import (
+        exact_depth,
+        synthetic_database,
+    )
 
     base = tmp_path / "base.db"
     rec = synthetic_database(str(base), images=12, points=900, inlier_ratio=0.55, noise=0.7, seed=2)

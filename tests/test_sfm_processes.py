@@ -17,7 +17,11 @@ from test_sfm_hloc import _group, _hloc_files, _keys
 import depthguided_torch as dg
 from depthguided_torch.cli import main as cli_main
 from depthguided_torch.sfm.errors import BadMatchesError, SfmInputError
-from depthguided_torch.sfm.processes import auto_processes, processes_device, verified_batches
+from depthguided_torch.sfm.processes import (
+    auto_processes,
+    processes_device,
+    verified_batches,
+)
 from depthguided_torch.sfm.verify import PairInput
 
 OPTS = {"progress": False, "batch_size": 3}

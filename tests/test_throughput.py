@@ -426,7 +426,8 @@ def test_plane_iters_caps_the_global_homography_search(monkeypatch):
 def test_sequential_winner_equals_a_chunk_by_chunk_search():
     """Round 2 of the fundamental-matrix search scores many chunks at once and emulates the
     chunk-by-chunk search on the device: the same winner and inlier count as a loop that
-    stops each problem after the first chunk where its iteration bound is reached."""
+    stops each problem after the first chunk where its iteration bound is reached, or after its
+    own planned chunks."""
     import math
 
     from depthguided_torch.core import epipolar, robust
@@ -440,20 +441,24 @@ def test_sequential_winner_equals_a_chunk_by_chunk_search():
     Fc = torch.randn(G, C, 3, 3, generator=g, dtype=torch.float64)
     best_F = torch.randn(G, 3, 3, generator=g, dtype=torch.float64)
     bound_of = lambda b, m: robust._iteration_bound(b, m, conf, max_iters, sample_size=8)
-    got_best, got_F = epipolar._sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of)
-    for p in range(G):  # the reference: one chunk at a time
-        b, F, d = int(best[p]), best_F[p], done
-        while d < max_iters:
-            a, e = d - done, min(d - done + chunk, C)
-            cb, j = count[p, a:e].max(0)
-            if int(cb) > b:
-                b, F = int(cb), Fc[p, a + int(j)]
-            d += e - a
-            w = max(b, 0) / int(n[p])
-            bound = math.ceil(math.log1p(-conf) / math.log1p(-min(w**8, 1 - 1e-16))) if w**8 > 1e-16 else max_iters
-            if min(max(bound, 1), max_iters) <= d:
-                break
-        assert int(got_best[p]) == b and torch.equal(got_F[p], F), p
+    nch = -(-C // chunk)
+    # each problem's own plan: all chunks (the bound alone stops it), or fewer (bound_sigmas' plan)
+    for own in (torch.full((G,), nch), torch.randint(1, nch + 1, (G,), generator=g)):
+        got_best, got_F = epipolar._sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of, own)
+        for p in range(G):  # the reference: one chunk at a time, at most own[p] of them
+            b, F, d, taken = int(best[p]), best_F[p], done, 0
+            while d < max_iters:
+                a, e = d - done, min(d - done + chunk, C)
+                cb, j = count[p, a:e].max(0)
+                if int(cb) > b:
+                    b, F = int(cb), Fc[p, a + int(j)]
+                d += e - a
+                taken += 1
+                w = max(b, 0) / int(n[p])
+                bound = math.ceil(math.log1p(-conf) / math.log1p(-min(w**8, 1 - 1e-16))) if w**8 > 1e-16 else max_iters
+                if min(max(bound, 1), max_iters) <= d or taken >= int(own[p]):
+                    break
+            assert int(got_best[p]) == b and torch.equal(got_F[p], F), p
 
 
 def test_fundamental_search_syncs_do_not_depend_on_problems_or_rows():

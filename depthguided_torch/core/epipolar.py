@@ -353,7 +353,7 @@ def _plan_round(need, device):
     return [(torch.tensor(ps, device=device), max(need[p] for p in ps)) for _, ps in sorted(classes.items())]
 
 
-def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of, own=None):
+def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of, own):
     """The best model after the chunks of ``Fc (G, C, 3, 3)`` / ``count (G, C)`` (hypotheses
     from ``done``), exactly as a chunk-by-chunk search would end: a chunk's best replaces the
     model where it has more inliers, and a problem stops after the first chunk at which its
@@ -367,9 +367,8 @@ def _sequential_winner(Fc, count, best, best_F, n, done, chunk, bound_of, own=No
     cb, jb = cnt.view(G, nch, chunk).max(-1)  # each chunk's best, first index on ties
     run = torch.cummax(torch.maximum(cb, best[:, None]), dim=1).values  # the best after each chunk
     done_c = torch.clamp(done + chunk * (torch.arange(nch, device=count.device) + 1), max=done + C)
-    stop = bound_of(run, n[:, None]) <= done_c
-    if own is not None:  # without bound_sigmas the bound stops a problem within its plan; with it the plan may end first
-        stop = stop | (torch.arange(1, nch + 1, device=count.device)[None] >= own[:, None])
+    # without bound_sigmas the bound stops a problem within its plan; with it the plan may end first
+    stop = (bound_of(run, n[:, None]) <= done_c) | (torch.arange(1, nch + 1, device=count.device)[None] >= own[:, None])
     last = torch.where(stop.any(1), stop.int().argmax(1), torch.full_like(best, nch - 1))
     cb = torch.where(torch.arange(nch, device=count.device)[None] <= last[:, None], cb, torch.full_like(cb, -2))
     final = torch.maximum(best, cb.amax(1))

@@ -154,8 +154,9 @@ def verify_hloc_on_ray(
     import dataclasses
 
     from ..sfm import hloc_io
-    from ..sfm.drivers import VerifySummary, plan_hloc, planning_workers, progress_bar
+    from ..sfm.drivers import VerifySummary, plan_hloc, progress_bar
     from ..sfm.errors import SfmInputError
+    from ..sfm.processes import planning_workers
 
     opts = VerifyOptions.parse(options, "verify_hloc_on_ray", progress=False)
     if opts.processes not in (None, 1):

@@ -31,10 +31,15 @@ from .errors import (
     UnknownImageError,
 )
 from .options import VerifyOptions, check_depth_choice
-from .processes import auto_processes, processes_device, verified_batches
+from .processes import (
+    auto_processes,
+    planning_workers,
+    processes_device,
+    verified_batches,
+)
 from .verify import CONFIGS, PairInput, resolve_device
 
-__all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "planning_workers", "progress_bar",
+__all__ = ["HlocPlan", "ImageCache", "VerifyOptions", "VerifySummary", "depth_source", "plan_hloc", "progress_bar",
            "verify_colmap_database", "verify_hloc"]
 
 
@@ -136,21 +141,6 @@ class ImageCache:
 
 #: batches of a window: the pairs of this many batches' worth are sorted by match count together
 _WINDOW_BATCHES = 8
-
-
-def planning_workers(device) -> int:
-    """The workers a run's batches are planned for (:func:`_batches`): this machine's default
-    pool for ``device`` (:func:`~.processes.auto_processes` with ``processes=None``: one per
-    torch thread on the CPU where workers fork, else 1), whatever ``processes`` the run uses, so
-    that ``processes=1``, ``N`` and Ray verify the same batches: the same results bit for bit (a
-    pair's E depends on its batch-mates by rounding)."""
-    import torch
-
-    try:
-        kind = ("cuda" if torch.cuda.is_available() else "cpu") if device is None else torch.device(device).type
-    except (RuntimeError, TypeError):  # not a device: the run's own check names it
-        return 1
-    return auto_processes(None, "cpu", 2**31) if kind == "cpu" else 1
 
 
 def _batches(items: list, counts: list[int], batch_size: int, batch_matches: int, workers: int = 1) -> list[list]:
@@ -304,7 +294,7 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
 
     opts = VerifyOptions.parse(options, "verify_colmap_database")
     t0 = time.perf_counter()
-    dev = processes_device(opts.processes or 1, opts.device)
+    dev = processes_device(opts.processes, opts.device)
     depth = depth_source(opts.depth_dir, opts.depth_model, opts.image_dir, dev, opts.depth_family, opts.point_depth)
     db = colmap_db.open_database(database)
     summary = VerifySummary(out=os.fspath(database))
@@ -403,7 +393,7 @@ def verify_hloc(features, matches, pairs, out, **options) -> VerifySummary:
 
     opts = VerifyOptions.parse(options, "verify_hloc")
     t0 = time.perf_counter()
-    dev = processes_device(opts.processes or 1, opts.device)
+    dev = processes_device(opts.processes, opts.device)
     out = os.fspath(out)
     plan = plan_hloc(features, matches, pairs, out, overwrite=opts.overwrite, batch_size=opts.batch_size,
                      batch_matches=opts.batch_matches, workers=planning_workers(opts.device), depth_dir=opts.depth_dir)

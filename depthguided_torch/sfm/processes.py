@@ -40,7 +40,7 @@ import torch
 from .errors import SfmInputError
 from .verify import PairInput, PairVerification, resolve_device, verify_pairs
 
-__all__ = ["auto_processes", "processes_device", "verified_batches"]
+__all__ = ["auto_processes", "planning_workers", "processes_device", "verified_batches"]
 
 #: batches read ahead per worker (each is read while the workers verify the ones before)
 _AHEAD = 2
@@ -58,9 +58,24 @@ def auto_processes(processes: int | None, device, batches: int) -> int:
     return max(1, min(torch.get_num_threads(), batches))
 
 
-def processes_device(processes: int, device) -> torch.device:
-    """Where a run of ``processes`` verifies: ``device`` (None: CUDA when available) with one
-    process; the CPU with more (None then means the CPU; another device is an error)."""
+def planning_workers(device) -> int:
+    """The workers a run's batches are planned for (the drivers' ``_batches``): this machine's
+    default pool for ``device`` (:func:`auto_processes` with ``processes=None``), whatever
+    ``processes`` the run uses, so that ``processes=1``, ``N`` and Ray verify the same batches and
+    write the same results bit for bit. A ``device`` that is not one counts as 1 (the run's own
+    check names it)."""
+    try:
+        kind = ("cuda" if torch.cuda.is_available() else "cpu") if device is None else torch.device(device).type
+    except (RuntimeError, TypeError):
+        return 1
+    return auto_processes(None, "cpu", 2**31) if kind == "cpu" else 1
+
+
+def processes_device(processes: int | None, device) -> torch.device:
+    """Where a run of ``processes`` verifies (None, the default, as 1: the pool it may start runs
+    where the run does): ``device`` (None: CUDA when available) with one process; the CPU with
+    more (None then means the CPU; another device is an error)."""
+    processes = 1 if processes is None else processes
     if processes > 1 and device is None:
         return torch.device("cpu")
     if processes > 1 and str(device).split(":")[0] != "cpu":

@@ -270,6 +270,8 @@ def test_verification_options_are_defined_once_and_checked_first(tmp_path):
             calls[name](batch_size=0)
         with pytest.raises(ValueError, match="batch_matches"):
             calls[name](batch_matches=0)
+        with pytest.raises(SfmInputError, match="undistort must be a bool"):
+            calls[name](undistort="no")
         with pytest.raises(SfmInputError, match="strategy"):
             calls[name](strategy="best")
         with pytest.raises(SfmInputError, match="one depth source"):

@@ -15,10 +15,12 @@ __all__ = ["exact_depth", "point3D_ids", "synthetic_database", "true_match_mask"
 
 
 def synthetic_database(path, *, images: int = 8, points: int = 300, inlier_ratio: float = 0.6, noise: float = 0.7,
-                       prior_focal: bool = True, seed: int = 1):
-    """Write a database of ``images`` views of one SIMPLE_PINHOLE camera (focal 1280 px, 1024 x 768)
-    seeing ``points`` 3D points, ``inlier_match_ratio = inlier_ratio``, 2D noise ``noise`` px, and
-    no two-view geometries; returns the ground-truth ``pycolmap.Reconstruction``."""
+                       prior_focal: bool = True, seed: int = 1, radial: float = 0.0):
+    """Write a database of ``images`` views of one camera (focal 1280 px, 1024 x 768: SIMPLE_PINHOLE,
+    or SIMPLE_RADIAL with distortion ``radial`` where it is not 0) seeing ``points`` 3D points,
+    ``inlier_match_ratio = inlier_ratio``, 2D noise ``noise`` px, and no two-view geometries;
+    returns the ground-truth ``pycolmap.Reconstruction``. The generator's points project into
+    the middle half of the image: ``radial = 1`` moves its keypoints by 7 px (median), 11 px at most."""
     from ..sfm.colmap_db import pycolmap_module
 
     pycolmap = pycolmap_module()
@@ -27,8 +29,10 @@ def synthetic_database(path, *, images: int = 8, points: int = 300, inlier_ratio
     o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig = 1, 1, images
     o.num_points3D = points
     o.inlier_match_ratio = inlier_ratio
-    o.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
-    o.camera_params = [1280.0, 512.0, 384.0]
+    if radial:
+        o.camera_model_id, o.camera_params = pycolmap.CameraModelId.SIMPLE_RADIAL, [1280.0, 512.0, 384.0, float(radial)]
+    else:
+        o.camera_model_id, o.camera_params = pycolmap.CameraModelId.SIMPLE_PINHOLE, [1280.0, 512.0, 384.0]
     o.camera_has_prior_focal_length = prior_focal
     with pycolmap.Database.open(str(path)) as db:
         rec = pycolmap.synthesize_dataset(o, db)

@@ -9,6 +9,8 @@ The modules, one job each:
 - :mod:`.colmap_db`: reading and writing a COLMAP database through pycolmap (the +0.5 pixel
   convention, transactions).
 - :mod:`.hloc_io`: hloc's ``features.h5`` / ``matches.h5`` layout (h5py).
+- :mod:`.distortion`: keypoints of cameras with lens distortion in their undistorted image, and
+  F / H back in the raw pixels.
 - :mod:`.image_depth`: depth per image: a folder of depth maps matched by image name, or a model.
 - :mod:`.options`: the keyword options of the verification drivers (and of their Ray form),
   defined and checked once (:class:`~.options.VerifyOptions`).

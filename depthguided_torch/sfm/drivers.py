@@ -5,9 +5,10 @@ in a pool of CPU processes, the default on the CPU: :mod:`.processes`), and writ
 both resume: work already done is kept unless ``overwrite=True``.
 
 - :func:`verify_colmap_database` writes one ``pycolmap.TwoViewGeometry`` per pair. Pairs that
-  already have one are skipped (resume) unless ``overwrite``. Each batch is written in one
-  transaction, so an interrupted run leaves every pair either verified or untouched. All names,
-  keypoints and depth maps are checked before the first write.
+  already have one are skipped (resume) unless ``overwrite``. Keypoints of cameras with lens
+  distortion are verified in their undistorted image (``undistort=True``, :mod:`.distortion`).
+  Each batch is written in one transaction, so an interrupted run leaves every pair either
+  verified or untouched. All names, keypoints and depth maps are checked before the first write.
 - :func:`verify_hloc` writes a matches file in hloc's layout (the input's group names and
   dtypes) with rejected matches set to -1 and score 0. Pairs already in an existing ``out`` are
   kept and skipped unless ``overwrite``; ``out`` is written once, atomically, at the end (an
@@ -24,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .distortion import distorts, raw_models, undistort_keypoints
 from .errors import (
     MissingKeypointsError,
     MissingMatchesError,
@@ -121,22 +123,37 @@ def progress_bar(total: int, enabled: bool, desc: str):
 
 
 class ImageCache:
-    """Keypoints (and depth at them) of the most recently used images, computed once each."""
+    """Keypoints (and depth at them) of the most recently used images, computed once each.
 
-    def __init__(self, load: Callable[[str], tuple[np.ndarray, tuple[int, int] | None]], depth, size: int = 512):
-        self.load, self.depth, self.size = load, depth, size
+    ``undistort(name, kpts)``: where given, the keypoints the verification sees (the camera's
+    undistorted image, :mod:`.distortion`; None for a camera without distortion); depth is
+    sampled at the raw keypoints, which :meth:`raw` returns."""
+
+    def __init__(self, load: Callable[[str], tuple[np.ndarray, tuple[int, int] | None]], depth, size: int = 512,
+                 undistort: Callable[[str, np.ndarray], np.ndarray | None] | None = None):
+        self.load, self.depth, self.size, self.undistort = load, depth, size, undistort
         self.items: OrderedDict[str, tuple] = OrderedDict()
 
-    def __call__(self, name: str):
+    def _item(self, name: str) -> tuple:
         if name in self.items:
             self.items.move_to_end(name)
             return self.items[name]
         kpts, wh = self.load(name)
         d = self.depth(name, kpts, wh) if self.depth is not None else None
-        self.items[name] = (kpts, d)
+        seen = self.undistort(name, kpts) if self.undistort is not None else None
+        self.items[name] = item = (kpts if seen is None else seen, d, kpts)
         if len(self.items) > self.size:
             self.items.popitem(last=False)
+        return item
+
+    def __call__(self, name: str):
+        """``(keypoints the verification sees, depth at them or None)``."""
+        kpts, d, _ = self._item(name)
         return kpts, d
+
+    def raw(self, name: str) -> np.ndarray:
+        """The image's keypoints as loaded (before undistortion)."""
+        return self._item(name)[2]
 
 
 #: batches of a window: the pairs of this many batches' worth are sorted by match count together
@@ -276,8 +293,11 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             else 1; 1: in this process; more: a pool of CPU processes verifying batches side by
             side; bit-identical results either way, see :mod:`.processes`);
             ``min_num_inliers`` (15: fewer kept matches make a pair ``DEGENERATE``, written with
-            no inliers); ``overwrite`` (re-verify pairs that already have a two-view
-            geometry; default: skip them); ``progress`` (a tqdm bar). Unknown options are errors.
+            no inliers); ``undistort`` (True: the keypoints of cameras with lens distortion are
+            verified in their undistorted image, F and H written as raw-pixel fits, see
+            :mod:`.distortion`; False: the raw keypoints); ``overwrite`` (re-verify pairs that
+            already have a two-view geometry; default: skip them); ``progress`` (a tqdm bar).
+            Unknown options are errors.
 
     Returns:
         :class:`VerifySummary`.
@@ -337,7 +357,22 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             cam = cameras[im.camera_id]
             return colmap_db.read_keypoints(db, im), (int(cam.width), int(cam.height))
 
-        cache = ImageCache(load, depth)
+        distorting = {cid for cid, c in cameras.items() if distorts(c)} if opts.undistort else set()
+
+        def undistort(name, kpts):
+            cid = images[name].camera_id
+            return undistort_keypoints(cameras[cid], kpts) if cid in distorting else None
+
+        cache = ImageCache(load, depth, undistort=undistort if distorting else None)
+
+        def record(a, b, r):
+            ia, ib = by_id[a], by_id[b]
+            F, H = r.F, r.H
+            if {ia.camera_id, ib.camera_id} & distorting and (F is not None or H is not None):
+                F, H = raw_models((cache.raw(ia.name), cache.raw(ib.name)), (cache(ia.name)[0], cache(ib.name)[0]),
+                                  r.inlier_matches, F, H, opts.threshold)
+            return colmap_db.GeometryRecord(a, b, r.config, r.inlier_matches, F, r.E, H)
+
         bar = progress_bar(len(todo), opts.progress, "verifying")
         try:
             def read(batch):
@@ -352,8 +387,7 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             batches = _batches(todo, [matched[k] for k in todo], opts.batch_size, opts.batch_matches, planning_workers(opts.device))
             workers = auto_processes(opts.processes, dev, len(batches))
             for batch, results in verified_batches(batches, read, device=dev, processes=workers, **opts.verify_kwargs()):
-                records = [colmap_db.GeometryRecord(a, b, r.config, r.inlier_matches, r.F, r.E, r.H)
-                           for (a, b), r in zip(batch, results)]
+                records = [record(a, b, r) for (a, b), r in zip(batch, results)]
                 colmap_db.write_geometries(db, records, overwrite=opts.overwrite)
                 summary.add(results)
                 if bar is not None:

@@ -52,6 +52,7 @@ class VerifyOptions:
     batch_matches: int = 20000  # putative matches per batch at most (a pair with more is a batch of its own): about 16 pairs of 1,300 matches, 100-250 small ones
     processes: int | None = None  # CPU processes verifying batches side by side: None = one per torch thread where the run is on the CPU and workers fork (Linux), else 1; > 1: a local pool, the CPU only (see .processes)
     min_num_inliers: int = 15  # fewer kept matches make a pair DEGENERATE (COLMAP's default)
+    undistort: bool = True  # databases: keypoints of cameras with lens distortion verified in the undistorted image (see .distortion); hloc files have no cameras
     overwrite: bool = False  # re-verify pairs verified before (default: keep them; resume)
     progress: bool = True  # show a progress bar (tqdm)
 
@@ -65,7 +66,7 @@ class VerifyOptions:
         if self.processes is not None:
             check_positive("processes", self.processes, integer=True)
         check_positive("min_num_inliers", self.min_num_inliers, integer=True, allow_zero=True)
-        for key in ("overwrite", "progress"):
+        for key in ("undistort", "overwrite", "progress"):
             if not isinstance(getattr(self, key), bool):
                 raise SfmInputError(f"{key} must be a bool, got {getattr(self, key)!r}")
         conf = self.filter_conf

@@ -35,7 +35,8 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
 3. with intrinsics for both images (COLMAP's rule: both cameras have a prior focal length), E is
    fitted on F's inliers: a weighted linear 8-point fit in camera coordinates (``K^-1 x``)
    projected onto the essential manifold, refined by Levenberg-Marquardt on the manifold (rotation
-   and unit translation) on the Sampson distances in pixels (distortion ignored);
+   and unit translation) on the Sampson distances in pixels (of the undistorted image where the
+   camera distorts: the database driver undistorts the keypoints first, :mod:`.distortion`);
    ``n_E`` counts the kept matches within ``threshold`` of it (Sampson distance of
    ``K1^-T E K0^-1``, in pixels). The pair is
    ``CALIBRATED`` when ``n_E >= min_E_F_inlier_ratio * n_F`` (COLMAP: 0.95) and ``n_E >=
@@ -78,7 +79,9 @@ class PairInput:
 
     Attributes:
         kpts0, kpts1: ``(N0, 2)`` / ``(N1, 2)`` keypoints of the two images, ``(x, y)`` with
-            integer values at pixel centres (COLMAP keypoints minus 0.5; hloc keypoints as stored).
+            integer values at pixel centres (COLMAP keypoints minus 0.5; hloc keypoints as stored),
+            of an undistorted image: epipolar geometry holds there only (the database driver
+            undistorts the keypoints of cameras with lens distortion, :mod:`.distortion`).
         matches: ``(M, 2)`` integer indices ``(i0, i1)`` into ``kpts0`` / ``kpts1``.
         depth0, depth1: optional depth of each image: per keypoint ``(N0,)`` / ``(N1,)`` (NaN
             invalid), or a map ``(H, W)`` covering the image, sampled bilinearly at the keypoints.

@@ -201,3 +201,24 @@ def test_the_distortion_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     assert [r["verifier"] for r in rows] == list(bench.RUNS)
     assert all(0 < r["recall"] <= 1 and r["verify_s"] > 0 for r in rows)
     assert "radial k" in capsys.readouterr().out
+
+
+def test_depth_maps_are_sampled_at_the_raw_keypoints():
+    """A depth map (a ``point_depth`` callable may return one) describes the raw image: where the
+    keypoints are undistorted, the cache samples it at the raw ones."""
+    import torch
+
+    from depthguided_torch.sfm.image_depth import depth_at_keypoints
+
+    depth_map = np.add.outer(np.arange(60.0), 2 * np.arange(80.0)).astype(np.float32) + 1  # (H, W), linear
+    raw = np.array([[10.0, 20.0], [40.5, 30.25], [70.0, 5.0]])
+    cache = drivers.ImageCache(lambda name: (raw, (80, 60)), lambda name, k, wh: depth_map,
+                               undistort=lambda name, k: k + 3.0)
+    kpts, d = cache("a")
+    np.testing.assert_array_equal(kpts, raw + 3.0)
+    np.testing.assert_allclose(d, depth_at_keypoints(torch.from_numpy(depth_map), raw, None))
+    np.testing.assert_allclose(d, raw[:, 1] + 2 * raw[:, 0] + 1, rtol=1e-6)
+    np.testing.assert_array_equal(cache.raw("a"), raw)
+    plain = drivers.ImageCache(lambda name: (raw, (80, 60)), lambda name, k, wh: depth_map)
+    assert plain("a")[1] is depth_map  # no undistortion: the map goes on to verify_pairs as before
+

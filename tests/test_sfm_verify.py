@@ -358,3 +358,41 @@ def test_batches_hold_at_most_batch_size_pairs_and_batch_matches_matches():
     assert [len(b) for b in _batches(list(range(40)), [1300] * 40, 256, 20000)] == [15, 15, 10]
     with pytest.raises(ValueError, match="batch_matches"):
         _batches(items, counts, 3, 0)
+
+
+@pytest.mark.slow
+def test_a_plane_dominated_pair_keeps_its_matches_off_the_plane():
+    """Rendered urban pair 2: 98.5 % of its true matches lie on the ground plane. The filter's 2D
+    mode takes it as planar and keeps only the plane's matches (``planar_ratio`` 0.95), and the
+    relative pose from them falls into the planar ambiguity; verify keeps the matches off the
+    plane too (``VERIFY_FILTER_DEFAULTS``: ``planar_ratio=1.0``) and the pose holds."""
+    from depthguided_torch.evaluation.datasets import _synthetic_pair
+    from depthguided_torch.evaluation.pose import kept_pose_error, pair_pose
+
+    pair = _synthetic_pair(2)
+    K0, K1, _, _ = pair_pose(pair)
+    n = len(pair.kpts0)
+    inputs = [PairInput(pair.kpts0, pair.kpts1, np.c_[np.arange(n), np.arange(n)], K0=K0, K1=K1)]
+    planar = verify_pairs(inputs, device="cpu", seed=0, filter_conf={"planar_ratio": None})[0]
+    kept = verify_pairs(inputs, device="cpu", seed=0)[0]
+    assert planar.num_inliers == planar.stats["n_H"]  # the plane's matches only
+    assert kept.num_inliers >= kept.stats["n_H"] + 10
+    assert (kept.inlier_mask & ~pair.truth).sum() <= 2
+    assert kept_pose_error(pair, kept.inlier_mask)["error"] < 2.0
+    assert kept.config == planar.config == "PLANAR_OR_PANORAMIC"
+
+
+@pytest.mark.slow
+def test_the_rendered_scenes_benchmark_runs_and_writes_its_table(tmp_path, capsys):
+    import json
+
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("bench_verify_scenes.py", "bench_verify_scenes")
+    out = tmp_path / "s.json"
+    assert bench.main(["--datasets", "synthetic:1", "--out", str(out)]) == 0
+    (res,) = json.loads(out.read_text())["results"]
+    assert res["pairs"] == 1 and list(res["rows"]) == [bench.COLMAP, *bench.OURS]
+    for row in res["rows"].values():
+        assert 0.9 < row["recall"] <= 1 and 0 <= row["auc10"] <= 100 and sum(row["configs"].values()) == 1
+    assert "AUC@10" in capsys.readouterr().out

@@ -127,7 +127,8 @@ class ImageCache:
 
     ``undistort(name, kpts)``: where given, the keypoints the verification sees (the camera's
     undistorted image, :mod:`.distortion`; None for a camera without distortion); depth is
-    sampled at the raw keypoints, which :meth:`raw` returns."""
+    sampled at the raw keypoints, which :meth:`raw` returns (a depth map from ``depth`` is
+    sampled there, by the cache, for the images it undistorts)."""
 
     def __init__(self, load: Callable[[str], tuple[np.ndarray, tuple[int, int] | None]], depth, size: int = 512,
                  undistort: Callable[[str, np.ndarray], np.ndarray | None] | None = None):
@@ -141,6 +142,10 @@ class ImageCache:
         kpts, wh = self.load(name)
         d = self.depth(name, kpts, wh) if self.depth is not None else None
         seen = self.undistort(name, kpts) if self.undistort is not None else None
+        if seen is not None and d is not None and np.ndim(d) == 2:  # a map: sampled here, at the raw keypoints
+            from .image_depth import depth_at_keypoints
+
+            d = depth_at_keypoints(d, kpts, None)
         self.items[name] = item = (kpts if seen is None else seen, d, kpts)
         if len(self.items) > self.size:
             self.items.popitem(last=False)

@@ -57,8 +57,8 @@ class VerifyOptions:
     progress: bool = True  # show a progress bar (tqdm)
 
     def __post_init__(self):
-        from ..core.filter import DepthGuidedFilter
         from ..core.check import InvalidInputError
+        from ..core.filter import DepthGuidedFilter
 
         check_depth_choice(self.depth_dir, self.depth_model, self.point_depth)
         check_positive("batch_size", self.batch_size, integer=True)

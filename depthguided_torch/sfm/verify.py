@@ -9,14 +9,26 @@ in one call (pairs with depth and pairs without in two calls), and the models of
 taken or fitted in one batched call each. The drivers (:mod:`.drivers`) and the Ray actors of
 a scaled-out run call it on their own batches.
 
-The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but one:
-``search_noise_bound=True`` (:data:`VERIFY_FILTER_DEFAULTS`; ``filter_conf`` may set it back), so
-that the fundamental matrix's search stops by the inliers within the pair's noise-adaptive gate
-rather than within its fixed one, which noisy keypoints undercount (2 px in the 2D mode: at 1.2 px
-of noise round 2 planned 655 chunks of hypotheses on a 12-image scene, 332 with it). On pycolmap's
-scenes at 1.2 px verification takes 0.79x the time with it, recall 0.9950 against 0.9955 and the
-same precision; at 0.3 and 0.7 px the same matches (docs/performance.md, session 21). The filter
-keeps the longer search by default: at 2-3 px of noise it keeps about one point more recall.
+The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but two
+(:data:`VERIFY_FILTER_DEFAULTS`; ``filter_conf`` may set them back):
+
+- ``search_noise_bound=True``, so that the fundamental matrix's search stops by the inliers within
+  the pair's noise-adaptive gate rather than within its fixed one, which noisy keypoints
+  undercount (2 px in the 2D mode: at 1.2 px of noise round 2 planned 655 chunks of hypotheses on
+  a 12-image scene, 332 with it). On pycolmap's scenes at 1.2 px verification takes 0.79x the
+  time with it, recall 0.9950 against 0.9955 and the same precision; at 0.3 and 0.7 px the same
+  matches (docs/performance.md, session 21). The filter keeps the longer search by default: at
+  2-3 px of noise it keeps about one point more recall.
+- ``planar_ratio=1.0``: no pair is taken as planar by the filter (its 2D mode otherwise keeps only
+  the global homography's inliers where that homography explains 95 % of the epipolar
+  candidates; with depth it is off already). A plane-dominated pair's few matches off the plane
+  are what fixes its relative pose: keeping only the plane's matches left the pose to the planar
+  ambiguity (on the rendered urban scenes in the 2D mode pose AUC@10 89.9 -> 95.2 and recall
+  0.9894 -> 0.9932 on seeds 20-39, 90.6 -> 95.6 on seeds 0-19; the hard scenes and pycolmap's
+  move by at most 0.4 AUC / 0.0004 F1; SUIRD precision 0.9987 -> 0.9935, recall 0.9887 -> 0.9949;
+  session 23, ``benchmarks/bench_verify_scenes.py``). COLMAP too keeps the larger of the
+  epipolar and the homography inlier sets of a planar pair; the configuration is still
+  ``PLANAR_OR_PANORAMIC`` by COLMAP's rule below.
 
 How the two-view geometry is decided, mirroring COLMAP's estimator
 (``EstimateUncalibratedTwoViewGeometry`` / ``EstimateCalibratedTwoViewGeometry`` in
@@ -67,7 +79,7 @@ from .errors import BadMatchesError, SfmInputError
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
 
 #: the filter options :func:`verify_pairs` sets where ``filter_conf`` does not (see the module doc)
-VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True}
+VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0}
 
 #: the two-view configurations :func:`verify_pairs` reports (names of ``pycolmap.TwoViewGeometryConfiguration``)
 CONFIGS = ("DEGENERATE", "CALIBRATED", "UNCALIBRATED", "PLANAR_OR_PANORAMIC")

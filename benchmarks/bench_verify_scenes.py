@@ -9,7 +9,9 @@ camera per image with the pair's intrinsics (a prior focal length, so COLMAP's c
 estimator runs), its matched keypoints (COLMAP's +0.5 convention) and the putative matches. Side
 by side on copies of the same database:
 
-* ``pycolmap.verify_matches`` with COLMAP's default options (RANSAC, 4 px);
+* ``pycolmap.verify_matches`` with COLMAP's default options (RANSAC, 4 px), ``--colmap-runs``
+  times with RANSAC seeds 0, 1, ... (its results move from seed to seed: on 20 hard pairs pose
+  AUC@10 by several points); its row is the mean of the runs, the JSON holds each;
 * ``dg.verify_colmap_database`` (``epipolar_local``, MAGSAC++, 3 px, the defaults) in the 2D mode,
   with the scenes' exact depth, and with monocular depth (``--depth-error monocular``'s model:
   the exact maps degraded as a Depth-Anything-V2-class network errs, docs/depth_errors.md).
@@ -113,7 +115,7 @@ def scores(pairs, masks: dict) -> dict:
             "kept": kept, "true": true}
 
 
-def run_dataset(spec: str, work: str, processes: int) -> dict:
+def run_dataset(spec: str, work: str, processes: int, colmap_runs: int) -> dict:
     import pycolmap
 
     pairs = load_dataset(spec)
@@ -131,19 +133,28 @@ def run_dataset(spec: str, work: str, processes: int) -> dict:
         f.writelines(f"{p.name}/0 {p.name}/1\n" for p in pairs)
     rows = {}
     for label in [COLMAP, *OURS]:
-        path = os.path.join(work, f"{len(rows)}.db")
-        shutil.copy(base, path)
-        t = time.perf_counter()
-        if label == COLMAP:
-            pycolmap.verify_matches(path, pairs_txt)
-        else:
-            maps = depth.get(OURS[label])
-            dg.verify_colmap_database(path, progress=False, processes=processes,
-                                      point_depth=None if maps is None else (lambda name, kpts, wh, maps=maps: maps[name]))
-        seconds = time.perf_counter() - t
-        masks, configs = kept_masks(path, pairs, ids)
-        rows[label] = {"verify_s": seconds, **scores(pairs, masks), "configs": dict(configs)}
-        r = rows[label]
+        runs = []
+        for run in range(colmap_runs if label == COLMAP else 1):
+            path = os.path.join(work, f"{len(rows)}_{run}.db")
+            shutil.copy(base, path)
+            t = time.perf_counter()
+            if label == COLMAP:  # its RANSAC draws from its seed: several seeds, the mean
+                options = pycolmap.TwoViewGeometryOptions()
+                options.ransac.random_seed = run
+                pycolmap.verify_matches(path, pairs_txt, options=options)
+            else:
+                maps = depth.get(OURS[label])
+                dg.verify_colmap_database(path, progress=False, processes=processes,
+                                          point_depth=None if maps is None else (lambda name, kpts, wh, maps=maps: maps[name]))
+            seconds = time.perf_counter() - t
+            masks, configs = kept_masks(path, pairs, ids)
+            runs.append({"verify_s": seconds, **scores(pairs, masks), "configs": dict(configs)})
+        r = {k: float(np.mean([x[k] for x in runs])) for k in runs[0] if k != "configs"}
+        r["configs"] = runs[0]["configs"]
+        if len(runs) > 1:
+            r.update(runs=len(runs), f1_runs=[x["f1_mean"] for x in runs], auc10_runs=[x["auc10"] for x in runs],
+                     recall_runs=[x["recall"] for x in runs], precision_runs=[x["precision"] for x in runs])
+        rows[label] = r
         print(f"  {spec}: {label}: P {r['precision']:.4f} R {r['recall']:.4f} F1 {r['f1_mean']:.4f} "
               f"AUC@10 {r['auc10']:.1f}", file=sys.stderr, flush=True)
     ref = rows[COLMAP]
@@ -159,6 +170,8 @@ def table(results: list) -> str:
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for res in results:
         for label, r in res["rows"].items():
+            if "runs" in r:
+                label = f"{label} (mean of {r['runs']} seeds; AUC@10 {min(r['auc10_runs']):.1f}-{max(r['auc10_runs']):.1f})"
             lines.append(f"| {res['dataset']} ({res['pairs']} pairs, {100 * res['true_share']:.0f} % true) | {label} | "
                          f"{r['precision']:.4f} | {r['recall']:.4f} | {r['precision_minus_colmap']:+.4f} | "
                          f"{r['recall_minus_colmap_points']:+.1f} | {r['f1_mean']:.4f} | {r['auc5']:.1f} | {r['auc10']:.1f} | "
@@ -170,6 +183,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", nargs="+", default=["synthetic:20", "synthetic-hard:20@1000", "synthetic-hard:20@2000"])
     p.add_argument("--processes", type=int, default=1, help="our verification's processes")
+    p.add_argument("--colmap-runs", type=int, default=5, help="pycolmap runs (RANSAC seeds 0 .. N-1); its rows are their means")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_verify_scenes.json"))
     args = p.parse_args(argv)
     import torch
@@ -179,7 +193,7 @@ def main(argv=None) -> int:
         for i, spec in enumerate(args.datasets):
             folder = os.path.join(work, str(i))
             os.makedirs(folder)
-            results.append(run_dataset(spec, folder, args.processes))
+            results.append(run_dataset(spec, folder, args.processes, args.colmap_runs))
     text = table(results)
     print(text)
     out = {"command": " ".join(["python", "benchmarks/bench_verify_scenes.py", *(argv if argv is not None else sys.argv[1:])]),

@@ -84,6 +84,7 @@ default_conf = {
     "parallax_samples": 256,  # with depth: two-point samples completing each global fundamental matrix from its pair's global homography and two matches off the plane (DEGENSAC's plane and parallax); the completion replaces the searched model where its inliers' parallax follows their depth clearly better (core.parallax); 0 = off
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "depth_refits": 1,  # with depth: refits of the chosen fundamental matrix on its inliers that follow its law of parallax in depth (core.parallax.depth_consistent_refit: repetition's false matches along its epipolar lines do not), where fewer than 80 % of its inliers follow it; the refit replaces it where its depth consistency is at least 0.5 and no lower; 0 = off
+    "local_without_depth": True,  # the local check runs on pairs without depth too; False: there the epipolar gate decides alone (a neighbour-motion veto cannot tell parallax from error without depth; sfm.verify sets it, see VERIFY_FILTER_DEFAULTS)
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
 
@@ -187,8 +188,9 @@ def _check_conf(conf: dict) -> dict:
     pr = conf["planar_ratio"]
     if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float)) or not 0 < pr <= 1):
         raise InvalidInputError(f"planar_ratio must be None or a number in (0, 1], got {pr!r}")
-    if not isinstance(conf["search_noise_bound"], bool):
-        raise InvalidInputError(f"search_noise_bound must be a bool, got {describe(conf['search_noise_bound'])}")
+    for key in ("search_noise_bound", "local_without_depth"):
+        if not isinstance(conf[key], bool):
+            raise InvalidInputError(f"{key} must be a bool, got {describe(conf[key])}")
     if not isinstance(conf["return_clusters"], bool):
         raise InvalidInputError(f"return_clusters must be a bool, got {describe(conf['return_clusters'])}")
     if not isinstance(conf["local"], bool):
@@ -546,6 +548,75 @@ def _merge_local(first, rest, sample: torch.Tensor):
     return type(first)(**merged, plain_err=plain)
 
 
+def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B):
+    """Steps 3-5 of :func:`_run_epipolar_local`: which candidates agree with their neighbours'
+    local motion (``keep``, ``(B, N)``) and each one's squared ratio of error to limit (0 where
+    the check abstains, inf where it could not judge)."""
+    from .consistency import knn_indices, knn_within, local_affine_residuals
+
+    # 3. depth-guided local motion, from both images
+    if with_depth:
+        da, db = d0[..., None].to(torch.float64), d1[..., None].to(torch.float64)
+        x0, x1 = kpts0.double(), kpts1.double()
+        views = ((x0, x1, torch.cat([x0, conf["depth_weight"] * da], -1), torch.cat([x0, da], -1)),
+                 (x1, x0, torch.cat([x1, conf["depth_weight"] * db], -1), torch.cat([x1, db], -1)))
+    else:
+        views = ((kpts0, kpts1, kpts0, None), (kpts1, kpts0, kpts1, None))
+    k = conf["neighbors"]
+    # only the candidates are judged (their neighbours are candidates too)
+    # both views in one call (2B problems)
+    cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
+    cand2 = candidates.repeat(2, 1)
+    halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
+    # the sample on which steps 4 and 5 read the pair's statistics (evenly spaced, at most
+    # _GAIN_SAMPLE candidates a pair): its local fits come first
+    sample = _evenly_spaced(candidates, _GAIN_SAMPLE)
+    sample2 = sample.repeat(2, 1)
+    # without depth both views search the images' own coordinates, as the consensus did over
+    # all matches: the candidates' neighbours are read from its lists where they hold enough;
+    # with depth one search in pseudo-3D serves both calls below
+    local_nn = knn_indices(cat(2), cand2, k, queries=cand2) if with_depth else knn_within(cat(2), cand2, k, consensus_nn)
+
+    def fit_local(queries, compare_plain):
+        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=queries,
+                                             neighbours=local_nn, compare_plain=compare_plain))
+
+    first = fit_local(sample2, sample2 if with_depth else False)
+    # 5. is the pair's motion locally coherent? Where the typical candidate of the sample misses
+    # its neighbours' prediction by more than coherence_ratio times the tolerance (a scene in
+    # depth without sharp depth to guide it, foliage, wires), a miss is no evidence against a
+    # match: the local check abstains there and the epipolar gate decides, so the other
+    # candidates' local fits are needed only in coherent pairs
+    best_err = torch.minimum(*[torch.where(r.enough, r.err, torch.full_like(r.err, float("inf"))) for r in first])
+    coherent = ~(median_over(best_err, sample)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
+    rest = fit_local(cand2 & ~sample2 & coherent.repeat(2, 1), False)
+    local = [_merge_local(a, b, sample) for a, b in zip(first, rest)]
+    # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
+    # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
+    # is blunt, a match is rejected only when it also misses by extrapolation_ratio of its
+    # neighbourhood radius: isolated true matches survive, decisive outliers do not.
+    slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
+    if with_depth:
+        gain = torch.stack([median_over(r.plain_err, sample) / median_over(r.err, sample).clamp_min(1e-9)
+                            for r in local]).mean(0)  # plain affine maps on the same neighbourhoods
+        blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
+        slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]
+    consistent = torch.zeros_like(mask)
+    local_r2 = torch.full(mask.shape, float("inf"), dtype=torch.float64, device=mask.device)
+    for r in local:
+        limit = torch.maximum(torch.maximum(3.0 * r.spread, tol), slack.clamp_min(conf["radius_tolerance"]) * r.radius)
+        consistent = consistent | (r.enough & (r.err < limit))
+        ratio2 = r.err_sq / limit.square().clamp_min(1e-300)
+        local_r2 = torch.minimum(local_r2, torch.where(r.enough, ratio2, torch.full_like(ratio2, float("inf"))))
+    # 5. (the coherence read above) where the pair's motion is not locally coherent the local
+    # check abstains: every candidate is kept
+    abstain = ~coherent & candidates
+    consistent = consistent | abstain
+    local_r2 = torch.where(abstain, torch.zeros_like(local_r2), local_r2)
+    keep = consistent & candidates & mask
+    return keep, local_r2
+
+
 def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1, point_depth0, point_depth1, t_start) -> FilterResult:
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
@@ -596,7 +667,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        in ``(x, y)`` plus a term in depth (plane plus parallax: in a rigid scene the
        displacement is affine in position plus a parallax term in depth), so a neighbourhood
        that straddles a depth edge still predicts well. The check runs from image 0 (with
-       depth 0) and from image 1 (with depth 1); a candidate passes if either agrees.
+       depth 0) and from image 1 (with depth 1); a candidate passes if either agrees. Without
+       depth the local model is a plain affine map; ``local_without_depth=False`` skips steps
+       3-5 for pairs without depth (the gate decides alone, as in SfM verification, where a
+       neighbour-motion veto without depth cannot tell a true match's parallax from an error).
     4. Sharp or blunt depth, per pair: depth is sharp where the depth term cuts the median
        local prediction error of the candidates by ``parallax_gain`` (compared with a plain
        affine map on the same neighbours). Where it is blunt (monocular depth, or a scene
@@ -618,12 +692,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     ``homographies``, ``cluster_ids``, ...); the kept matches are decided by steps 1-5 either way.
     ``weights`` are soft scores of steps 2 and 3 (see :class:`FilterResult`).
     """
-    from .consistency import (
-        knn_indices,
-        knn_within,
-        local_affine_residuals,
-        neighbour_consensus,
-    )
+    from .consistency import neighbour_consensus
     from .epipolar import fit_fundamentals, sampson_distance_sq
     from .geometry import transfer_error_sq
     from .parallax import parallax_depth_consistency
@@ -715,66 +784,11 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     planar = explained >= planar_ratio
     candidates = torch.where(planar[:, None], h_inl, candidates)
 
-    # 3. depth-guided local motion, from both images
-    if with_depth:
-        da, db = d0[..., None].to(torch.float64), d1[..., None].to(torch.float64)
-        x0, x1 = kpts0.double(), kpts1.double()
-        views = ((x0, x1, torch.cat([x0, conf["depth_weight"] * da], -1), torch.cat([x0, da], -1)),
-                 (x1, x0, torch.cat([x1, conf["depth_weight"] * db], -1), torch.cat([x1, db], -1)))
+    if not (with_depth or conf["local_without_depth"]):  # the gate decides alone
+        keep = candidates & mask
+        local_r2 = torch.zeros(mask.shape, dtype=torch.float64, device=mask.device)
     else:
-        views = ((kpts0, kpts1, kpts0, None), (kpts1, kpts0, kpts1, None))
-    k = conf["neighbors"]
-    # only the candidates are judged (their neighbours are candidates too)
-    # both views in one call (2B problems)
-    cat = lambda j: None if views[0][j] is None else torch.cat([views[0][j].double(), views[1][j].double()], 0)
-    cand2 = candidates.repeat(2, 1)
-    halves = lambda r: [type(r)(*(None if f is None else f[:B] for f in r)), type(r)(*(None if f is None else f[B:] for f in r))]
-    # the sample on which steps 4 and 5 read the pair's statistics (evenly spaced, at most
-    # _GAIN_SAMPLE candidates a pair): its local fits come first
-    sample = _evenly_spaced(candidates, _GAIN_SAMPLE)
-    sample2 = sample.repeat(2, 1)
-    # without depth both views search the images' own coordinates, as the consensus did over
-    # all matches: the candidates' neighbours are read from its lists where they hold enough;
-    # with depth one search in pseudo-3D serves both calls below
-    local_nn = knn_indices(cat(2), cand2, k, queries=cand2) if with_depth else knn_within(cat(2), cand2, k, consensus_nn)
-
-    def fit_local(queries, compare_plain):
-        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=queries,
-                                             neighbours=local_nn, compare_plain=compare_plain))
-
-    first = fit_local(sample2, sample2 if with_depth else False)
-    # 5. is the pair's motion locally coherent? Where the typical candidate of the sample misses
-    # its neighbours' prediction by more than coherence_ratio times the tolerance (a scene in
-    # depth without sharp depth to guide it, foliage, wires), a miss is no evidence against a
-    # match: the local check abstains there and the epipolar gate decides, so the other
-    # candidates' local fits are needed only in coherent pairs
-    best_err = torch.minimum(*[torch.where(r.enough, r.err, torch.full_like(r.err, float("inf"))) for r in first])
-    coherent = ~(median_over(best_err, sample)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
-    rest = fit_local(cand2 & ~sample2 & coherent.repeat(2, 1), False)
-    local = [_merge_local(a, b, sample) for a, b in zip(first, rest)]
-    # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
-    # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
-    # is blunt, a match is rejected only when it also misses by extrapolation_ratio of its
-    # neighbourhood radius: isolated true matches survive, decisive outliers do not.
-    slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
-    if with_depth:
-        gain = torch.stack([median_over(r.plain_err, sample) / median_over(r.err, sample).clamp_min(1e-9)
-                            for r in local]).mean(0)  # plain affine maps on the same neighbourhoods
-        blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
-        slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]
-    consistent = torch.zeros_like(mask)
-    local_r2 = torch.full(mask.shape, float("inf"), dtype=torch.float64, device=mask.device)
-    for r in local:
-        limit = torch.maximum(torch.maximum(3.0 * r.spread, tol), slack.clamp_min(conf["radius_tolerance"]) * r.radius)
-        consistent = consistent | (r.enough & (r.err < limit))
-        ratio2 = r.err_sq / limit.square().clamp_min(1e-300)
-        local_r2 = torch.minimum(local_r2, torch.where(r.enough, ratio2, torch.full_like(ratio2, float("inf"))))
-    # 5. (the coherence read above) where the pair's motion is not locally coherent the local
-    # check abstains: every candidate is kept
-    abstain = ~coherent & candidates
-    consistent = consistent | abstain
-    local_r2 = torch.where(abstain, torch.zeros_like(local_r2), local_r2)
-    keep = consistent & candidates & mask
+        keep, local_r2 = _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B)
 
     # soft scores: the gate (Sampson distance / f_threshold, or the homography's transfer error /
     # threshold) times the local check (error to the neighbours' prediction / its limit)

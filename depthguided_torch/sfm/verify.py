@@ -9,7 +9,7 @@ in one call (pairs with depth and pairs without in two calls), and the models of
 taken or fitted in one batched call each. The drivers (:mod:`.drivers`) and the Ray actors of
 a scaled-out run call it on their own batches.
 
-The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but two
+The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but three
 (:data:`VERIFY_FILTER_DEFAULTS`; ``filter_conf`` may set them back):
 
 - ``search_noise_bound=True``, so that the fundamental matrix's search stops by the inliers within
@@ -29,6 +29,16 @@ The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but 
   session 23, ``benchmarks/bench_verify_scenes.py``). COLMAP too keeps the larger of the
   epipolar and the homography inlier sets of a planar pair; the configuration is still
   ``PLANAR_OR_PANORAMIC`` by COLMAP's rule below.
+- ``local_without_depth=False``: a pair without depth is decided by the epipolar gate alone (the
+  filter's local check, steps 3-5, runs only where depth guides it). Without depth a
+  neighbour-motion veto cannot tell a true match's parallax (a facade above the ground, points
+  scattered in depth) from an error, and SfM needs those matches: on pycolmap's scenes the 2D
+  check cost 0.7-0.8 points of recall for 0.0001-0.0004 of precision, on the rendered urban
+  scenes 0.85 points, on the hard ones 1.9-2 points for 1.1-1.4 points of precision (session 23,
+  ``benchmarks/bench_verify_scenes.py``, ``benchmarks/bench_verify.py``). On a purely planar
+  pair (no matches off the plane) F is not determined, and the gate keeps the few false matches
+  near the fitted F's lines, as COLMAP's F does (7 of 120 in ``tests/test_sfm_verify.py``'s
+  planar pair).
 
 How the two-view geometry is decided, mirroring COLMAP's estimator
 (``EstimateUncalibratedTwoViewGeometry`` / ``EstimateCalibratedTwoViewGeometry`` in
@@ -79,7 +89,7 @@ from .errors import BadMatchesError, SfmInputError
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
 
 #: the filter options :func:`verify_pairs` sets where ``filter_conf`` does not (see the module doc)
-VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0}
+VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0, "local_without_depth": False}
 
 #: the two-view configurations :func:`verify_pairs` reports (names of ``pycolmap.TwoViewGeometryConfiguration``)
 CONFIGS = ("DEGENERATE", "CALIBRATED", "UNCALIBRATED", "PLANAR_OR_PANORAMIC")

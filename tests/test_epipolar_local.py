@@ -243,3 +243,22 @@ def test_filter_without_gradients_runs_in_inference_mode_and_returns_normal_tens
     assert scale.grad is not None and float(scale.grad) == pytest.approx(float(plain.weights.sum()))
     with torch.inference_mode():  # a caller's own inference mode is kept
         assert dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw).weights.is_inference()
+
+
+def test_without_the_2d_local_check_the_gate_decides_alone():
+    """``local_without_depth=False``: a pair without depth keeps exactly its epipolar gate's
+    candidates (what an unbounded local tolerance would keep: a superset of the default's), with
+    the gate's soft scores; a pair with depth is unchanged; the option must be a bool."""
+    s = two_plane_scene(seed=2)
+    kw = dict(strategy="epipolar_local", seed=0, method="magsac++")
+    default = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw)
+    gate = dg.depth_guided_filter(s["kpts0"], s["kpts1"], local_without_depth=False, **kw)
+    unbounded = dg.depth_guided_filter(s["kpts0"], s["kpts1"], local_tolerance=1e9, **kw)
+    assert torch.equal(gate.inliers, unbounded.inliers)
+    assert bool((gate.inliers | ~default.inliers).all()) and gate.inliers.sum() > default.inliers.sum()  # the check vetoed some
+    assert ((gate.weights > 0.5) == gate.inliers).float().mean() >= 0.99
+    with_depth = dict(depth0=s["depth0"], depth1=s["depth1"], **kw)
+    assert torch.equal(dg.depth_guided_filter(s["kpts0"], s["kpts1"], **with_depth).inliers,
+                       dg.depth_guided_filter(s["kpts0"], s["kpts1"], local_without_depth=False, **with_depth).inliers)
+    with pytest.raises(dg.InvalidInputError, match="local_without_depth must be a bool"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", local_without_depth=0)

@@ -37,8 +37,8 @@ The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but 
   scenes 0.85 points, on the hard ones 1.9-2 points for 1.1-1.4 points of precision (session 23,
   ``benchmarks/bench_verify_scenes.py``, ``benchmarks/bench_verify.py``). On a purely planar
   pair (no matches off the plane) F is not determined, and the gate keeps the few false matches
-  near the fitted F's lines, as COLMAP's F does (7 of 120 in ``tests/test_sfm_verify.py``'s
-  planar pair).
+  near the fitted F's lines, as COLMAP's F does (7 of 125 false matches in the planar pair of
+  ``tests/test_sfm_verify.py``).
 
 How the two-view geometry is decided, mirroring COLMAP's estimator
 (``EstimateUncalibratedTwoViewGeometry`` / ``EstimateCalibratedTwoViewGeometry`` in

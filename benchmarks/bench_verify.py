@@ -191,6 +191,15 @@ def table(levels: list, images: int) -> str:
     return "\n".join(lines)
 
 
+def write_result(out: str, result: dict) -> None:
+    """The benchmark's JSON at ``out`` (folders made), and where it went on stderr."""
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(result, f, indent=1, default=float)
+        f.write("\n")
+    print(f"-> {out}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="8 images, 300 points: checks that it runs")
@@ -222,11 +231,7 @@ def main(argv=None) -> int:
         "device": args.device, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),
         "load_average": os.getloadavg(), "machine": platform.platform(), "kdtree": kdtree.backend(), "levels": levels, "table": text,
     }
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1, default=float)
-        f.write("\n")
-    print(f"-> {args.out}", file=sys.stderr)
+    write_result(args.out, result)
     return 0
 
 

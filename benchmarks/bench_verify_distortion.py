@@ -21,7 +21,6 @@ mean rotation error after alignment). Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import shutil
@@ -35,7 +34,7 @@ for path in (ROOT, ROOT / "benchmarks"):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 
-from bench_verify import mapping, precision_recall
+from bench_verify import mapping, precision_recall, write_result
 
 import depthguided_torch as dg
 from depthguided_torch.evaluation.colmap_scenes import synthetic_database
@@ -94,11 +93,7 @@ def main(argv=None) -> int:
               "images": args.images, "points": args.points, "noise_px": args.noise, "processes": args.processes,
               "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "load_average": os.getloadavg(),
               "machine": platform.platform(), "rows": rows, "table": text}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1, default=float)
-        f.write("\n")
-    print(f"-> {args.out}", file=sys.stderr)
+    write_result(args.out, result)
     return 0
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import platform
 import shutil
@@ -40,8 +39,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for path in (ROOT, ROOT / "benchmarks"):
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+from bench_verify import write_result
 
 import depthguided_torch as dg
 from depthguided_torch.evaluation.datasets import load_dataset
@@ -199,11 +201,7 @@ def main(argv=None) -> int:
     out = {"command": " ".join(["python", "benchmarks/bench_verify_scenes.py", *(argv if argv is not None else sys.argv[1:])]),
            "processes": args.processes, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),
            "load_average": os.getloadavg(), "machine": platform.platform(), "results": results, "table": text}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(out, f, indent=1, default=float)
-        f.write("\n")
-    print(f"-> {args.out}", file=sys.stderr)
+    write_result(args.out, out)
     return 0
 
 

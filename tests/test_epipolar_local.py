@@ -262,3 +262,5 @@ def test_without_the_2d_local_check_the_gate_decides_alone():
                        dg.depth_guided_filter(s["kpts0"], s["kpts1"], local_without_depth=False, **with_depth).inliers)
     with pytest.raises(dg.InvalidInputError, match="local_without_depth must be a bool"):
         dg.DepthGuidedFilter(strategy="epipolar_local", local_without_depth=0)
+    with pytest.raises(dg.InvalidInputError, match="plane_support must be a number in"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", plane_support=1.5)

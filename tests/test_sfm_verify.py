@@ -401,3 +401,30 @@ def test_the_rendered_scenes_benchmark_runs_and_writes_its_table(tmp_path, capsy
         assert 0.9 < row["recall"] <= 1 and 0 <= row["auc10"] <= 100 and sum(row["configs"].values()) == 1
     assert len(res["rows"][bench.COLMAP]["auc10_runs"]) == 2
     assert "AUC@10" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_a_minimal_samples_homography_admits_no_false_matches(tmp_path):
+    """pycolmap scene of about 100 true matches a pair and no plane: the global homography is a
+    minimal sample's, and its four matches used to join the gate, false ones too (on the 10-image
+    scene of this seed precision 0.976, below COLMAP's 0.986); verify's ``plane_support=0.1``
+    keeps them out."""
+    import shutil
+
+    pytest.importorskip("pycolmap")
+    from benchmark_scripts import load_benchmark_script
+
+    import depthguided_torch as dg
+    from depthguided_torch.evaluation.colmap_scenes import synthetic_database
+
+    precision_recall = load_benchmark_script("bench_verify.py", "bench_verify").precision_recall
+    base = tmp_path / "base.db"
+    rec = synthetic_database(base, images=6, points=100, inlier_ratio=0.3, noise=0.7, seed=8)
+    got = {}
+    for label, conf in (("default", None), ("always", {"plane_support": 0.0})):
+        path = tmp_path / f"{label}.db"
+        shutil.copy(base, path)
+        dg.verify_colmap_database(path, progress=False, processes=1, filter_conf=conf)
+        got[label] = precision_recall(str(path), rec)
+    assert got["default"]["precision"] >= got["always"]["precision"] + 0.005, got
+    assert got["default"]["recall"] >= got["always"]["recall"] - 0.002, got

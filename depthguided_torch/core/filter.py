@@ -84,6 +84,7 @@ default_conf = {
     "parallax_samples": 256,  # with depth: two-point samples completing each global fundamental matrix from its pair's global homography and two matches off the plane (DEGENSAC's plane and parallax); the completion replaces the searched model where its inliers' parallax follows their depth clearly better (core.parallax); 0 = off
     "coherence_ratio": 1.0,  # the local check abstains in a pair whose median candidate misses its neighbours' prediction by more than this times local_tolerance
     "depth_refits": 1,  # with depth: refits of the chosen fundamental matrix on its inliers that follow its law of parallax in depth (core.parallax.depth_consistent_refit: repetition's false matches along its epipolar lines do not), where fewer than 80 % of its inliers follow it; the refit replaces it where its depth consistency is at least 0.5 and no lower; 0 = off
+    "plane_support": 0.0,  # the global homography's inliers join the epipolar gate's candidates only where it explains at least this share of the fundamental matrix's inliers (0: always; sfm.verify sets 0.1: a minimal sample's homography in a scene without a dominant plane admits its own four matches)
     "local_without_depth": True,  # the local check runs on pairs without depth too; False: there the epipolar gate decides alone (a neighbour-motion veto cannot tell parallax from error without depth; sfm.verify sets it, see VERIFY_FILTER_DEFAULTS)
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
 }
@@ -160,8 +161,9 @@ def _check_conf(conf: dict) -> dict:
         check_positive("eps", conf["eps"])
     check_positive("min_samples", conf["min_samples"], integer=True)
     check_positive("max_iters", conf["max_iters"], integer=True)
-    if isinstance(conf["plane_share"], bool) or not isinstance(conf["plane_share"], (int, float)) or not 0.0 <= conf["plane_share"] <= 1.0:
-        raise InvalidInputError(f"plane_share must be a number in [0, 1], got {conf['plane_share']!r}")
+    for key in ("plane_share", "plane_support"):
+        if isinstance(conf[key], bool) or not isinstance(conf[key], (int, float)) or not 0.0 <= conf[key] <= 1.0:
+            raise InvalidInputError(f"{key} must be a number in [0, 1], got {conf[key]!r}")
     if conf["plane_iters"] is not None:
         check_positive("plane_iters", conf["plane_iters"], integer=True)
     check_positive("min_cluster_size", conf["min_cluster_size"], integer=True)
@@ -778,6 +780,12 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     f_inl = (f_err <= gate.square()) & f_ok
 
     # 2. the epipolar gate; near-planar pairs keep the homography's inliers
+    # the homography's inliers join the gate where it is a plane that matters: it explains at
+    # least plane_support of the fundamental matrix's inliers (a minimal sample's homography in a
+    # scene without a dominant plane admits its own four matches, false ones included)
+    h_share = (h_inl & mask).sum(-1).to(torch.float64) / (f_inl & mask).sum(-1).clamp_min(1).to(torch.float64)
+    h_used = (h_share >= conf["plane_support"])[:, None]
+    h_inl = h_inl & h_used
     candidates = (f_inl | h_inl) & mask
     explained = (h_inl & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
     planar_ratio = conf["planar_ratio"] if conf["planar_ratio"] is not None else (1.0 if with_depth else 0.95)
@@ -797,7 +805,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     h_r2 = h_err2_picked / (thr * thr)
     h_ok = torch.where(seeded_h, glob2.success[B:, None], glob2.success[:B, None])
     inf = torch.full_like(h_r2, float("inf"))
-    h_r2 = torch.where(h_ok, h_r2, inf)
+    h_r2 = torch.where(h_ok & h_used, h_r2, inf)
     f_r2 = torch.where(f_ok & ~planar[:, None], f_r2, inf)
     gate_r2 = torch.minimum(f_r2, h_r2)
     scored = mask & torch.isfinite(gate_r2) & torch.isfinite(local_r2)

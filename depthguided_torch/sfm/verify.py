@@ -9,7 +9,7 @@ in one call (pairs with depth and pairs without in two calls), and the models of
 taken or fitted in one batched call each. The drivers (:mod:`.drivers`) and the Ray actors of
 a scaled-out run call it on their own batches.
 
-The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but three
+The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but four
 (:data:`VERIFY_FILTER_DEFAULTS`; ``filter_conf`` may set them back):
 
 - ``search_noise_bound=True``, so that the fundamental matrix's search stops by the inliers within
@@ -39,6 +39,15 @@ The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but 
   pair (no matches off the plane) F is not determined, and the gate keeps the few false matches
   near the fitted F's lines, as COLMAP's F does (7 of 125 false matches in the planar pair of
   ``tests/test_sfm_verify.py``).
+- ``plane_support=0.1``: the global homography's inliers join the epipolar gate's candidates only
+  where it explains at least a tenth of the fundamental matrix's inliers. In a scene without a
+  dominant plane the homography is a minimal sample's, and its four sample matches (false ones
+  too) have no transfer error: on pycolmap's scenes of about 100 matches a pair they were most of
+  the false matches kept (62 of 101 on one scene), and precision fell below COLMAP's; with the
+  rule 0.9914 / 0.9925 / 0.9914 against 0.9781 / 0.9845 / 0.9764 (COLMAP 0.984-0.989), recall
+  -0.06 to 0 points, the 600-point scenes +0.0006, the rendered urban and hard sets unchanged
+  (a half instead of a tenth cost one hard pair six true matches and its pose: a facade plane
+  explaining 45 % of F's inliers rescues matches F's gate misses there).
 
 How the two-view geometry is decided, mirroring COLMAP's estimator
 (``EstimateUncalibratedTwoViewGeometry`` / ``EstimateCalibratedTwoViewGeometry`` in
@@ -89,7 +98,7 @@ from .errors import BadMatchesError, SfmInputError
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
 
 #: the filter options :func:`verify_pairs` sets where ``filter_conf`` does not (see the module doc)
-VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0, "local_without_depth": False}
+VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0, "local_without_depth": False, "plane_support": 0.1}
 
 #: the two-view configurations :func:`verify_pairs` reports (names of ``pycolmap.TwoViewGeometryConfiguration``)
 CONFIGS = ("DEGENERATE", "CALIBRATED", "UNCALIBRATED", "PLANAR_OR_PANORAMIC")

@@ -250,7 +250,7 @@ def test_without_the_2d_local_check_the_gate_decides_alone():
     candidates (what an unbounded local tolerance would keep: a superset of the default's), with
     the gate's soft scores; a pair with depth is unchanged; the option must be a bool."""
     s = two_plane_scene(seed=2)
-    kw = dict(strategy="epipolar_local", seed=0, method="magsac++")
+    kw = {"strategy": "epipolar_local", "seed": 0, "method": "magsac++"}
     default = dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw)
     gate = dg.depth_guided_filter(s["kpts0"], s["kpts1"], local_without_depth=False, **kw)
     unbounded = dg.depth_guided_filter(s["kpts0"], s["kpts1"], local_tolerance=1e9, **kw)

@@ -149,7 +149,8 @@ def test_distortion_costs_no_recall_and_models_are_written_raw(distorted, tmp_pa
             F_raw, H_raw = by_inliers[inl.tobytes()]
             Fc, Hc = to_colmap_models(F_raw, H_raw)
             np.testing.assert_allclose(np.asarray(tvg.F), Fc, atol=1e-12)
-            np.testing.assert_allclose(np.asarray(tvg.H), Hc, atol=1e-9)
+            if H_raw is not None:  # None where fewer than 4 kept matches follow H: no H written
+                np.testing.assert_allclose(np.asarray(tvg.H), Hc, atol=1e-9)
             # E: the epipolar constraint on the undistorted camera coordinates of the inliers
             raw0, raw1 = (db.read_keypoints(i)[:, :2].astype(np.float64) - 0.5 for i in (a, b))
             n0 = np.c_[undistort_keypoints(cam, raw0)[inl[:, 0]] + 0.5, np.ones(len(inl))] @ Ki.T

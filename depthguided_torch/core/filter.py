@@ -657,7 +657,8 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        facade's false matches along its epipolar lines loses them, and the true matches they
        tilted it away from come back.
     2. Epipolar gate: candidates are the matches within the gate (Sampson distance) of the
-       fundamental matrix, plus the inliers of the global homography. The gate is
+       fundamental matrix, plus the inliers of the global homography where it explains at least
+       ``plane_support`` of the fundamental matrix's inliers (0 by default: always). The gate is
        ``f_threshold``, widened per pair to ``noise_sigmas`` times the keypoint noise estimated
        from the pair's Sampson distances (at most 1.5 ``threshold``); the local tolerance of
        step 3 grows with it (1.5 ``noise_sigmas`` sigma). A pair whose global

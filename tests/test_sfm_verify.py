@@ -428,3 +428,31 @@ def test_a_minimal_samples_homography_admits_no_false_matches(tmp_path):
         got[label] = precision_recall(str(path), rec)
     assert got["default"]["precision"] >= got["always"]["precision"] + 0.005, got
     assert got["default"]["recall"] >= got["always"]["recall"] - 0.002, got
+
+
+@pytest.mark.slow
+def test_sparse_pairs_with_depth_keep_their_true_matches(tmp_path):
+    """pycolmap scene of about 100 true matches a pair, exact depth: neighbours are far apart, and
+    a first-order local model errs by a share of their distance; with the filter's
+    ``radius_tolerance`` (0.05) the depth-guided check vetoed 1-2 % of the true matches (COLMAP
+    keeps them all), with verify's 0.2 it keeps them, precision still far above COLMAP's."""
+    import shutil
+
+    pytest.importorskip("pycolmap")
+    from benchmark_scripts import load_benchmark_script
+
+    import depthguided_torch as dg
+    from depthguided_torch.evaluation.colmap_scenes import exact_depth, synthetic_database
+
+    precision_recall = load_benchmark_script("bench_verify.py", "bench_verify").precision_recall
+    base = tmp_path / "base.db"
+    rec = synthetic_database(base, images=6, points=100, inlier_ratio=0.55, noise=0.7, seed=5)
+    depth = exact_depth(rec)
+    got = {}
+    for label, conf in (("default", None), ("filter's", {"radius_tolerance": 0.05})):
+        path = tmp_path / f"{label}.db"
+        shutil.copy(base, path)
+        dg.verify_colmap_database(path, progress=False, processes=1, filter_conf=conf, point_depth=lambda n, k, wh: depth[n])
+        got[label] = precision_recall(str(path), rec)
+    assert got["default"]["recall"] >= 0.995 and got["default"]["recall"] >= got["filter's"]["recall"] + 0.005, got
+    assert got["default"]["precision"] >= 0.995, got

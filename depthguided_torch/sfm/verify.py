@@ -9,7 +9,7 @@ in one call (pairs with depth and pairs without in two calls), and the models of
 taken or fitted in one batched call each. The drivers (:mod:`.drivers`) and the Ray actors of
 a scaled-out run call it on their own batches.
 
-The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but four
+The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but five
 (:data:`VERIFY_FILTER_DEFAULTS`; ``filter_conf`` may set them back):
 
 - ``search_noise_bound=True``, so that the fundamental matrix's search stops by the inliers within
@@ -48,6 +48,14 @@ The filter runs with its defaults (:data:`~depthguided_torch.default_conf`) but 
   -0.06 to 0 points, the 600-point scenes +0.0006, the rendered urban and hard sets unchanged
   (a half instead of a tenth cost one hard pair six true matches and its pose: a facade plane
   explaining 45 % of F's inliers rescues matches F's gate misses there).
+- ``radius_tolerance=0.2`` (the filter's 0.05): with depth, a candidate's local tolerance is at
+  least a fifth of its neighbourhood's radius. Where matches are sparse (pycolmap's scenes of
+  about 100 matches a pair) the neighbours are far apart and a first-order local model errs by
+  a share of their distance: with exact depth the check vetoed 1-2 % of the true matches
+  (recall 0.9812 / 0.9903 against COLMAP's 1.0000), with 0.2 0.9984 / 0.9985 at precision
+  0.9991 / 0.9985 (COLMAP 0.985-0.988); 600-point scenes 0.9970 -> 0.9999, at 1.5 px of noise
+  0.9879 -> 0.9940 (COLMAP 0.9920); the rendered urban and hard sets within 0.0008 F1 and 0.2
+  AUC; the dense Motorcycle pair (exact depth) F1 0.9742 -> 0.9718 (precision 0.953 -> 0.947).
 
 How the two-view geometry is decided, mirroring COLMAP's estimator
 (``EstimateUncalibratedTwoViewGeometry`` / ``EstimateCalibratedTwoViewGeometry`` in
@@ -98,7 +106,8 @@ from .errors import BadMatchesError, SfmInputError
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
 
 #: the filter options :func:`verify_pairs` sets where ``filter_conf`` does not (see the module doc)
-VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0, "local_without_depth": False, "plane_support": 0.1}
+VERIFY_FILTER_DEFAULTS = {"search_noise_bound": True, "planar_ratio": 1.0, "local_without_depth": False, "plane_support": 0.1,
+                          "radius_tolerance": 0.2}
 
 #: the two-view configurations :func:`verify_pairs` reports (names of ``pycolmap.TwoViewGeometryConfiguration``)
 CONFIGS = ("DEGENERATE", "CALIBRATED", "UNCALIBRATED", "PLANAR_OR_PANORAMIC")

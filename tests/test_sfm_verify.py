@@ -442,7 +442,10 @@ def test_sparse_pairs_with_depth_keep_their_true_matches(tmp_path):
     from benchmark_scripts import load_benchmark_script
 
     import depthguided_torch as dg
-    from depthguided_torch.evaluation.colmap_scenes import exact_depth, synthetic_database
+    from depthguided_torch.evaluation.colmap_scenes import (
+        exact_depth,
+        synthetic_database,
+    )
 
     precision_recall = load_benchmark_script("bench_verify.py", "bench_verify").precision_recall
     base = tmp_path / "base.db"

@@ -5,7 +5,11 @@ import pytest
 import torch
 
 import depthguided_torch as dg
-from depthguided_torch.evaluation.datasets import disparity_labels, motorcycle_pair, warp_disparity_to_right
+from depthguided_torch.evaluation.datasets import (
+    disparity_labels,
+    motorcycle_pair,
+    warp_disparity_to_right,
+)
 from depthguided_torch.evaluation.metrics import pair_metrics
 
 pytest.importorskip("skimage")

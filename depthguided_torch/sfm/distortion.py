@@ -24,6 +24,15 @@ keypoints are not touched and the results are those of a run without this module
 from __future__ import annotations
 
 import numpy as np
+import torch
+
+from ..core.epipolar import _design, _eight_point, sampson_distance_sq
+from ..core.geometry import (
+    apply_transform,
+    normalization_transform,
+    transfer_error_sq,
+    weighted_dlt,
+)
 
 __all__ = ["distorts", "raw_models", "undistort_keypoints"]
 
@@ -51,70 +60,30 @@ def undistort_keypoints(camera, kpts: np.ndarray) -> np.ndarray:
     return out
 
 
-def _hartley(x: np.ndarray) -> np.ndarray:
-    """The similarity that moves ``x`` to its centroid with mean distance sqrt(2)."""
-    c = x.mean(0)
-    d = np.sqrt(((x - c) ** 2).sum(1)).mean()
-    s = np.sqrt(2.0) / d if d > 0 else 1.0
-    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
-
-
-def _homogeneous(T: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.c_[x, np.ones(len(x))] @ T.T
-
-
-def _fundamental_lstsq(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    T0, T1 = _hartley(x0), _hartley(x1)
-    a, b = _homogeneous(T0, x0), _homogeneous(T1, x1)
-    A = (b[:, :, None] * a[:, None, :]).reshape(-1, 9)  # x1^T F x0 = 0, row-major F
-    F = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 3)
-    u, s, vt = np.linalg.svd(F)
-    F = (u * np.array([s[0], s[1], 0.0])) @ vt
-    F = T1.T @ F @ T0
-    return F / np.abs(F).max()
-
-
-def _homography_lstsq(x0: np.ndarray, x1: np.ndarray) -> np.ndarray | None:
-    T0, T1 = _hartley(x0), _hartley(x1)
-    a, b = _homogeneous(T0, x0), _homogeneous(T1, x1)
-    z = np.zeros_like(a)
-    A = np.concatenate([np.concatenate([z, -b[:, 2:] * a, b[:, 1:2] * a], 1),
-                        np.concatenate([b[:, 2:] * a, z, -b[:, :1] * a], 1)])
-    H = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 3)
-    H = np.linalg.inv(T1) @ H @ T0
-    return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else None
-
-
-def _sampson_sq(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    a, b = np.c_[x0, np.ones(len(x0))], np.c_[x1, np.ones(len(x1))]
-    Fa, Ftb = a @ F.T, b @ F
-    num = (b * Fa).sum(1) ** 2
-    return num / np.maximum(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2, 1e-300)
-
-
-def _transfer_sq(H: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    h = np.c_[x0, np.ones(len(x0))] @ H.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e = ((h[:, :2] / h[:, 2:] - x1) ** 2).sum(1)
-    return np.where(np.isfinite(e), e, np.inf)
-
-
 def raw_models(raw: tuple, undistorted: tuple, inlier_matches: np.ndarray, F, H, threshold: float):
     """F and H of a pair in its raw pixels (pixel-centre convention), given the pair's models
-    ``F`` / ``H`` in the undistorted images: least-squares fits on the raw keypoints of the kept
-    matches that the undistorted model explains (Sampson distance <= ``threshold``, transfer
-    error < ``threshold``, as :mod:`.verify` counts them). ``raw`` / ``undistorted``: the two
-    images' keypoints ``(kpts0, kpts1)``. None stays None, as does a model with too few such
-    matches (8 for F, 4 for H)."""
+    ``F`` / ``H`` in the undistorted images: least-squares fits (the filter's normalised 8-point
+    solve with rank 2, :func:`~depthguided_torch.core.geometry.weighted_dlt`) on the raw keypoints
+    of the kept matches that the undistorted model explains (Sampson distance <= ``threshold``,
+    transfer error < ``threshold``, as :mod:`.verify` counts them). ``raw`` / ``undistorted``: the
+    two images' keypoints ``(kpts0, kpts1)``. None stays None, as does a model with too few such
+    matches (8 for F, 4 for H). Float64 on the CPU, once per pair written."""
     m = np.asarray(inlier_matches, dtype=np.int64).reshape(-1, 2)
-    r0, r1 = np.asarray(raw[0], np.float64)[m[:, 0]], np.asarray(raw[1], np.float64)[m[:, 1]]
-    u0, u1 = np.asarray(undistorted[0], np.float64)[m[:, 0]], np.asarray(undistorted[1], np.float64)[m[:, 1]]
+    rows = lambda k, j: torch.from_numpy(np.asarray(k, np.float64)[m[:, j]])[None]  # (1, M, 2)
+    r0, r1, u0, u1 = rows(raw[0], 0), rows(raw[1], 1), rows(undistorted[0], 0), rows(undistorted[1], 1)
+    model = lambda X: torch.as_tensor(np.asarray(X, np.float64))[None]
     thr2 = float(threshold) ** 2
     F_raw = H_raw = None
     if F is not None:
-        f_in = _sampson_sq(np.asarray(F, np.float64), u0, u1) <= thr2
-        F_raw = _fundamental_lstsq(r0[f_in], r1[f_in]) if f_in.sum() >= 8 else None
+        w = (sampson_distance_sq(model(F), u0, u1) <= thr2).double()
+        if w.sum() >= 8:
+            T0, T1 = normalization_transform(r0, w), normalization_transform(r1, w)
+            Fn = _eight_point(_design(apply_transform(T0, r0), apply_transform(T1, r1)), w)
+            F_raw = (T1.transpose(-1, -2) @ Fn @ T0)[0].numpy()
+            F_raw = F_raw / np.abs(F_raw).max()
     if H is not None:
-        h_in = _transfer_sq(np.asarray(H, np.float64), u0, u1) < thr2
-        H_raw = _homography_lstsq(r0[h_in], r1[h_in]) if h_in.sum() >= 4 else None
+        w = (transfer_error_sq(model(H), u0, u1) < thr2).double()
+        if w.sum() >= 4:
+            Hr, ok = weighted_dlt(r0, r1, w)
+            H_raw = Hr[0].numpy() if bool(ok[0]) else None
     return F_raw, H_raw

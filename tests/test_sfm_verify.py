@@ -370,10 +370,10 @@ def test_a_plane_dominated_pair_keeps_its_matches_off_the_plane():
     mode takes it as planar and keeps only the plane's matches (``planar_ratio`` 0.95), and the
     relative pose from them falls into the planar ambiguity; verify keeps the matches off the
     plane too (``VERIFY_FILTER_DEFAULTS``: ``planar_ratio=1.0``) and the pose holds."""
-    from depthguided_torch.evaluation.datasets import _synthetic_pair
+    from depthguided_torch.evaluation.datasets import load_synthetic
     from depthguided_torch.evaluation.pose import kept_pose_error, pair_pose
 
-    pair = _synthetic_pair(2)
+    pair = next(load_synthetic(1, first_seed=2))
     K0, K1, _, _ = pair_pose(pair)
     n = len(pair.kpts0)
     inputs = [PairInput(pair.kpts0, pair.kpts1, np.c_[np.arange(n), np.arange(n)], K0=K0, K1=K1)]

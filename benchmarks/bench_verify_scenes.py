@@ -14,7 +14,10 @@ by side on copies of the same database:
   AUC@10 by several points); its row is the mean of the runs, the JSON holds each;
 * ``dg.verify_colmap_database`` (``epipolar_local``, MAGSAC++, 3 px, the defaults) in the 2D mode,
   with the scenes' exact depth, and with monocular depth (``--depth-error monocular``'s model:
-  the exact maps degraded as a Depth-Anything-V2-class network errs, docs/depth_errors.md).
+  the exact maps degraded as a Depth-Anything-V2-class network errs, docs/depth_errors.md);
+  and in the 2D mode and with exact depth with COLMAP's configuration rules only
+  (``calibrated_search=False``: no essential-matrix search where the kept matches are not one
+  rigid motion; the figures before session 24).
 
 Figures per dataset and verifier: micro precision / recall of the written inlier matches against
 the true matches, mean per-pair F1 (0 for a pair with nothing kept), pose AUC@5/10/20 of the
@@ -53,6 +56,8 @@ from depthguided_torch.evaluation.pose import kept_pose_error, pair_pose, pose_a
 COLMAP = "pycolmap.verify_matches"
 #: our verifiers: which depth maps each uses (None: the 2D mode)
 OURS = {"ours 2D": None, "ours exact depth": "exact", "ours monocular depth": "monocular"}
+#: the same verifiers with COLMAP's configuration rules only (``calibrated_search=False``): the figures before it
+COLMAP_RULES = {"ours 2D, COLMAP's rules only": None, "ours exact depth, COLMAP's rules only": "exact"}
 
 
 def write_database(path: str, pairs) -> dict:
@@ -134,7 +139,7 @@ def run_dataset(spec: str, work: str, processes: int, colmap_runs: int) -> dict:
     with open(pairs_txt, "w") as f:
         f.writelines(f"{p.name}/0 {p.name}/1\n" for p in pairs)
     rows = {}
-    for label in [COLMAP, *OURS]:
+    for label in [COLMAP, *OURS, *COLMAP_RULES]:
         runs = []
         for run in range(colmap_runs if label == COLMAP else 1):
             path = os.path.join(work, f"{len(rows)}_{run}.db")
@@ -145,8 +150,8 @@ def run_dataset(spec: str, work: str, processes: int, colmap_runs: int) -> dict:
                 options.ransac.random_seed = run
                 pycolmap.verify_matches(path, pairs_txt, options=options)
             else:
-                maps = depth.get(OURS[label])
-                dg.verify_colmap_database(path, progress=False, processes=processes,
+                maps = depth.get({**OURS, **COLMAP_RULES}[label])
+                dg.verify_colmap_database(path, progress=False, processes=processes, calibrated_search=label in OURS,
                                           point_depth=None if maps is None else (lambda name, kpts, wh, maps=maps: maps[name]))
             seconds = time.perf_counter() - t
             masks, configs = kept_masks(path, pairs, ids)

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 import torch
 
-from depthguided_torch.core.epipolar import sampson_distance_sq
 from depthguided_torch.sfm.errors import BadMatchesError, SfmInputError
 from depthguided_torch.sfm.verify import PairInput, verify_pairs
 
@@ -282,36 +281,7 @@ def test_verification_options_are_defined_once_and_checked_first(tmp_path):
             calls[name](depth_dir=tmp_path, point_depth=lambda *a: None)
     opts = VerifyOptions.parse({"threshold": 2.0}, "test")
     assert opts.verify_kwargs() == {"strategy": "epipolar_local", "method": "magsac++", "threshold": 2.0,
-                                    "min_num_inliers": 15, "seed": 0, "filter_conf": None}
-
-
-def test_the_essential_refinement_stops_at_the_minimum_of_a_full_run(monkeypatch):
-    """The Levenberg-Marquardt refinement of E runs on the F inliers only (compacted) and stops
-    once every pair's step is below ``_LM_STEP_TOL``: the same E (to 1e-5) and Sampson cost (to
-    1e-9 relative) as all ten iterations on every row, whatever the noise."""
-    from depthguided_torch.sfm import verify as V
-
-    pairs = [_pair(seed, noise=noise) for seed, noise in ((10, 0.3), (11, 1.0), (12, 1.5))]
-    n = max(len(p.matches) for p, *_ in pairs)
-    pad = lambda rows: torch.from_numpy(np.stack([np.pad(r, ((0, n - len(r)), (0, 0))) for r in rows]))
-    x0 = pad([p.kpts0[p.matches[:, 0]] for p, *_ in pairs]).double()
-    x1 = pad([p.kpts1[p.matches[:, 1]] for p, *_ in pairs]).double()
-    inliers = torch.from_numpy(np.stack([np.pad(t, (0, n - len(t))) for _, t, *_ in pairs]))
-    K0 = K1 = torch.from_numpy(np.stack([K] * len(pairs)))
-    E, e_in = V._fit_essential(x0, x1, K0, K1, inliers, 9.0)
-
-    def cost(E):  # the refinement's objective: squared Sampson distances in pixels of the inliers
-        F = torch.linalg.inv(K1).transpose(-1, -2) @ E @ torch.linalg.inv(K0)
-        return (sampson_distance_sq(F, x0, x1) * inliers).sum(-1)
-
-    monkeypatch.setattr(V, "_LM_STEP_TOL", 0.0)  # never stops early
-    w = inliers.double()
-    normalised = lambda x: (torch.cat([x, torch.ones_like(x[..., :1])], -1) @ torch.linalg.inv(K0).transpose(-1, -2))[..., :2]
-    E_full = V._refine_essential(V._essential_ls(normalised(x0), normalised(x1), w), x0, x1, K0, K1, w, iterations=10)
-    sign = torch.sign((E * E_full).sum((-1, -2)))[:, None, None]
-    assert torch.allclose(E * sign, E_full, atol=1e-5)
-    assert torch.all((cost(E) - cost(E_full)).abs() <= 1e-9 * cost(E_full))
-    assert e_in.sum() > 0.95 * inliers.sum()
+                                    "min_num_inliers": 15, "seed": 0, "filter_conf": None, "calibrated_search": True}
 
 
 @pytest.mark.slow
@@ -396,7 +366,7 @@ def test_the_rendered_scenes_benchmark_runs_and_writes_its_table(tmp_path, capsy
     out = tmp_path / "s.json"
     assert bench.main(["--datasets", "synthetic:1", "--colmap-runs", "2", "--out", str(out)]) == 0
     (res,) = json.loads(out.read_text())["results"]
-    assert res["pairs"] == 1 and list(res["rows"]) == [bench.COLMAP, *bench.OURS]
+    assert res["pairs"] == 1 and list(res["rows"]) == [bench.COLMAP, *bench.OURS, *bench.COLMAP_RULES]
     for row in res["rows"].values():
         assert 0.9 < row["recall"] <= 1 and 0 <= row["auc10"] <= 100 and sum(row["configs"].values()) == 1
     assert len(res["rows"][bench.COLMAP]["auc10_runs"]) == 2

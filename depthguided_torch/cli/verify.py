@@ -25,6 +25,9 @@ def add_sfm_options(p: argparse.ArgumentParser) -> None:
                    help="CPU processes verifying batches side by side (default auto: one per torch thread when verifying "
                         "on the CPU on Linux, else 1; more than 1 runs on the CPU)")
     p.add_argument("--min-num-inliers", type=int, default=15, help="fewer kept matches make a pair DEGENERATE")
+    p.add_argument("--no-calibrated-search", action="store_true",
+                   help="with intrinsics, keep COLMAP's rules only: no essential-matrix search where the kept matches are not one "
+                        "rigid motion (default: search)")
     p.add_argument("--no-undistort", action="store_true",
                    help="databases: verify the raw keypoints of cameras with lens distortion (default: in the undistorted image)")
     p.add_argument("--overwrite", action="store_true", help="re-verify pairs verified before (default: keep them)")
@@ -50,7 +53,7 @@ def sfm_options_from_args(args) -> dict:
     return {"depth_dir": args.depth_dir, "depth_model": args.depth_model, "depth_family": args.depth_family,
                 "strategy": args.strategy, "method": args.method, "threshold": args.threshold, "device": args.device,
                 "batch_size": args.batch_size, "batch_matches": args.batch_matches, "processes": processes, "min_num_inliers": args.min_num_inliers,
-                "undistort": not args.no_undistort, "overwrite": args.overwrite, "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
+                "calibrated_search": not args.no_calibrated_search, "undistort": not args.no_undistort, "overwrite": args.overwrite, "seed": args.seed, "filter_conf": filter_conf, "progress": not args.json}
 
 
 def _processes_count(value: str) -> int:

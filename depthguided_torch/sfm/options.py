@@ -52,6 +52,7 @@ class VerifyOptions:
     batch_matches: int = 20000  # putative matches per batch at most (a pair with more is a batch of its own): about 16 pairs of 1,300 matches, 100-250 small ones
     processes: int | None = None  # CPU processes verifying batches side by side: None = one per torch thread where the run is on the CPU and workers fork (Linux), else 1; > 1: a local pool, the CPU only (see .processes)
     min_num_inliers: int = 15  # fewer kept matches make a pair DEGENERATE (COLMAP's default)
+    calibrated_search: bool = True  # with intrinsics: where E explains fewer than 95 % of F's kept inliers, E searched among all the pair's matches, its inliers kept where it explains more (see .verify)
     undistort: bool = True  # databases: keypoints of cameras with lens distortion verified in the undistorted image (see .distortion); hloc files have no cameras
     overwrite: bool = False  # re-verify pairs verified before (default: keep them; resume)
     progress: bool = True  # show a progress bar (tqdm)
@@ -66,7 +67,7 @@ class VerifyOptions:
         if self.processes is not None:
             check_positive("processes", self.processes, integer=True)
         check_positive("min_num_inliers", self.min_num_inliers, integer=True, allow_zero=True)
-        for key in ("undistort", "overwrite", "progress"):
+        for key in ("calibrated_search", "undistort", "overwrite", "progress"):
             if not isinstance(getattr(self, key), bool):
                 raise SfmInputError(f"{key} must be a bool, got {getattr(self, key)!r}")
         conf = self.filter_conf
@@ -93,7 +94,8 @@ class VerifyOptions:
     def verify_kwargs(self) -> dict:
         """The keyword arguments of :func:`~depthguided_torch.sfm.verify.verify_pairs` (but ``device``)."""
         return {"strategy": self.strategy, "method": self.method, "threshold": self.threshold,
-                "min_num_inliers": self.min_num_inliers, "seed": self.seed, "filter_conf": self.filter_conf}
+                "min_num_inliers": self.min_num_inliers, "seed": self.seed, "filter_conf": self.filter_conf,
+                "calibrated_search": self.calibrated_search}
 
     @classmethod
     def signature_of(cls, func, **defaults) -> inspect.Signature:

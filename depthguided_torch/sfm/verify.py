@@ -80,10 +80,23 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
    ``K1^-T E K0^-1``, in pixels). The pair is
    ``CALIBRATED`` when ``n_E >= min_E_F_inlier_ratio * n_F`` (COLMAP: 0.95) and ``n_E >=
    min_num_inliers``, else ``UNCALIBRATED`` (E is then not reported);
-4. ``PLANAR_OR_PANORAMIC`` when ``n_H / max(n_F, n_E) > max_H_inlier_ratio`` (COLMAP: 0.8), as
+4. calibrated search (``calibrated_search=True``, the default; COLMAP has no such step): where a
+   calibrated pair's E explains fewer than ``min_E_F_inlier_ratio`` of F's inliers, the kept
+   matches are not one rigid motion with the cameras' intrinsics. On repetitive scenes the filter's
+   F, with two degrees of freedom more than E, can take in a shifted facade's false matches
+   together with most true ones (the rendered hard scenes: precision 0.69 on one such pair, its
+   E explaining 73 of F's 102 inliers). Then E is searched among all the pair's matches
+   (:func:`~.essential.search_essentials`: five-point RANSAC, batched over those pairs, at the
+   filter's epipolar gate, ``f_threshold``: 1.5 px with depth, 2 px without at the default 3 px);
+   where its model explains more of the pair's matches there than the kept matches' E does, its
+   inliers become the kept matches, E that model, F ``K1^-T E K0^-1``, and ``n_F = n_E`` their
+   count. Pairs whose kept matches E explains (every pair of pycolmap's generated scenes at 0.3-1.2
+   px, with and without depth) never run it: their results are bit for bit those of COLMAP's
+   rules alone. Measured in ``benchmarks/bench_verify_scenes.py`` (docs/sfm.md);
+5. ``PLANAR_OR_PANORAMIC`` when ``n_H / max(n_F, n_E) > max_H_inlier_ratio`` (COLMAP: 0.8), as
    COLMAP does without a relative pose;
-5. the inlier matches are the filter's kept matches in every non-degenerate case (the filter is
-   the verifier; the models describe them).
+6. the inlier matches are the filter's kept matches in every non-degenerate case but those of
+   rule 4 (the filter is the verifier; the models describe them).
 
 F, E and H are returned in the pixel-centre convention (``x1^T F x0 = 0``, ``x1 ~ H x0``, with
 ``x = (col, row, 1)``); :mod:`.colmap_db` converts them to COLMAP's convention when writing.
@@ -100,8 +113,8 @@ import torch
 
 from ..core.check import describe
 from ..core.filter import STRATEGIES, depth_guided_filter
-from ..core.geometry import cross_matrix
 from .errors import BadMatchesError, SfmInputError
+from .essential import fit_essential, search_essentials
 
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
 
@@ -234,32 +247,6 @@ def _as_intrinsics(value, which: str, pair: str) -> np.ndarray | None:
     return K
 
 
-def _project_essential(E: torch.Tensor) -> torch.Tensor:
-    """The nearest essential matrix (two equal singular values, one zero), unit Frobenius norm."""
-    U, S, Vh = torch.linalg.svd(E)
-    s = (S[:, 0] + S[:, 1]) / 2
-    S = torch.stack([s, s, torch.zeros_like(s)], -1)
-    E = (U * S[:, None, :]) @ Vh
-    return E / E.flatten(1).norm(dim=1).clamp_min(1e-300)[:, None, None]
-
-
-def _linear_8pt(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Weighted linear 8-point fit of ``x1n^T M x0n = 0`` on points ``(P, K, 2)`` -> ``M (P, 3, 3)``
-    (unit norm, no rank constraint)."""
-    from ..core.epipolar import _design
-
-    A = _design(x0n, x1n).to(x0n.dtype)
-    M = (A * w[..., None]).transpose(-1, -2) @ A
-    _, vecs = torch.linalg.eigh(M)
-    return vecs[..., 0].reshape(-1, 3, 3)
-
-
-def _essential_ls(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Weighted linear 8-point fit of ``x1n^T E x0n = 0`` on normalised camera coordinates
-    ``(P, K, 2)``, projected onto the essential manifold."""
-    return _project_essential(_linear_8pt(x0n, x1n, w))
-
-
 def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
     """One least-squares step on F's inliers: an 8-point fit on their Hartley-normalised
     points (rank 2 enforced); per pair the polished F replaces F where it has more inliers among
@@ -287,123 +274,6 @@ def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
     return torch.where(better[:, None, None], F2, F), torch.where(better[:, None], in2, inliers)
 
 
-def _rodrigues(w: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``(..., 3)``."""
-    theta = w.norm(dim=-1, keepdim=True)
-    small = theta < 1e-12
-    k = w / torch.where(small, torch.ones_like(theta), theta)
-    Kx = cross_matrix(k)
-    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(Kx)
-    R = eye + s * Kx + (1 - c) * (Kx @ Kx)
-    return torch.where(small[..., None], eye + cross_matrix(w), R)
-
-
-def _pose_from_essential(E: torch.Tensor):
-    """One ``(R, t)`` with ``[t]x R ~ E`` (any of the four: the sign and the twisted pair give the same E up to scale)."""
-    U, _, Vh = torch.linalg.svd(E)
-    U = U * torch.where(torch.det(U) < 0, -1.0, 1.0)[:, None, None].to(U.dtype)
-    Vh = Vh * torch.where(torch.det(Vh) < 0, -1.0, 1.0)[:, None, None].to(U.dtype)
-    W = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=E.dtype, device=E.device)
-    return U @ W @ Vh, U[..., 2]
-
-
-#: Levenberg-Marquardt of :func:`_refine_essential` stops a pair once its proposed step is below
-#: this (radians of rotation, units of the unit translation's tangent plane): the size of the
-#: finite-difference probes of its Jacobian, below which steps are rounding (measured on
-#: pycolmap's scenes: steps fall to 1e-7 after 5-7 iterations, then wander at 1e-9 to 1e-11;
-#: on their 12-image scenes at 0.7 and 1.2 px the stopped and the 10-iteration E agree to 5e-8,
-#: with the same inliers and configurations on every pair)
-_LM_STEP_TOL = 1e-7
-#: steps at most: a pair that has not converged by then keeps its last model. 10 (before session
-#: 22) left a pair of a 12-image scene 1.76 degrees off in batches of 16 (0.03 alone or in other
-#: batchings): its linear start differs by the rounding of its batch's sums, and from the one of
-#: that batch it needs 12-15 steps; with 30 every batching of that scene gave the same E to 6e-8
-_LM_ITERS = 30
-
-
-def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
-    """Levenberg-Marquardt on the essential manifold (rotation and unit translation, 5 dof),
-    minimising the weighted squared Sampson distances in pixels; batched over pairs (and the
-    five finite-difference directions of the Jacobian evaluated in one call). At most
-    ``iterations`` steps; a pair stops once its step is below ``_LM_STEP_TOL`` (it keeps that
-    model while the others go on: its result does not depend on its batch-mates), the batch once
-    every pair has (one host read per step, whatever the batch)."""
-    from ..core.epipolar import _sampson_features, _sampson_many
-
-    K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
-    R, t = _pose_from_essential(E)
-    features = _sampson_features(x0, x1)  # every model is scored on the same matches
-
-    def model(R, t):
-        return cross_matrix(t) @ R
-
-    def cost_terms(R, t):  # R (P, C, 3, 3), t (P, C, 3) -> (P, C, K)
-        return _sampson_many(K1i @ model(R, t) @ K0i, x0, x1, features) * weights[:, None]
-
-    e1 = torch.tensor([1.0, 0, 0], dtype=E.dtype, device=E.device)
-    e2 = torch.tensor([0, 1.0, 0], dtype=E.dtype, device=E.device)
-
-    def perturb(R, t, d):  # R (P, 3, 3), t (P, 3), steps d (P, C, 5) -> (P, C, 3, 3), (P, C, 3)
-        R2 = R[:, None] @ _rodrigues(d[..., :3])
-        # the translation moves in its tangent plane (two directions orthogonal to t)
-        a = torch.where(t[:, :1].abs() < 0.9, e1, e2)
-        b1 = torch.linalg.cross(t, a)
-        b1 = b1 / b1.norm(dim=-1, keepdim=True)
-        b2 = torch.linalg.cross(t, b1)
-        t2 = t[:, None] + d[..., 3:4] * b1[:, None] + d[..., 4:5] * b2[:, None]
-        return R2, t2 / t2.norm(dim=-1, keepdim=True)
-
-    P = E.shape[0]
-    lam = torch.full((P,), 1e-3, dtype=E.dtype, device=E.device)
-    eps = 1e-7
-    probes = (eps * torch.eye(5, dtype=E.dtype, device=E.device)).expand(P, 5, 5)
-    r0 = cost_terms(R[:, None], t[:, None])[:, 0].clamp_min(0).sqrt()
-    done = torch.zeros(P, dtype=torch.bool, device=E.device)
-    for _ in range(iterations):
-        cost = (r0 * r0).sum(-1)
-        J = ((cost_terms(*perturb(R, t, probes)).clamp_min(0).sqrt() - r0[:, None]) / eps).transpose(-1, -2)  # (P, K, 5)
-        JtJ = J.transpose(-1, -2) @ J
-        g = (J * r0[..., None]).sum(-2)
-        A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
-        step = -torch.linalg.solve(A, g[..., None])[..., 0]
-        done = done | ~(step.abs().amax(-1) > _LM_STEP_TOL)  # converged (NaN steps count as done)
-        if bool(done.all()):
-            break
-        R2, t2 = perturb(R, t, step[:, None])
-        terms2 = cost_terms(R2, t2)[:, 0]
-        cost2 = terms2.sum(-1)
-        R2, t2 = R2[:, 0], t2[:, 0]
-        better = ~done & torch.isfinite(cost2) & (cost2 < cost)
-        R = torch.where(better[:, None, None], R2, R)
-        t = torch.where(better[:, None], t2, t)
-        r0 = torch.where(better[:, None], terms2.clamp_min(0).sqrt(), r0)  # the residuals of (R, t)
-        lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e6)
-    return _project_essential(model(R, t))
-
-
-def _fit_essential(x0, x1, K0, K1, inliers, thr2: float):
-    """E of calibrated pairs from their F inliers: a weighted linear 8-point fit in camera
-    coordinates projected onto the essential manifold, then Levenberg-Marquardt on the manifold
-    (Sampson distances in pixels); returns E and its inliers (Sampson distance <= threshold)."""
-    from ..core.epipolar import sampson_distance_sq
-
-    def normalised(x, K):
-        h = torch.cat([x, torch.ones_like(x[..., :1])], -1) @ torch.linalg.inv(K).transpose(-1, -2)
-        return h[..., :2] / h[..., 2:]
-
-    w = inliers.to(x0.dtype)
-    E = _essential_ls(normalised(x0, K0), normalised(x1, K1), w)
-    # the refinement reads only the inliers (the weights are 0 elsewhere): compacted, each pair's
-    # first, trimmed to the most any pair has (one host read)
-    width = max(int(inliers.sum(-1).max()), 1) if inliers.numel() else 1
-    rows = torch.argsort((~inliers).to(torch.int8), dim=1, stable=True)[:, :width]
-    take = lambda x: x.gather(1, rows[..., None].expand(-1, -1, x.shape[-1]))
-    E = _refine_essential(E, take(x0), take(x1), K0, K1, w.gather(1, rows))
-    FE = torch.linalg.inv(K1).transpose(-1, -2) @ E @ torch.linalg.inv(K0)
-    return E, (sampson_distance_sq(FE, x0, x1) <= thr2) & inliers
-
-
 def verify_pairs(
     pairs: Sequence[PairInput],
     *,
@@ -416,6 +286,7 @@ def verify_pairs(
     max_H_inlier_ratio: float = 0.8,
     seed: int | None = 0,
     filter_conf: dict | None = None,
+    calibrated_search: bool = True,
 ) -> list[PairVerification]:
     """Verify a batch of pairs on ``device`` (see the module doc for the decision rules).
 
@@ -428,6 +299,9 @@ def verify_pairs(
         min_E_F_inlier_ratio, max_H_inlier_ratio: COLMAP's configuration rules (defaults as COLMAP's).
         filter_conf: further filter options (unknown ones are errors); :data:`VERIFY_FILTER_DEFAULTS`
             where it does not set them.
+        calibrated_search: with intrinsics, where E explains fewer than ``min_E_F_inlier_ratio``
+            of the kept matches F explains, search E among all the pair's matches and keep its
+            inliers where it explains more (rule 4 of the module doc); False: COLMAP's rules only.
 
     Returns:
         one :class:`PairVerification` per pair, in order.
@@ -472,7 +346,7 @@ def verify_pairs(
     for with_depth in (False, True):
         ids = [i for i, q in enumerate(prepared) if (q["d0"] is not None) == with_depth]
         if ids:
-            for i, r in zip(ids, _verify_group([prepared[i] for i in ids], dev, conf, threshold, min_num_inliers,
+            for i, r in zip(ids, _verify_group([prepared[i] for i in ids], dev, conf, threshold, min_num_inliers, calibrated_search,
                                                min_E_F_inlier_ratio, max_H_inlier_ratio)):
                 results[i] = r
     return results  # type: ignore[return-value]
@@ -519,14 +393,18 @@ def _global_models(out, x0, x1, kept, threshold: float, conf):
     f_in = (sampson_distance_sq(F, x0, x1) <= thr2) & kept & f_ok[:, None]
     if reuse:  # the filter fitted F on all matches (or its seeds) at its gate: one step on the kept ones
         F, f_in = _polish_fundamental(F, x0, x1, kept, f_in, thr2)
+    return F, H, f_ok, h_ok, f_in, _homography_inliers(H, h_ok, x0, x1, kept, thr2)
+
+
+def _homography_inliers(H, h_ok, x0, x1, kept, thr2: float):
+    """The kept matches with a transfer error below the threshold under ``H`` (where it exists)."""
     h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1) @ H.transpose(-1, -2)
     h_err2 = ((h0[..., :2] / h0[..., 2:].clamp_min(1e-300) - x1) ** 2).sum(-1)
-    h_in = (h_err2 < thr2) & kept & h_ok[:, None]
-    return F, H, f_ok, h_ok, f_in, h_in
+    return (h_err2 < thr2) & kept & h_ok[:, None]
 
 
 @torch.inference_mode()  # nothing is differentiated: less per-op overhead, the same arithmetic
-def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -> list[PairVerification]:
+def _verify_group(group, dev, conf, threshold, min_num_inliers, calibrated_search, min_ef, max_h) -> list[PairVerification]:
     B = len(group)
     counts = [len(q["matches"]) for q in group]
     N = max(max(counts), 1)
@@ -552,9 +430,13 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -
         ci = torch.tensor(calib, device=dev)
         K0 = torch.from_numpy(np.stack([group[i]["K0"] for i in calib])).to(dev, dtype)
         K1 = torch.from_numpy(np.stack([group[i]["K1"] for i in calib])).to(dev, dtype)
-        Ec, e_in = _fit_essential(x0[ci], x1[ci], K0, K1, f_in[ci], thr2)
+        Ec, e_in = fit_essential(x0[ci], x1[ci], K0, K1, f_in[ci], thr2)
         n_e[ci] = e_in.sum(-1)
         E[ci] = Ec
+        if calibrated_search:
+            kept, E, F, f_in, n_e = _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, min_ef, conf,
+                                                       bool(depth))
+            n_f, n_h = f_in.sum(-1), _homography_inliers(H, h_ok, x0, x1, kept, thr2).sum(-1)
 
     # one host transfer for the whole batch
     kept_h, n_kept = kept.cpu().numpy(), kept.sum(-1).cpu().numpy()
@@ -583,3 +465,36 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, min_ef, max_h) -
             H[b] / H[b, 2, 2] if h_ok[b] and abs(H[b, 2, 2]) > 1e-12 else (H[b] if h_ok[b] else None),
             int(inl.sum()), M, bool(out.depth_used), stats))
     return results
+
+
+def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, min_ef, conf, with_depth):
+    """Rule 4 of the module doc on the calibrated pairs ``ci`` (intrinsics ``K0``, ``K1`` of
+    those pairs): where E explains fewer than ``min_ef`` of F's inliers among the kept matches,
+    :func:`~.essential.search_essentials` among all the pair's matches at the filter's epipolar
+    gate; where its model explains more matches there than the kept matches' E does, its inliers
+    become the kept matches, E that model, F ``K1^-T E K0^-1`` and F's and E's inliers those
+    matches. Returns the updated ``kept, E, F, f_in, n_e``."""
+    from ..core.epipolar import sampson_distance_sq
+    from ..core.robust import _resolve_seed
+
+    n_f = f_in.sum(-1)
+    suspect = f_ok[ci] & (n_e[ci] < min_ef * n_f[ci])
+    local = torch.nonzero(suspect).flatten()  # one host read
+    if not local.numel():
+        return kept, E, F, f_in, n_e
+    at = ci[local]
+    Ka, Kb = K0[local], K1[local]
+    gate = conf.get("f_threshold") or (0.5 if with_depth else 2.0 / 3.0) * conf["threshold"]  # the filter's default gate
+    found, inl, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=_resolve_seed(conf["seed"]))
+    to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
+    own = ((sampson_distance_sq(to_F(E[at]), x0[at], x1[at]) <= gate * gate) & kept[at]).sum(-1)
+    wins = ok & (inl.sum(-1) > own)
+    F_new = to_F(found)
+    F_new = F_new / F_new.flatten(1).abs().amax(-1).clamp_min(1e-300)[:, None, None]
+    kept, E, F, f_in, n_e = kept.clone(), E.clone(), F.clone(), f_in.clone(), n_e.clone()
+    kept[at] = torch.where(wins[:, None], inl, kept[at])
+    f_in[at] = torch.where(wins[:, None], inl, f_in[at])
+    E[at] = torch.where(wins[:, None, None], found, E[at])
+    F[at] = torch.where(wins[:, None, None], F_new.to(F.dtype), F[at])
+    n_e[at] = torch.where(wins, inl.sum(-1), n_e[at])
+    return kept, E, F, f_in, n_e

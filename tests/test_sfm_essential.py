@@ -1,0 +1,160 @@
+"""The essential matrices of calibrated verification: the refinement of E and the five-point search."""
+
+import numpy as np
+import pytest
+import torch
+from test_sfm_verify import K, _pair
+
+from depthguided_torch.core.epipolar import sampson_distance_sq
+from depthguided_torch.sfm import essential as ES
+from depthguided_torch.sfm.verify import PairInput, verify_pairs
+
+
+def test_the_essential_refinement_stops_at_the_minimum_of_a_full_run(monkeypatch):
+    """The Levenberg-Marquardt refinement of E runs on the F inliers only (compacted) and stops
+    once every pair's step is below ``_LM_STEP_TOL``: the same E (to 1e-5) and Sampson cost (to
+    1e-9 relative) as all ten iterations on every row, whatever the noise."""
+    pairs = [_pair(seed, noise=noise) for seed, noise in ((10, 0.3), (11, 1.0), (12, 1.5))]
+    n = max(len(p.matches) for p, *_ in pairs)
+    pad = lambda rows: torch.from_numpy(np.stack([np.pad(r, ((0, n - len(r)), (0, 0))) for r in rows]))
+    x0 = pad([p.kpts0[p.matches[:, 0]] for p, *_ in pairs]).double()
+    x1 = pad([p.kpts1[p.matches[:, 1]] for p, *_ in pairs]).double()
+    inliers = torch.from_numpy(np.stack([np.pad(t, (0, n - len(t))) for _, t, *_ in pairs]))
+    K0 = K1 = torch.from_numpy(np.stack([K] * len(pairs)))
+    E, e_in = ES.fit_essential(x0, x1, K0, K1, inliers, 9.0)
+
+    def cost(E):  # the refinement's objective: squared Sampson distances in pixels of the inliers
+        F = torch.linalg.inv(K1).transpose(-1, -2) @ E @ torch.linalg.inv(K0)
+        return (sampson_distance_sq(F, x0, x1) * inliers).sum(-1)
+
+    monkeypatch.setattr(ES, "_LM_STEP_TOL", 0.0)  # never stops early
+    w = inliers.double()
+    normalised = lambda x: (torch.cat([x, torch.ones_like(x[..., :1])], -1) @ torch.linalg.inv(K0).transpose(-1, -2))[..., :2]
+    E_full = ES._refine_essential(ES._essential_ls(normalised(x0), normalised(x1), w), x0, x1, K0, K1, w, iterations=10)
+    sign = torch.sign((E * E_full).sum((-1, -2)))[:, None, None]
+    assert torch.allclose(E * sign, E_full, atol=1e-5)
+    assert torch.all((cost(E) - cost(E_full)).abs() <= 1e-9 * cost(E_full))
+    assert e_in.sum() > 0.95 * inliers.sum()
+
+
+def _padded(pairs):
+    n = max(len(p.matches) for p, *_ in pairs)
+    pad = lambda rows: torch.from_numpy(np.stack([np.pad(r, ((0, n - len(r)), (0, 0))) for r in rows]))
+    x0 = pad([p.kpts0[p.matches[:, 0]] for p, *_ in pairs]).double()
+    x1 = pad([p.kpts1[p.matches[:, 1]] for p, *_ in pairs]).double()
+    mask = torch.from_numpy(np.stack([np.arange(n) < len(p.matches) for p, *_ in pairs]))
+    truth = torch.from_numpy(np.stack([np.pad(t, (0, n - len(t))) for _, t, *_ in pairs]))
+    Ks = torch.from_numpy(np.stack([K] * len(pairs)))
+    return x0, x1, mask, truth, Ks
+
+
+def _pose_error_deg(E, R, t):
+    """The smallest angle between E's four poses and the truth (rotation or translation direction)."""
+    from depthguided_torch.evaluation.pose import pose_error
+
+    U, _, Vt = np.linalg.svd(E)
+    U *= np.sign(np.linalg.det(U)); Vt *= np.sign(np.linalg.det(Vt))
+    W = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    return min(max(pose_error(R, t, Ra, s * U[:, 2])) for Ra in (U @ W @ Vt, U @ W.T @ Vt) for s in (1, -1))
+
+
+def test_the_five_point_search_finds_the_motion_at_a_low_inlier_ratio():
+    """75 % false matches: the search finds the true motion (0.3 px of noise; 0.65 degrees off,
+    a least-squares fit on the true matches alone 0.2, OpenCV's five-point RANSAC 1.6 on them and
+    41 on all the matches) and its inliers are the true matches (the false ones it keeps lie
+    within 1.5 px of their epipolar lines)."""
+    pair, truth, (R, t), _ = _pair(3, n=400, outliers=0.75)
+    x0, x1, mask, tr, Ks = _padded([(pair, truth)])
+    E, inl, ok = ES.search_essentials(x0, x1, mask, Ks, Ks, threshold=1.5, seed=0)
+    assert bool(ok[0])
+    assert _pose_error_deg(E[0].numpy(), R, t) < 1.0
+    inl, tr = inl[0].numpy(), tr[0].numpy()
+    assert (inl & tr).sum() >= 0.97 * tr.sum()
+    F = np.linalg.inv(K).T @ E[0].numpy() @ np.linalg.inv(K)
+    false_kept = inl & ~tr
+    d = sampson_distance_sq(torch.from_numpy(F)[None], x0, x1)[0].sqrt().numpy()
+    assert np.all(d[false_kept] <= 1.5)
+
+
+def test_a_pairs_search_does_not_depend_on_its_batch():
+    """The sampler's draws depend on the pair's seed and match count only, each pair's rounds
+    on its own stop: alone or beside pairs of other sizes (and scored in other slices), the
+    same E and inliers."""
+    pairs = [_pair(4, n=300, outliers=0.6)[:2], _pair(5, n=120, outliers=0.2)[:2], _pair(6, n=500, outliers=0.5)[:2]]
+    x0, x1, mask, _, Ks = _padded(pairs)
+    E, inl, ok = ES.search_essentials(x0, x1, mask, Ks, Ks, threshold=1.5, seed=7)
+    for b, p in enumerate(pairs):
+        a0, a1, am, _, aK = _padded([p])
+        Eb, ib, okb = ES.search_essentials(a0, a1, am, aK, aK, threshold=1.5, seed=7)
+        n = am.shape[1]
+        assert bool(ok[b]) and bool(okb[0])
+        assert torch.allclose(E[b], Eb[0], atol=1e-9)
+        assert torch.equal(inl[b, :n], ib[0]) and not inl[b, n:].any()
+
+
+def test_the_search_fails_cleanly_without_five_matches():
+    pair, truth, _, _ = _pair(7, n=60, outliers=0.1)
+    x0, x1, mask, _, Ks = _padded([(pair, truth)])
+    mask = mask.clone()
+    mask[0, 4:] = False
+    E, inl, ok = ES.search_essentials(x0, x1, mask, Ks, Ks, threshold=1.5)
+    assert E.shape == (1, 3, 3) and inl.shape == mask.shape
+    assert not bool(ok[0]) and not inl.any() and not E.any()
+
+
+def test_calibrated_verification_drops_the_false_matches_a_fundamental_matrix_took_in():
+    """A rendered pair of repetitive facades (hard scene 1008, no depth): the filter's F takes in
+    a shifted facade's false matches with most true ones (precision about 0.7: no rigid motion
+    with the camera's intrinsics explains them, E fitted on them explains 73 of F's 102). With
+    ``calibrated_search`` (the default) verification searches E among all the pair's matches and
+    keeps its inliers: every true match and no false one, CALIBRATED; COLMAP's rules alone keep
+    the filter's matches, UNCALIBRATED."""
+    from depthguided_torch.evaluation.datasets import load_dataset
+    from depthguided_torch.evaluation.pose import pair_pose
+
+    p = load_dataset("synthetic-hard:1@1008")[0]
+    K0, K1, _, _ = pair_pose(p)
+    n = len(p.kpts0)
+    pair = PairInput(p.kpts0, p.kpts1, np.c_[np.arange(n), np.arange(n)], K0=K0, K1=K1, name=p.name)
+    truth = p.truth.astype(bool)
+    plain, searched = (verify_pairs([pair], calibrated_search=cs)[0] for cs in (False, True))
+    precision = lambda r: (r.inlier_mask & truth).sum() / max(r.inlier_mask.sum(), 1)
+    recall = lambda r: (r.inlier_mask & truth).sum() / truth.sum()
+    assert plain.config == "UNCALIBRATED" and plain.stats["n_E"] < 0.95 * plain.stats["n_F"]
+    assert precision(plain) < 0.8
+    assert searched.config == "CALIBRATED" and searched.E is not None
+    assert precision(searched) >= 0.98 and recall(searched) >= 0.98
+    assert searched.stats["n_E"] == searched.stats["n_F"] == searched.num_inliers
+
+
+def test_calibrated_search_leaves_consistent_pairs_alone(monkeypatch):
+    """Where E explains the kept matches (the general pair of a volume), the search never runs
+    and the results are those of COLMAP's rules alone."""
+    import depthguided_torch.sfm.verify as V
+
+    pair, _, _, _ = _pair(8, outliers=0.4)
+    pair = PairInput(pair.kpts0, pair.kpts1, pair.matches, K0=K, K1=K)
+    plain = verify_pairs([pair], calibrated_search=False)[0]
+
+    def never(*args, **kwargs):
+        raise AssertionError("searched a consistent pair")
+
+    monkeypatch.setattr(V, "search_essentials", never)
+    searched = verify_pairs([pair])[0]
+    assert plain.config == searched.config == "CALIBRATED"
+    assert np.array_equal(plain.inlier_mask, searched.inlier_mask) and np.allclose(plain.E, searched.E)
+
+
+def test_the_cli_and_the_options_pass_calibrated_search():
+    from depthguided_torch.cli.dispatch import build_parser
+    from depthguided_torch.cli.verify import sfm_options_from_args
+    from depthguided_torch.sfm.errors import SfmInputError
+    from depthguided_torch.sfm.options import VerifyOptions
+
+    parser = build_parser()
+    for command in (["verify", "db.db"], ["sfm", "images", "--out", "out"]):
+        assert sfm_options_from_args(parser.parse_args(command))["calibrated_search"] is True
+        assert sfm_options_from_args(parser.parse_args([*command, "--no-calibrated-search"]))["calibrated_search"] is False
+    assert VerifyOptions.parse({"calibrated_search": False}, "t").verify_kwargs()["calibrated_search"] is False
+    with pytest.raises(SfmInputError, match="calibrated_search must be a bool"):
+        VerifyOptions.parse({"calibrated_search": 1}, "t")

@@ -27,7 +27,13 @@ import os
 import re
 import sys
 
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # this checkout's package
+
+from depthguided_torch.evaluation.pose import pose_auc
+
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
+#: benchmarks/hard_ambiguity.py's verdicts: the pairs where another rigid motion explains as many matches as the true one
+AMBIGUITY = "hard_ambiguity.json"
 DATASETS = [
     ("eval_motorcycle_gt", "Motorcycle, GT depth"),
     ("eval_motorcycle_mono_s0.25", "Motorcycle, mono depth S=0.25"),
@@ -45,9 +51,16 @@ DATASETS = [
 ]
 OURS = "el-magsac++"
 OURS_2D = "el-2d-magsac++"  # the same strategy without depth (issue 17's depth goal)
-#: issue 14's pose reference: OpenCV's F-MAGSAC++ (the harness has no E peer: its one essential-matrix
+#: the verification (sfm.verify_pairs: the filter, then with the pair's intrinsics COLMAP's rules and the
+#: calibrated search of E), with and without depth: issue 14's verifier
+VERIFY, VERIFY_2D = "verify", "verify-2d"
+#: issue 14's pose references: OpenCV's F-MAGSAC++ and E-MAGSAC++ (the harness's one essential-matrix
 #: estimator runs on every method's kept matches)
-POSE_REFERENCES = ("cv2-f-magsac@1.5", "cv2-f-magsac")
+POSE_REFERENCES_F = ("cv2-f-magsac@1.5", "cv2-f-magsac")
+POSE_REFERENCES_E = ("cv2-e-magsac@1", "cv2-e-magsac@1.5", "cv2-e-magsac@3")
+#: peer families that use the pairs' intrinsics: not compared with the filter (it takes none), only with the
+#: verification, which does
+CALIBRATED_FAMILIES = ("OpenCV MAGSAC++ (E)",)
 #: peers with no pixel threshold of their own (the common one is unused)
 THRESHOLD_FREE = {"adalam"}
 
@@ -130,12 +143,15 @@ def _pairs_vs(a, b):
     return [wins, ties, losses]
 
 
-def check(result):
-    """The goal on one dataset's result: ours against every peer family at its best threshold."""
+def check(result, ours_name=OURS, calibrated=False):
+    """The goal on one dataset's result: ours against every peer family at its best threshold
+    (``calibrated``: the families of :data:`CALIBRATED_FAMILIES` too; else without them)."""
     methods = result["methods"]
-    ours = methods[OURS]
+    ours = methods[ours_name]
     families = {}
     for fam, rows in peer_families(result).items():
+        if fam in CALIBRATED_FAMILIES and not calibrated:
+            continue
         t, name, m = max(rows, key=lambda r: r[2]["summary"]["f1"])
         families[fam] = {"method": name, "threshold": t, "f1": m["summary"]["f1"], "runs": m.get("runs", 1),
                          "precision": m["summary"]["precision"], "recall": m["summary"]["recall"],
@@ -156,26 +172,66 @@ def _auc10(m):
 
 
 def pose_check(result):
-    """Pose AUC@10 of ours, ours without depth, OpenCV's F-MAGSAC++ and the best peer by AUC@10;
+    """Pose AUC@10 of ours (the filter) and the verification, each with and without depth, against
+    OpenCV's F-MAGSAC++ and E-MAGSAC++ (each at its best threshold) and the best peer by AUC@10;
     None for a dataset without poses."""
     methods = result["methods"]
     if _auc10(methods[OURS]) is None:
         return None
     peers = {n: _auc10(m) for n, m in methods.items() if m["group"] == "peer" and _auc10(m) is not None}
     best = max(peers, key=peers.get)
-    ref = max((n for n in POSE_REFERENCES if n in peers), key=peers.get, default=None)
-    ours, ours2d = _auc10(methods[OURS]), _auc10(methods[OURS_2D]) if OURS_2D in methods else None
-    return {"ours": ours, "ours_2d": ours2d, "reference": ref, "reference_auc": peers.get(ref), "best_peer": best,
-            "best_peer_auc": peers[best], "f1_2d": methods[OURS_2D]["summary"]["f1"] if OURS_2D in methods else None,
-            "status_vs_reference": None if ref is None else ("met" if ours >= peers[ref] else "missed")}
+    best_of = lambda names: max((n for n in names if n in peers), key=peers.get, default=None)
+    ref_f, ref_e = best_of(POSE_REFERENCES_F), best_of(POSE_REFERENCES_E)
+    ref = best_of([n for n in (ref_f, ref_e) if n])
+    auc = lambda name: _auc10(methods[name]) if name in methods else None
+    verdict = lambda value: None if ref is None or value is None else ("met" if value >= peers[ref] else "missed")
+    return {"ours": auc(OURS), "ours_2d": auc(OURS_2D), "verify": auc(VERIFY), "verify_2d": auc(VERIFY_2D),
+            "reference": ref, "reference_auc": peers.get(ref), "opencv_f": peers.get(ref_f), "opencv_e": peers.get(ref_e),
+            "best_peer": best, "best_peer_auc": peers[best],
+            "f1_2d": methods[OURS_2D]["summary"]["f1"] if OURS_2D in methods else None,
+            "status_vs_reference": verdict(auc(OURS)), "status_verify_vs_reference": verdict(auc(VERIFY))}
 
 
 def _t(t):
     return "own" if t is None else f"{t:g} px"
 
 
+def ambiguous_pairs(results):
+    """``dataset spec -> set of pair names`` that support cannot decide (``AMBIGUITY`` in
+    ``results``, else in the committed results; empty without it)."""
+    for folder in (results, RESULTS):
+        path = os.path.join(folder, AMBIGUITY)
+        if os.path.exists(path):
+            with open(path) as f:
+                data = json.load(f)["datasets"]
+            return {spec: {name for name, r in rows.items() if r["ambiguous"]} for spec, rows in data.items()}
+    return {}
+
+
+def decidable_subset(result, ambiguous):
+    """``result`` on its pairs not named in ``ambiguous``: every method's per-pair values, its
+    summary (macro means, as the harness's) and its pose AUC (from the per-pair errors) on them."""
+    keep = [i for i, p in enumerate(result["pairs"]) if p["name"] not in ambiguous]
+    methods = {}
+    for name, m in result["methods"].items():
+        per_pair = [m["per_pair"][i] for i in keep]
+        summary = {**m["summary"], "pairs": len([x for x in per_pair if x])}
+        for key in ("precision", "recall", "f1", "num_matches"):
+            summary[key] = _mean([x.get(key) for x in per_pair if x])
+        entry = {**m, "per_pair": per_pair, "summary": summary}
+        pose = m.get("pose") or {}
+        if pose.get("per_pair"):
+            errors = [pose["per_pair"][i]["error"] for i in keep]
+            errors = [math.inf if e is None else float(e) for e in errors]
+            entry["pose"] = {**pose, "pairs": len(errors), "per_pair": [pose["per_pair"][i] for i in keep],
+                             "auc": dict(zip(("5", "10", "20"), pose_auc(errors, (5.0, 10.0, 20.0))))}
+        methods[name] = entry
+    return {**result, "pairs": [result["pairs"][i] for i in keep], "methods": methods}
+
+
 def main(results=RESULTS):
     rows = {}
+    ambiguity = ambiguous_pairs(results)
     for name, label in DATASETS:
         runs = []
         for path in _seed_files(results, name):
@@ -188,6 +244,13 @@ def main(results=RESULTS):
             rows[label]["pose"] = pose_check(result)
             rows[label]["seeds"] = result["seeds"]
             rows[label]["ours_by_seed"] = result.get("ours_by_seed")
+            if VERIFY in result["methods"]:
+                rows[label]["verify"] = check(result, VERIFY, calibrated=True)
+            ambiguous = ambiguity.get((runs[0].get("config") or {}).get("dataset"), set())
+            if ambiguous:
+                subset = merge_seeds([decidable_subset(r, ambiguous) for r in runs])
+                rows[label]["decidable"] = {**check(subset), "pose": pose_check(subset), "ambiguous": sorted(ambiguous),
+                                            "pairs_total": len(result["pairs"]), "pairs_kept": len(subset["pairs"])}
     print("| dataset | seeds | ours F1 (epipolar-local MAGSAC++) | best peer | its threshold | its F1 | delta | pairs +/=/- | goal |")
     print("|---|---:|---:|---|---:|---:|---:|---|---|")
     for label, r in rows.items():
@@ -206,18 +269,43 @@ def main(results=RESULTS):
             cells = [(f"{r['families'][f]['f1']:.4f} @ {_t(r['families'][f]['threshold'])}" if f in r["families"] else "-")
                      for r in rows.values()]
             print(f"| {f} | " + " | ".join(cells) + " |")
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
     poses = {label: r["pose"] for label, r in rows.items() if r.get("pose")}
     if poses:
-        pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
-        print("\nPose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses:\n")
-        print("| dataset | seeds | ours | ours without depth (F1) | OpenCV F-MAGSAC++ (best of 1.5 / 3 px) | best peer | its AUC@10 | vs OpenCV |")
-        print("|---|---:|---:|---:|---:|---|---:|---|")
+        print("\nPose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses; "
+              "the verdicts against the better of OpenCV's F-MAGSAC++ (1.5 / 3 px) and E-MAGSAC++ (1 / 1.5 / 3 px):\n")
+        print("| dataset | seeds | ours (filter) | ours without depth (F1) | verify | verify 2D | OpenCV F | OpenCV E | best peer | "
+              "its AUC@10 | ours vs OpenCV | verify vs OpenCV |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---|")
         for label, p in poses.items():
             f1_2d = "" if p["f1_2d"] is None else f" ({p['f1_2d']:.4f})"
             by_seed = [a for _, a in rows[label].get("ours_by_seed") or [] if a is not None]
             spread = f" ({pct(min(by_seed))}-{pct(max(by_seed))})" if by_seed else ""
-            print(f"| {label} | {len(rows[label]['seeds'])} | {pct(p['ours'])}{spread} | {pct(p['ours_2d'])}{f1_2d} | {pct(p['reference_auc'])} | "
-                  f"{p['best_peer']} | {pct(p['best_peer_auc'])} | {p['status_vs_reference']} |")
+            print(f"| {label} | {len(rows[label]['seeds'])} | {pct(p['ours'])}{spread} | {pct(p['ours_2d'])}{f1_2d} | "
+                  f"{pct(p['verify'])} | {pct(p['verify_2d'])} | {pct(p['opencv_f'])} | {pct(p['opencv_e'])} | "
+                  f"{p['best_peer']} | {pct(p['best_peer_auc'])} | {p['status_vs_reference']} | {p['status_verify_vs_reference'] or '-'} |")
+    calibrated = {label: r["verify"] for label, r in rows.items() if r.get("verify")}
+    if calibrated:
+        print("\nThe verification (depthguided verify: the filter, then with the pair's intrinsics COLMAP's rules and the "
+              "calibrated search of E) against every peer at its best threshold, the calibrated ones (OpenCV E) included:\n")
+        print("| dataset | verify F1 | best peer | its threshold | its F1 | delta | goal |")
+        print("|---|---:|---|---:|---:|---:|---|")
+        for label, v in calibrated.items():
+            print(f"| {label} | {v['ours']['f1']:.4f} | {v['best_peer']} | {_t(v['best_peer_threshold'])} | {v['best_peer_f1']:.4f} | "
+                  f"{v['delta']:+.4f} | {v['status']} |")
+    decidable = {label: r["decidable"] for label, r in rows.items() if r.get("decidable")}
+    if decidable:
+        print("\nThe same on the decidable pairs only (benchmarks/hard_ambiguity.py: the pairs left out hold a rigid motion "
+              "other than the true one that explains at least as many matches, which support cannot tell from the truth):\n")
+        print("| dataset | pairs | ours F1 | best peer | its threshold | its F1 | delta | goal | ours AUC@10 | verify AUC@10 | "
+              "OpenCV F / E AUC@10 | ours vs OpenCV | verify vs OpenCV |")
+        print("|---|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---|---|")
+        for label, d in decidable.items():
+            p = d["pose"] or {}
+            print(f"| {label} | {d['pairs_kept']} of {d['pairs_total']} | {d['ours']['f1']:.4f} | {d['best_peer']} | "
+                  f"{_t(d['best_peer_threshold'])} | {d['best_peer_f1']:.4f} | {d['delta']:+.4f} | {d['status']} | "
+                  f"{pct(p.get('ours'))} | {pct(p.get('verify'))} | {pct(p.get('reference_auc'))} | "
+                  f"{p.get('status_vs_reference') or '-'} | {p.get('status_verify_vs_reference') or '-'} |")
     with open(os.path.join(results, "goal.json"), "w") as f:
         json.dump(rows, f, indent=1)
 

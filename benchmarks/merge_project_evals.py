@@ -9,6 +9,8 @@ checks that it saw the same pairs (names, putative and true match counts) under 
 puts its methods' entries (metrics, per-pair rows, pose) in place of the old ones, recomputes the
 paired t-tests and the best project method with the harness's own rule, and rewrites the JSON and
 its Markdown tables. The merged JSON records which methods were replaced, and by what command.
+A peer the committed run does not have yet may come with them (it is added; a peer it has is
+refused: the peers' entries change only in a full regeneration).
 
     python benchmarks/merge_project_evals.py NEW.json benchmarks/results/eval_X.json
 """
@@ -28,17 +30,17 @@ SAME_OPTIONS = ("dataset", "threshold", "seed", "depth_noise", "depth_error", "d
 
 def merge(new: dict, old: dict) -> dict:
     """``old`` with the methods of ``new`` in place of its own; raises ``ValueError`` where the
-    two runs differ in dataset, options or pairs, or ``new`` holds a method that is not the
-    project's."""
+    two runs differ in dataset, options or pairs, or ``new`` holds a peer ``old`` has already (a
+    peer new to the evaluation may be added: the others' masks do not move)."""
     for key in SAME_OPTIONS:
         if new["config"].get(key) != old["config"].get(key):
             raise ValueError(f"option {key!r} differs: new {new['config'].get(key)!r}, old {old['config'].get(key)!r}")
     strip = lambda pairs: [(p["name"], p["num_putative"], p["num_true"]) for p in pairs]
     if strip(new["pairs"]) != strip(old["pairs"]):
         raise ValueError("the two runs saw different pairs (names, putative or true match counts)")
-    others = [name for name, m in new["methods"].items() if m["group"] != "project"]
+    others = [name for name, m in new["methods"].items() if m["group"] != "project" and name in old["methods"]]
     if others:
-        raise ValueError(f"new holds methods that are not the project's: {others}")
+        raise ValueError(f"new holds peers the committed run has already (a full regeneration reruns them): {others}")
     merged = json.loads(json.dumps(old))
     merged["methods"].update(new["methods"])
     any_depth = any(p.get("has_depth") for p in merged["pairs"])

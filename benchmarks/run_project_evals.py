@@ -10,6 +10,7 @@ t-tests and the tables). Then ``goal.py`` rewrites the goal table.
 
     python benchmarks/run_project_evals.py                      # every committed evaluation, project methods
     python benchmarks/run_project_evals.py --methods el-magsac++,el-ransac,el-2d-magsac++ eval_synthetic20 ...
+    python benchmarks/run_project_evals.py --methods verify,cv2-e-magsac@1 eval_synthetic20   # a peer new to them is added
 
 ``benchmarks/run_evals.sh`` regenerates everything, peers included (hours on a 2-core CPU).
 """
@@ -41,10 +42,6 @@ def main(argv=None) -> int:
 
     names = args.names or sorted(os.path.basename(f)[:-5] for f in glob.glob(os.path.join(args.results, "eval_*.json")))
     methods = [m.name for m in E.resolve_methods([m for m in args.methods.split(",") if m])]
-    peers = [m for m in methods if E.METHODS[m].group != "project"]
-    if peers:
-        print(f"run_project_evals: not project methods: {peers}", file=sys.stderr)
-        return 2
     runs = []
     for name in names:
         path = os.path.join(args.results, name + ".json")

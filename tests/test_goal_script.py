@@ -82,3 +82,40 @@ def test_runs_at_several_seeds_are_averaged(goal, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| Hard urban UAV (20, seeds 1000-), exact depth | 2 | 0.9500 (0.9300-0.9700) | P (F) | 1.5 px | 0.9600 | -0.0100 |" in out
     assert "| Hard urban UAV (20, seeds 1000-), exact depth | 2 | 70.0 (60.0-80.0) |" in out
+
+
+def test_calibrated_peers_are_compared_with_the_verification_only(goal):
+    """OpenCV's E uses the pairs' intrinsics: the filter (which takes none) is not compared with
+    it; the verification, which uses them, is, and the pose verdicts take the better of F and E."""
+    r = _result([0.97, 0.96])
+    r["methods"]["cv2-e-magsac@1"] = _m([0.99, 0.99], threshold=1.0, family="OpenCV MAGSAC++ (E)", label="OpenCV MAGSAC++ (E, 1 px)")
+    r["methods"]["verify"] = _m([0.995, 0.99], "project", "depthguided verify")
+    assert goal.check(r)["best_peer"] == "P (F)" and goal.check(r)["status"] == "met"
+    v = goal.check(r, "verify", calibrated=True)
+    assert v["best_peer"] == "OpenCV MAGSAC++ (E)" and v["status"] == "met" and v["delta"] == pytest.approx(0.0025)
+    r = _with_pose(r, {"el-magsac++": 0.70, "verify": 0.80, "cv2-f-magsac@1.5": 0.72, "cv2-e-magsac@1": 0.78})
+    p = goal.pose_check(r)
+    assert p["reference"] == "cv2-e-magsac@1" and p["opencv_f"] == 0.72 and p["opencv_e"] == 0.78
+    assert p["status_vs_reference"] == "missed" and p["status_verify_vs_reference"] == "met"
+
+
+def test_the_decidable_subset_drops_the_ambiguous_pairs(goal, tmp_path, capsys):
+    """hard_ambiguity.json names the pairs support cannot decide: the tables again without them,
+    every method's macro means and pose AUC recomputed on the rest."""
+    r = _result([0.2, 0.9])
+    r["pairs"] = [{"name": "a"}, {"name": "b"}]
+    r["config"] = {"dataset": "synthetic-hard:2@1000"}
+    for name, errors in (("el-magsac++", [80.0, 1.0]), ("cv2-f-magsac@1.5", [2.0, 2.0])):
+        r["methods"][name]["pose"] = {"auc": {"5": 0.1, "10": 0.1, "20": 0.1}, "per_pair": [{"error": e} for e in errors]}
+    sub = goal.decidable_subset(r, {"a"})
+    assert [p["name"] for p in sub["pairs"]] == ["b"]
+    assert sub["methods"]["el-magsac++"]["summary"]["f1"] == pytest.approx(0.9)
+    assert sub["methods"]["el-magsac++"]["pose"]["auc"]["10"] == pytest.approx(0.95)  # one pair at 1 degree
+    (tmp_path / "eval_synthetic_hard20_1000.json").write_text(json.dumps(r))
+    (tmp_path / "hard_ambiguity.json").write_text(json.dumps(
+        {"datasets": {"synthetic-hard:2@1000": {"a": {"ambiguous": True}, "b": {"ambiguous": False}}}}))
+    goal.main(str(tmp_path))
+    out = capsys.readouterr().out
+    assert "| Hard urban UAV (20, seeds 1000-), exact depth | 1 of 2 | 0.9000 | P (F) |" in out
+    saved = json.loads((tmp_path / "goal.json").read_text())["Hard urban UAV (20, seeds 1000-), exact depth"]
+    assert saved["decidable"]["ambiguous"] == ["a"] and saved["decidable"]["pairs_kept"] == 1

@@ -62,8 +62,11 @@ def test_runs_of_other_pairs_options_or_methods_are_refused(merge_script, tmp_pa
     other = _run(pairs, ["ransac"], dataset="other")
     with pytest.raises(ValueError, match="'dataset' differs"):
         merge_script.merge(other, old)
-    with pytest.raises(ValueError, match="not the project's"):
+    with pytest.raises(ValueError, match="peers the committed run has already"):
         merge_script.merge(_run(pairs, ["ransac", "cv2-ransac"]), old)
+    added = merge_script.merge(_run(pairs, ["ransac", "cv2-magsac"]), old)  # a peer new to the run is added
+    assert set(added["methods"]) == {"ransac", "cv2-ransac", "cv2-magsac"}
+    assert added["methods"]["cv2-ransac"] == old["methods"]["cv2-ransac"]
     (tmp_path / "old.json").write_text(json.dumps(old))
     (tmp_path / "new.json").write_text(json.dumps(other))
     assert merge_script.main([str(tmp_path / "new.json"), str(tmp_path / "old.json")]) == 2

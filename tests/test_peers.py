@@ -181,3 +181,39 @@ def test_new_peers_too_few_matches_and_bad_threshold(module, fn):
     assert not getattr(peers, fn)(tiny, 3.0, 0).any()
     with pytest.raises(InvalidInputError, match="threshold"):
         getattr(peers, fn)(_homography_pair(), 0.0, 0)
+
+
+def _posed_pair(n_in=150, n_out=150, seed=3):
+    """Two calibrated views of points in a volume plus uniform false matches."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    c, s = np.cos(0.05), np.sin(0.05)
+    R, t = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.array([1.0, 0.1, 0.05])
+    X = np.c_[rng.uniform(-3, 3, (n_in, 2)), rng.uniform(8, 14, n_in)]
+    project = lambda P: (P @ K.T)[:, :2] / (P @ K.T)[:, 2:]
+    p0 = np.r_[project(X) + rng.normal(0, 0.3, (n_in, 2)), rng.uniform([0, 0], [W, H], (n_out, 2))]
+    p1 = np.r_[project(X @ R.T + t) + rng.normal(0, 0.3, (n_in, 2)), rng.uniform([0, 0], [W, H], (n_out, 2))]
+    truth = np.r_[np.ones(n_in, bool), np.zeros(n_out, bool)]
+    meta = {"K0": K, "K1": K, "R0": np.eye(3), "t0": np.zeros(3), "R1": R, "t1": t}
+    return LabelledPair("posed", p0.astype(np.float32), p1.astype(np.float32), truth, meta=meta)
+
+
+def test_opencv_essential_keeps_the_rigid_motion_and_needs_intrinsics():
+    pair = _posed_pair()
+    p, r = _pr(peers.opencv_essential(pair, 1.5, 0), pair.truth)
+    assert p > 0.95 and r > 0.95
+    with pytest.raises(peers.MethodUnavailable, match="intrinsics"):
+        peers.opencv_essential(LabelledPair("x", pair.kpts0, pair.kpts1, pair.truth), 1.5, 0)
+    assert not peers.opencv_essential(LabelledPair("few", pair.kpts0[:4], pair.kpts1[:4], pair.truth[:4], meta=pair.meta)).any()
+
+
+def test_the_verification_runs_in_the_harness():
+    """``verify`` / ``verify-2d``: sfm.verify_pairs on the pair, with its intrinsics (calibrated)."""
+    from depthguided_torch.evaluation.harness import evaluate
+
+    pair = _posed_pair(seed=4)
+    res = evaluate([pair], ["verify", "verify-2d", "cv2-e-magsac@1.5"], seed=0)
+    for name in ("verify", "verify-2d"):
+        s = res["methods"][name]["summary"]
+        assert s["precision"] > 0.95 and s["recall"] > 0.95, (name, s)
+        assert res["methods"][name]["pose"]["per_pair"][0]["error"] < 2.0

@@ -52,6 +52,7 @@ __all__ = [
     "UNSEEDED_RUNS",
     "resolve_methods",
     "project_filter",
+    "project_verify",
     "EvalBatch",
     "evaluate",
     "sweep_depth_range",
@@ -145,6 +146,24 @@ def project_filter(pair, threshold: float, seed: int, *, estimator: str, variant
     return depth_guided_filter(k0, k1, **kw).inliers.numpy()
 
 
+def project_verify(pair, threshold: float, seed: int, *, with_depth: bool = True) -> np.ndarray:
+    """The project's verification (:func:`~depthguided_torch.sfm.verify.verify_pairs`) on one
+    pair, as ``depthguided verify`` verifies a database pair: the filter (``epipolar_local``,
+    MAGSAC++, verification's defaults), then, where the pair has intrinsics (``meta["K0"]``,
+    ``meta["K1"]``), COLMAP's configuration rules and the calibrated search of E; the pair's
+    depth maps where ``with_depth`` and it has them. Returns the inlier mask ``(N,)`` bool
+    (all False for a DEGENERATE pair)."""
+    from ..sfm.verify import PairInput, verify_pairs
+
+    n = len(pair.kpts0)
+    depth = ({"depth0": pair.depth0, "depth1": pair.depth1}
+             if with_depth and pair.depth0 is not None and pair.depth1 is not None else {})
+    K = {"K0": pair.meta["K0"], "K1": pair.meta["K1"]} if "K0" in pair.meta and "K1" in pair.meta else {}
+    inputs = PairInput(np.asarray(pair.kpts0, np.float64), np.asarray(pair.kpts1, np.float64), np.stack([np.arange(n)] * 2, -1),
+                       name=pair.name, **depth, **K)
+    return verify_pairs([inputs], threshold=float(threshold), seed=int(seed), device="cpu")[0].inlier_mask
+
+
 def _project_fn(estimator: str, variant: str, **conf) -> Callable:
     def fn(pair, threshold, seed):
         return project_filter(pair, threshold, seed, estimator=estimator, variant=variant, **conf)
@@ -174,6 +193,14 @@ def _register_defaults() -> None:
         "project", "magsac++", "2D-local", baseline="magsac++",
         note="strategy='epipolar_local' without depth (its 2D mode), the same pairs",
     ))
+    for name, with_depth, label, variant in (("verify", True, "depthguided verify", "depth-guided"),
+                                             ("verify-2d", False, "depthguided verify 2D", "2D-local")):
+        register_method(Method(
+            name, lambda p, t, s, d=with_depth: project_verify(p, t, s, with_depth=d), label, "project", "magsac++", variant,
+            baseline="magsac++",
+            note=("sfm.verify_pairs as depthguided verify runs it: epipolar_local with verification's defaults, then with the "
+                  "pair's intrinsics COLMAP's rules and the calibrated search of E" + ("" if with_depth else "; no depth")),
+        ))
     cv_h = {"cv2-ransac": ("ransac", "OpenCV RANSAC (H)", "cv2.findHomography, confidence 0.999, maxIters 2000"),
             "cv2-lmeds": ("lmeds", "OpenCV LMedS (H)", "the mask OpenCV returns counts the matches within the threshold "
                           "of its refined model (checked on the Motorcycle pair), not the LMedS sigma rule"),
@@ -202,12 +229,15 @@ UNSEEDED_RUNS = 5
 
 
 def _register_thresholded_peers(peers) -> None:
-    """OpenCV F / H MAGSAC++, PoseLib, DEGENSAC and SupeRANSAC F / H at each of :data:`PEER_THRESHOLDS`
+    """OpenCV F / H / E MAGSAC++, PoseLib, DEGENSAC and SupeRANSAC F / H at each of :data:`PEER_THRESHOLDS`
     (``cv2-f-magsac@1.5`` is registered above; the others keep their common-threshold names too)."""
     table = [
         ("cv2-f-magsac", peers.opencv_fundamental, "OpenCV MAGSAC++ (F)", 1, "cv2.findFundamentalMat USAC_MAGSAC"),
         ("cv2-magsac", lambda p, t, s: peers.opencv_homography(p, t, s, method="usac_magsac"), "OpenCV MAGSAC++ (H)", 1,
          "cv2.findHomography USAC_MAGSAC"),
+        ("cv2-e-magsac", peers.opencv_essential, "OpenCV MAGSAC++ (E)", 1,
+         ("cv2.findEssentialMat USAC_MAGSAC on camera coordinates (the pair's intrinsics), threshold / mean focal; "
+          "unavailable without intrinsics")),
         ("poselib-f", peers.poselib_fundamental, "PoseLib LO-RANSAC (F)", 1,
          "poselib.estimate_fundamental: LO-RANSAC + bundle refinement, Sampson threshold, seeded"),
         ("degensac-f", peers.degensac_fundamental, "DEGENSAC (F)", 1,

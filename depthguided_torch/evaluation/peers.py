@@ -50,6 +50,7 @@ __all__ = [
     "OPENCV_HOMOGRAPHY_METHODS",
     "opencv_homography",
     "opencv_fundamental",
+    "opencv_essential",
     "sequential_homographies",
     "poselib_fundamental",
     "degensac_fundamental",
@@ -125,6 +126,33 @@ def opencv_fundamental(pair, threshold: float = 3.0, seed: int = 0) -> np.ndarra
     cv2.setRNGSeed(int(seed))
     F, mask = cv2.findFundamentalMat(k0, k1, cv2.USAC_MAGSAC, float(threshold), 0.999, 2000)
     return _mask_from_cv(mask, len(k0)) if F is not None else np.zeros(len(k0), dtype=bool)
+
+
+def opencv_essential(pair, threshold: float = 3.0, seed: int = 0) -> np.ndarray:
+    """``cv2.findEssentialMat(..., cv2.USAC_MAGSAC, prob=0.999)`` inliers on camera coordinates
+    (``K^-1 x`` with the pair's ``meta["K0"]``, ``meta["K1"]``), the threshold divided by the
+    mean of the four focal lengths (OpenCV's own convention for calibrated points).
+
+    Returns:
+        ``(N,)`` bool; all False with fewer than 5 matches or when OpenCV finds no model.
+
+    Raises:
+        MethodUnavailable: the pair has no intrinsics.
+    """
+    cv2 = _cv2()
+    check_positive("threshold", threshold)
+    if "K0" not in pair.meta or "K1" not in pair.meta:
+        raise MethodUnavailable("no intrinsics (meta K0 / K1)")
+    K0, K1 = (np.asarray(pair.meta[k], np.float64) for k in ("K0", "K1"))
+    k0, k1 = _points(pair)
+    if len(k0) < 5:
+        return np.zeros(len(k0), dtype=bool)
+    camera = lambda x, K: np.ascontiguousarray((x - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]])
+    focal = float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
+    cv2.setRNGSeed(int(seed))
+    E, mask = cv2.findEssentialMat(camera(k0, K0), camera(k1, K1), np.eye(3), method=cv2.USAC_MAGSAC, prob=0.999,
+                                   threshold=float(threshold) / focal)
+    return _mask_from_cv(mask, len(k0)) if E is not None else np.zeros(len(k0), dtype=bool)
 
 
 def sequential_homographies(

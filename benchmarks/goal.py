@@ -196,6 +196,17 @@ def _t(t):
     return "own" if t is None else f"{t:g} px"
 
 
+def _print_table(intro: str, header: str, align: str, rows) -> None:
+    """A Markdown table after a blank line, its intro and a blank line: ``header`` the cells'
+    names joined by `` | ``, ``align`` their alignment rows (``---`` / ``---:``), ``rows`` the
+    lines of cells."""
+    print(f"\n{intro}\n")
+    print(f"| {header} |")
+    print(f"|{align}|")
+    for row in rows:
+        print(f"| {row} |")
+
+
 def ambiguous_pairs(results):
     """``dataset spec -> set of pair names`` that support cannot decide (``AMBIGUITY`` in
     ``results``, else in the committed results; empty without it)."""
@@ -270,42 +281,43 @@ def main(results=RESULTS):
                      for r in rows.values()]
             print(f"| {f} | " + " | ".join(cells) + " |")
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
+
+    def pose_row(label, p):
+        f1_2d = "" if p["f1_2d"] is None else f" ({p['f1_2d']:.4f})"
+        by_seed = [a for _, a in rows[label].get("ours_by_seed") or [] if a is not None]
+        spread = f" ({pct(min(by_seed))}-{pct(max(by_seed))})" if by_seed else ""
+        return (f"{label} | {len(rows[label]['seeds'])} | {pct(p['ours'])}{spread} | {pct(p['ours_2d'])}{f1_2d} | "
+                f"{pct(p['verify'])} | {pct(p['verify_2d'])} | {pct(p['opencv_f'])} | {pct(p['opencv_e'])} | "
+                f"{p['best_peer']} | {pct(p['best_peer_auc'])} | {p['status_vs_reference']} | {p['status_verify_vs_reference'] or '-'}")
+
+    def decidable_row(label, d):
+        p = d["pose"] or {}
+        return (f"{label} | {d['pairs_kept']} of {d['pairs_total']} | {d['ours']['f1']:.4f} | {d['best_peer']} | "
+                f"{_t(d['best_peer_threshold'])} | {d['best_peer_f1']:.4f} | {d['delta']:+.4f} | {d['status']} | "
+                f"{pct(p.get('ours'))} | {pct(p.get('verify'))} | {pct(p.get('reference_auc'))} | "
+                f"{p.get('status_vs_reference') or '-'} | {p.get('status_verify_vs_reference') or '-'}")
+
     poses = {label: r["pose"] for label, r in rows.items() if r.get("pose")}
     if poses:
-        print("\nPose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses; "
-              "the verdicts against the better of OpenCV's F-MAGSAC++ (1.5 / 3 px) and E-MAGSAC++ (1 / 1.5 / 3 px):\n")
-        print("| dataset | seeds | ours (filter) | ours without depth (F1) | verify | verify 2D | OpenCV F | OpenCV E | best peer | "
-              "its AUC@10 | ours vs OpenCV | verify vs OpenCV |")
-        print("|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---|")
-        for label, p in poses.items():
-            f1_2d = "" if p["f1_2d"] is None else f" ({p['f1_2d']:.4f})"
-            by_seed = [a for _, a in rows[label].get("ours_by_seed") or [] if a is not None]
-            spread = f" ({pct(min(by_seed))}-{pct(max(by_seed))})" if by_seed else ""
-            print(f"| {label} | {len(rows[label]['seeds'])} | {pct(p['ours'])}{spread} | {pct(p['ours_2d'])}{f1_2d} | "
-                  f"{pct(p['verify'])} | {pct(p['verify_2d'])} | {pct(p['opencv_f'])} | {pct(p['opencv_e'])} | "
-                  f"{p['best_peer']} | {pct(p['best_peer_auc'])} | {p['status_vs_reference']} | {p['status_verify_vs_reference'] or '-'} |")
+        _print_table("Pose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses; "
+                     "the verdicts against the better of OpenCV's F-MAGSAC++ (1.5 / 3 px) and E-MAGSAC++ (1 / 1.5 / 3 px):",
+                     "dataset | seeds | ours (filter) | ours without depth (F1) | verify | verify 2D | OpenCV F | OpenCV E | "
+                     "best peer | its AUC@10 | ours vs OpenCV | verify vs OpenCV", "---|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---",
+                     [pose_row(label, p) for label, p in poses.items()])
     calibrated = {label: r["verify"] for label, r in rows.items() if r.get("verify")}
     if calibrated:
-        print("\nThe verification (depthguided verify: the filter, then with the pair's intrinsics COLMAP's rules and the "
-              "calibrated search of E) against every peer at its best threshold, the calibrated ones (OpenCV E) included:\n")
-        print("| dataset | verify F1 | best peer | its threshold | its F1 | delta | goal |")
-        print("|---|---:|---|---:|---:|---:|---|")
-        for label, v in calibrated.items():
-            print(f"| {label} | {v['ours']['f1']:.4f} | {v['best_peer']} | {_t(v['best_peer_threshold'])} | {v['best_peer_f1']:.4f} | "
-                  f"{v['delta']:+.4f} | {v['status']} |")
+        _print_table("The verification (depthguided verify: the filter, then with the pair's intrinsics COLMAP's rules and the "
+                     "calibrated search of E) against every peer at its best threshold, the calibrated ones (OpenCV E) included:",
+                     "dataset | verify F1 | best peer | its threshold | its F1 | delta | goal", "---|---:|---|---:|---:|---:|---",
+                     [f"{label} | {v['ours']['f1']:.4f} | {v['best_peer']} | {_t(v['best_peer_threshold'])} | "
+                      f"{v['best_peer_f1']:.4f} | {v['delta']:+.4f} | {v['status']}" for label, v in calibrated.items()])
     decidable = {label: r["decidable"] for label, r in rows.items() if r.get("decidable")}
     if decidable:
-        print("\nThe same on the decidable pairs only (benchmarks/hard_ambiguity.py: the pairs left out hold a rigid motion "
-              "other than the true one that explains at least as many matches, which support cannot tell from the truth):\n")
-        print("| dataset | pairs | ours F1 | best peer | its threshold | its F1 | delta | goal | ours AUC@10 | verify AUC@10 | "
-              "OpenCV F / E AUC@10 | ours vs OpenCV | verify vs OpenCV |")
-        print("|---|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---|---|")
-        for label, d in decidable.items():
-            p = d["pose"] or {}
-            print(f"| {label} | {d['pairs_kept']} of {d['pairs_total']} | {d['ours']['f1']:.4f} | {d['best_peer']} | "
-                  f"{_t(d['best_peer_threshold'])} | {d['best_peer_f1']:.4f} | {d['delta']:+.4f} | {d['status']} | "
-                  f"{pct(p.get('ours'))} | {pct(p.get('verify'))} | {pct(p.get('reference_auc'))} | "
-                  f"{p.get('status_vs_reference') or '-'} | {p.get('status_verify_vs_reference') or '-'} |")
+        _print_table("The same on the decidable pairs only (benchmarks/hard_ambiguity.py: the pairs left out hold a rigid motion "
+                     "other than the true one that explains at least as many matches, which support cannot tell from the truth):",
+                     "dataset | pairs | ours F1 | best peer | its threshold | its F1 | delta | goal | ours AUC@10 | verify AUC@10 | "
+                     "OpenCV F / E AUC@10 | ours vs OpenCV | verify vs OpenCV", "---|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---|---",
+                     [decidable_row(label, d) for label, d in decidable.items()])
     with open(os.path.join(results, "goal.json"), "w") as f:
         json.dump(rows, f, indent=1)
 

@@ -15,12 +15,15 @@ not depend on the depth given to the methods, so ``--depth-error monocular`` run
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))  # this checkout's package
+for path in (os.path.join(os.path.dirname(__file__), ".."), os.path.dirname(__file__)):  # this checkout's package, the benchmarks
+    if path not in sys.path:
+        sys.path.insert(0, path)
+
+from bench_verify import write_result
 
 from depthguided_torch.evaluation.ambiguity import rigid_alternative
 from depthguided_torch.evaluation.datasets import load_dataset
@@ -54,10 +57,7 @@ def main(argv=None) -> int:
     print()
     for spec, (amb, n, s) in counts.items():
         print(f"{spec}: {amb} of {n} pairs ambiguous ({s:.0f} s)")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(out, f, indent=1)
-    print(f"wrote {args.out}")
+    write_result(os.path.abspath(args.out), out)
     return 0
 
 

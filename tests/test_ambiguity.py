@@ -61,3 +61,20 @@ def test_a_pair_without_poses_and_bad_options_are_errors():
         rigid_alternative(p, threshold=0)
     with pytest.raises(InvalidInputError, match="runs"):
         rigid_alternative(p, runs=0)
+
+
+def test_the_benchmark_script_writes_its_verdicts(tmp_path, monkeypatch, capsys):
+    import json
+
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("hard_ambiguity.py", "hard_ambiguity")
+    made = {"a": _pair(60, 90, 50), "b": _pair(90, 40, 50, seed=1)}
+    monkeypatch.setattr(bench, "load_dataset", lambda spec: [
+        type(p)(name, p.kpts0, p.kpts1, p.truth, meta=p.meta) for name, p in made.items()])
+    out = tmp_path / "a.json"
+    assert bench.main(["toy:2", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["datasets"]["toy:2"]
+    assert rows["a"]["ambiguous"] and not rows["b"]["ambiguous"]
+    text = capsys.readouterr().out
+    assert "| toy:2 | a | 60 |" in text and "toy:2: 1 of 2 pairs ambiguous" in text

@@ -5,12 +5,15 @@ projected onto the essential manifold, then Levenberg-Marquardt on the manifold,
 distances in pixels): verification's E of the matches the filter kept.
 
 :func:`search_essentials` finds E among all the matches of a pair: five-point RANSAC
-(Nister's solver, :func:`kornia.geometry.epipolar.run_5point`: up to ten models a sample), batched
-over pairs, scored by the Sampson distance in pixels of ``K1^-T E K0^-1``, with the project's
-counter-based sampler (:func:`~depthguided_torch.core.robust._sample_indices`: a pair's samples
-depend on its seed and match count only, not on its batch) and the usual adaptive stop (an
-all-inlier sample of five drawn with ``confidence``); the winner is refitted by
-:func:`fit_essential` on its inliers and kept where that does not lose inliers. Verification runs
+(Nister's solver, :func:`kornia.geometry.epipolar.essential.run_5point`: up to ten models a
+sample), batched over pairs, the models ranked by their inliers in Sampson distance on camera
+coordinates (float32, the threshold over the mean focal length, as OpenCV and PoseLib rank
+them), with the project's counter-based sampler
+(:func:`~depthguided_torch.core.robust._sample_indices`: a pair's samples depend on its seed and
+match count only, not on its batch) and the usual adaptive stop (an all-inlier sample of five
+drawn with ``confidence``); the winner's inliers are those in pixels (Sampson distance of
+``K1^-T E K0^-1``), and :func:`fit_essential` on them replaces it where that lowers the MSAC
+score of all the matches. Verification runs
 it where the intrinsics are known and the filter's kept matches are not one rigid motion
 (:mod:`.verify`): an essential matrix has five degrees of freedom where a fundamental matrix has
 seven, and on repetitive scenes a fundamental matrix can take in a shifted facade's false matches
@@ -24,6 +27,7 @@ import torch
 from ..core.geometry import cross_matrix
 
 __all__ = ["fit_essential", "search_essentials"]
+
 
 def _project_essential(E: torch.Tensor) -> torch.Tensor:
     """The nearest essential matrix (two equal singular values, one zero), unit Frobenius norm."""
@@ -171,14 +175,13 @@ def fit_essential(x0, x1, K0, K1, inliers, thr2: float):
     return E, (sampson_distance_sq(FE, x0, x1) <= thr2) & inliers
 
 
-
 #: hypotheses (five-point samples) of the first round of :func:`search_essentials`; each later
 #: round doubles, up to _MAX_ROUND (a pair's rounds do not depend on its batch)
 _FIRST_ROUND = 64
 _MAX_ROUND = 1024
 #: the sampler's salt of the five-point search (its own stream of samples)
 _FIVE_POINT_SALT = 0x5F3759DF
-#: memory bound of a round: models times matches scored at once (float64)
+#: memory bound of a scoring slice: models times matches scored at once (float32)
 _SCORE_BUDGET = 2**23
 
 

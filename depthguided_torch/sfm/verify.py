@@ -88,11 +88,16 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
    E explaining 73 of F's 102 inliers). Then E is searched among all the pair's matches
    (:func:`~.essential.search_essentials`: five-point RANSAC, batched over those pairs, at the
    filter's epipolar gate, ``f_threshold``: 1.5 px with depth, 2 px without at the default 3 px);
-   where its model explains more of the pair's matches there than the kept matches' E does, its
-   inliers become the kept matches, E that model, F ``K1^-T E K0^-1``, and ``n_F = n_E`` their
-   count. Pairs whose kept matches E explains (every pair of pycolmap's generated scenes at 0.3-1.2
-   px, with and without depth) never run it: their results are bit for bit those of COLMAP's
-   rules alone. Measured in ``benchmarks/bench_verify_scenes.py`` (docs/sfm.md);
+   where its model explains more of the pair's matches there than the kept matches' E explains
+   of the kept matches, its inliers become the kept matches, E that model, F ``K1^-T E K0^-1``,
+   and ``n_F = n_E`` their count. Pairs whose kept matches E explains (every pair of pycolmap's
+   generated scenes at 0.3-1.2 px, with and without depth) never run it: their results are bit
+   for bit those of COLMAP's rules alone. Where a wrong rigid motion has more support than the
+   true one among the kept matches (repetition), the search keeps the wrong one and the true
+   matches the filter kept with it are lost. Measured in ``benchmarks/bench_verify_scenes.py``
+   (docs/sfm.md, docs/results.md: on four sets of rendered hard scenes pose AUC@10 up on seven
+   of eight runs in 2D and with exact depth, recall down by up to 7 points on the two sets drawn
+   for the check);
 5. ``PLANAR_OR_PANORAMIC`` when ``n_H / max(n_F, n_E) > max_H_inlier_ratio`` (COLMAP: 0.8), as
    COLMAP does without a relative pose;
 6. the inlier matches are the filter's kept matches in every non-degenerate case but those of
@@ -471,7 +476,8 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, mi
     """Rule 4 of the module doc on the calibrated pairs ``ci`` (intrinsics ``K0``, ``K1`` of
     those pairs): where E explains fewer than ``min_ef`` of F's inliers among the kept matches,
     :func:`~.essential.search_essentials` among all the pair's matches at the filter's epipolar
-    gate; where its model explains more matches there than the kept matches' E does, its inliers
+    gate; where its model explains more matches there than the kept matches' E explains of the
+    kept matches, its inliers
     become the kept matches, E that model, F ``K1^-T E K0^-1`` and F's and E's inliers those
     matches. Returns the updated ``kept, E, F, f_in, n_e``."""
     from ..core.epipolar import sampson_distance_sq

@@ -297,27 +297,28 @@ def main(results=RESULTS):
                 f"{pct(p.get('ours'))} | {pct(p.get('verify'))} | {pct(p.get('reference_auc'))} | "
                 f"{p.get('status_vs_reference') or '-'} | {p.get('status_verify_vs_reference') or '-'}")
 
-    poses = {label: r["pose"] for label, r in rows.items() if r.get("pose")}
-    if poses:
-        _print_table("Pose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses; "
-                     "the verdicts against the better of OpenCV's F-MAGSAC++ (1.5 / 3 px) and E-MAGSAC++ (1 / 1.5 / 3 px):",
-                     "dataset | seeds | ours (filter) | ours without depth (F1) | verify | verify 2D | OpenCV F | OpenCV E | "
-                     "best peer | its AUC@10 | ours vs OpenCV | verify vs OpenCV", "---|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---",
-                     [pose_row(label, p) for label, p in poses.items()])
-    calibrated = {label: r["verify"] for label, r in rows.items() if r.get("verify")}
-    if calibrated:
-        _print_table("The verification (depthguided verify: the filter, then with the pair's intrinsics COLMAP's rules and the "
-                     "calibrated search of E) against every peer at its best threshold, the calibrated ones (OpenCV E) included:",
-                     "dataset | verify F1 | best peer | its threshold | its F1 | delta | goal", "---|---:|---|---:|---:|---:|---",
-                     [f"{label} | {v['ours']['f1']:.4f} | {v['best_peer']} | {_t(v['best_peer_threshold'])} | "
-                      f"{v['best_peer_f1']:.4f} | {v['delta']:+.4f} | {v['status']}" for label, v in calibrated.items()])
-    decidable = {label: r["decidable"] for label, r in rows.items() if r.get("decidable")}
-    if decidable:
-        _print_table("The same on the decidable pairs only (benchmarks/hard_ambiguity.py: the pairs left out hold a rigid motion "
-                     "other than the true one that explains at least as many matches, which support cannot tell from the truth):",
-                     "dataset | pairs | ours F1 | best peer | its threshold | its F1 | delta | goal | ours AUC@10 | verify AUC@10 | "
-                     "OpenCV F / E AUC@10 | ours vs OpenCV | verify vs OpenCV", "---|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---|---",
-                     [decidable_row(label, d) for label, d in decidable.items()])
+    def verify_row(label, v):
+        return (f"{label} | {v['ours']['f1']:.4f} | {v['best_peer']} | {_t(v['best_peer_threshold'])} | "
+                f"{v['best_peer_f1']:.4f} | {v['delta']:+.4f} | {v['status']}")
+
+    tables = [  # (the key of a dataset's row, intro, header, alignment, one row)
+        ("pose", ("Pose AUC@10 (%; one essential-matrix estimator on every method's kept matches), datasets with poses; "
+                  "the verdicts against the better of OpenCV's F-MAGSAC++ (1.5 / 3 px) and E-MAGSAC++ (1 / 1.5 / 3 px):"),
+         ("dataset | seeds | ours (filter) | ours without depth (F1) | verify | verify 2D | OpenCV F | OpenCV E | "
+          "best peer | its AUC@10 | ours vs OpenCV | verify vs OpenCV"), "---|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---", pose_row),
+        ("verify", ("The verification (depthguided verify: the filter, then with the pair's intrinsics COLMAP's rules and the "
+                    "calibrated search of E) against every peer at its best threshold, the calibrated ones (OpenCV E) included:"),
+         "dataset | verify F1 | best peer | its threshold | its F1 | delta | goal", "---|---:|---|---:|---:|---:|---", verify_row),
+        ("decidable", ("The same on the decidable pairs only (benchmarks/hard_ambiguity.py: the pairs left out hold a rigid motion "
+                       "other than the true one that explains at least as many matches, which support cannot tell from the truth):"),
+         ("dataset | pairs | ours F1 | best peer | its threshold | its F1 | delta | goal | ours AUC@10 | verify AUC@10 | "
+          "OpenCV F / E AUC@10 | ours vs OpenCV | verify vs OpenCV"), "---|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---|---",
+         decidable_row),
+    ]
+    for key, intro, header, align, row in tables:
+        picked = {label: r[key] for label, r in rows.items() if r.get(key)}
+        if picked:
+            _print_table(intro, header, align, [row(label, v) for label, v in picked.items()])
     with open(os.path.join(results, "goal.json"), "w") as f:
         json.dump(rows, f, indent=1)
 

@@ -104,7 +104,7 @@ def epipolar_local_counts():
     for batch, n in SIZES:
         k0, k1, d0, d1, _ = _stereo_pairs(batch, n)
         flt = dg.DepthGuidedFilter(strategy="epipolar_local", method="magsac++", seed=0)
-        counts[(batch, n)] = _count(lambda: flt(k0, k1, point_depth0=d0, point_depth1=d1))
+        counts[(batch, n)] = _count(lambda flt=flt, k0=k0, k1=k1, d0=d0, d1=d1: flt(k0, k1, point_depth0=d0, point_depth1=d1))
     return counts
 
 
@@ -117,7 +117,7 @@ def engine_counts():
         for problems, rows in SIZES:
             src, dst, _, _ = make_problems(problems, rows, seed=0)
             counts[(method, problems, rows)] = _count(
-                lambda: dg.fit_homographies(src.float(), dst.float(), method=method, seed=0))
+                lambda src=src, dst=dst, method=method: dg.fit_homographies(src.float(), dst.float(), method=method, seed=0))
     return counts
 
 

@@ -21,26 +21,17 @@ support is at least the true motion's.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from ..core.check import InvalidInputError, check_positive
+from ..core.epipolar import sampson_distance_sq
+from ..core.geometry import cross_matrix
 from .pose import _need_cv2, _normalise, pair_pose, pose_error
 
 __all__ = ["rigid_alternative"]
 
 #: five-point RANSAC confidence of the alternative's search (the pose estimator's)
 _CONFIDENCE = 0.99999
-
-
-def _cross(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
-def _sampson_px(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    h0, h1 = np.c_[x0, np.ones(len(x0))], np.c_[x1, np.ones(len(x1))]
-    Fx0, Ftx1 = h0 @ F.T, h1 @ F
-    num = np.sum(h1 * Fx0, 1) ** 2
-    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-300))
 
 
 def rigid_alternative(pair, *, threshold: float = 1.5, runs: int = 3) -> dict:
@@ -72,8 +63,9 @@ def rigid_alternative(pair, *, threshold: float = 1.5, runs: int = 3) -> dict:
     K0, K1, R, t = pose
     k0, k1 = np.asarray(pair.kpts0, np.float64), np.asarray(pair.kpts1, np.float64)
     truth = np.asarray(pair.truth, bool)
-    F = np.linalg.inv(K1).T @ _cross(t) @ R @ np.linalg.inv(K0)
-    on_true = _sampson_px(F, k0, k1) <= threshold
+    F = np.linalg.inv(K1).T @ cross_matrix(torch.from_numpy(t)).numpy() @ R @ np.linalg.inv(K0)
+    as_batch = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float64))[None]
+    on_true = (sampson_distance_sq(as_batch(F), as_batch(k0), as_batch(k1))[0] <= threshold**2).numpy()
     rest = ~on_true & ~truth  # false matches the true motion does not explain
     out = {"num_true": int(truth.sum()), "true_support": int(on_true.sum()), "alternative_support": 0, "alternative_error": None}
     if rest.sum() >= 5:

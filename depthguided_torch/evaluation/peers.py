@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from ..core.check import InvalidInputError, check_choice, check_positive
+from .pose import _normalise
 
 __all__ = [
     "MethodUnavailable",
@@ -147,10 +148,9 @@ def opencv_essential(pair, threshold: float = 3.0, seed: int = 0) -> np.ndarray:
     k0, k1 = _points(pair)
     if len(k0) < 5:
         return np.zeros(len(k0), dtype=bool)
-    camera = lambda x, K: np.ascontiguousarray((x - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]])
     focal = float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
     cv2.setRNGSeed(int(seed))
-    E, mask = cv2.findEssentialMat(camera(k0, K0), camera(k1, K1), np.eye(3), method=cv2.USAC_MAGSAC, prob=0.999,
+    E, mask = cv2.findEssentialMat(_normalise(k0, K0), _normalise(k1, K1), np.eye(3), method=cv2.USAC_MAGSAC, prob=0.999,
                                    threshold=float(threshold) / focal)
     return _mask_from_cv(mask, len(k0)) if E is not None else np.zeros(len(k0), dtype=bool)
 

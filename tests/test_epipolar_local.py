@@ -97,6 +97,69 @@ def test_neighbour_consensus_separates_true_from_random_matches():
     assert (padded[0, 590:] == 0).all()
 
 
+def test_neighbour_consensus_of_some_queries_equals_the_full_count_there():
+    """``queries``: the counts of those matches only (their neighbours still among all), 0 elsewhere."""
+    g = torch.Generator().manual_seed(3)
+    k0 = torch.rand(2, 500, 2, generator=g) * 500
+    k1 = k0 * 0.95 + torch.tensor([15.0, -5.0])
+    k1[:, ::4] = torch.rand(2, 125, 2, generator=g) * 500
+    mask = torch.ones(2, 500, dtype=torch.bool)
+    mask[1, 450:] = False
+    queries = torch.rand(2, 500, generator=g) < 0.2
+    full = neighbour_consensus(k0, k1, mask, k=20)
+    some = neighbour_consensus(k0, k1, mask, k=20, queries=queries)
+    asked = queries & mask
+    assert asked.sum() > 100 and torch.equal(some[asked], full[asked])
+    assert (some[~asked] == 0).all() and (full[asked] > 0).any()
+
+
+def _seeded_fit_scene(n_in, n_out, seed):
+    """A homography on one textured region (``n_in`` matches) among uniform false matches."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.rand(n_in + n_out, 2, generator=g) * torch.tensor([790.0, 590.0])
+    H = torch.tensor([[0.9, 0.05, 30.0], [-0.04, 1.1, -20.0], [1e-4, 5e-5, 1.0]])
+    x0[:n_in] = x0[:n_in] * 0.3 + torch.tensor([100.0, 100.0])
+    x1 = torch.rand(n_in + n_out, 2, generator=g) * torch.tensor([790.0, 590.0])
+    x1[:n_in] = dg.core.geometry.project(H[None], x0[None, :n_in])[0] + 0.5 * torch.randn(n_in, 2, generator=g)
+    return x0, x1
+
+
+def test_sampled_seed_counts_give_the_full_counts_results(monkeypatch):
+    """With depth (and in verification's 2D mode) the consensus first counts an evenly spaced
+    sample; pairs it settles skip the seeded fits, the others get every match's count. The
+    masks equal those of counting every match (``_SEED_SAMPLE`` above the pair sizes), on a
+    batch that holds a pair the sample settles, one it cannot (12 % inliers: seeded) and one
+    small enough to be counted whole."""
+    import depthguided_torch.core.filter as filter_module
+
+    s = two_plane_scene(seed=2)
+    pairs = [(s["kpts0"], s["kpts1"]), _seeded_fit_scene(96, 704, 5), (s["kpts0"][:200], s["kpts1"][:200])]
+    N = max(len(a) for a, _ in pairs)
+    k0, k1 = torch.zeros(3, N, 2), torch.zeros(3, N, 2)
+    mask = torch.zeros(3, N, dtype=torch.bool)
+    for b, (a, c) in enumerate(pairs):
+        k0[b, : len(a)], k1[b, : len(a)], mask[b, : len(a)] = a, c, True
+    depth = torch.rand(3, N, generator=torch.Generator().manual_seed(0)) * 10 + 5
+    calls = []
+    sampled = filter_module._seeds_where_needed
+
+    def spy(conf, kpts0, kpts1, mask_, explained):
+        seeds = sampled(conf, kpts0, kpts1, mask_, explained)
+        calls.append(seeds)
+        return seeds
+
+    monkeypatch.setattr(filter_module, "_seeds_where_needed", spy)
+    run = lambda: dg.depth_guided_filter(k0, k1, mask=mask, point_depth0=depth, point_depth1=depth, strategy="epipolar_local",
+                                          method="magsac++", seed=0)
+    lazy = run()
+    seeds = calls[-1]
+    assert torch.equal(seeds[0], mask[0])  # settled: no seeded fits
+    assert (seeds[1] != mask[1]).any() and (seeds[2] != mask[2]).any()  # counted: seeds of their own
+    monkeypatch.setattr(filter_module, "_SEED_SAMPLE", 10**6)  # every pair counted whole
+    full = run()
+    assert torch.equal(lazy.inliers, full.inliers) and torch.equal(lazy.fundamental, full.fundamental)
+
+
 def test_parallax_term_predicts_across_a_depth_edge():
     """Rectified stereo with a depth step: the disparity is affine in (normalised) depth. With a
     small depth weight, neighbourhoods straddle the step; the plane-plus-parallax model

@@ -585,7 +585,7 @@ def knn_within(points: torch.Tensor, subset: torch.Tensor, k: int, neighbours: t
 
 
 def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Tensor, k: int = 20, *,
-                        return_neighbours: bool = False):
+                        return_neighbours: bool = False, queries: Optional[torch.Tensor] = None):
     """Shared neighbours of every match: ``|kNN_0(i) & kNN_1(i)|``.
 
     ``kNN_0(i)`` are the ``k`` matches nearest to match ``i`` in image 0, ``kNN_1(i)`` those
@@ -594,18 +594,22 @@ def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Te
     shared neighbours are good seeds for a robust fit when the inlier ratio is low. Only the
     real rows are computed (padding costs nothing).
 
+    ``queries`` ``(B, N)`` bool: the matches whose count is computed (default every real
+    one; their neighbours are still searched among all real matches); the others get 0.
+
     Returns:
         ``(B, N)`` long (0 on padding); with ``return_neighbours``, also the neighbour lists
         ``(2B, N, k')``: ``knn_indices(cat([kpts0, kpts1]).double(), mask.repeat(2, 1), k,
-        queries=mask.repeat(2, 1))`` (``None`` for ``N < 2``), for :func:`knn_within`.
+        queries=queries.repeat(2, 1))`` (``None`` for ``N < 2``), for :func:`knn_within`.
     """
     B, N, _ = kpts0.shape
     shared = torch.zeros(B, N, dtype=torch.long, device=kpts0.device)
     if N < 2:
         return (shared, None) if return_neighbours else shared
-    both = knn_indices(torch.cat([kpts0, kpts1], 0).double(), mask.repeat(2, 1), k, queries=mask.repeat(2, 1))  # one call
+    queries = mask if queries is None else queries & mask
+    both = knn_indices(torch.cat([kpts0, kpts1], 0).double(), mask.repeat(2, 1), k, queries=queries.repeat(2, 1))  # one call
     n0, n1 = both[:B], both[B:]
-    qb, qi = torch.nonzero(mask, as_tuple=True)
+    qb, qi = torch.nonzero(queries, as_tuple=True)
     a, b = _take(n0, qb, qi), _take(n1, qb, qi)  # (Q, k)
     valid0 = _take(mask, qb, a)
     # a row's neighbours are distinct, so membership of a's valid entries in b counts the shared

@@ -619,6 +619,51 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
     return keep, local_r2
 
 
+#: matches per pair (evenly spaced) whose seed counts first decide whether a pair needs its seeds
+#: at all (:func:`_seeds_where_needed`); a pair of at most this many matches is counted whole
+_SEED_SAMPLE = 256
+#: sampled seeds that a pair needs before its sample may settle that its seeds are covered
+_SEED_SAMPLE_MIN = 32
+#: standard errors of the sampled cover above ``seed_cover`` that settle it
+_SEED_SAMPLE_Z = 2.0
+
+
+def _seeds_where_needed(conf, kpts0, kpts1, mask, explained) -> torch.Tensor:
+    """The seeds ``(B, N)`` of the pairs that may need their seeded fits, and ``mask`` for the
+    pairs that certainly do not (the seeds decide nothing else where no 2D local check reads the
+    consensus's neighbour lists).
+
+    The seeded fits run only where the all-matches model explains less than ``seed_cover`` of
+    the seeds (``explained``, step 1 of :func:`_run_epipolar_local`). The seed counts of an
+    evenly spaced sample of ``_SEED_SAMPLE`` matches a pair (their neighbours searched among all
+    matches) estimate that share: a pair whose sampled share lies ``_SEED_SAMPLE_Z`` binomial
+    standard errors above ``seed_cover`` (with at least ``_SEED_SAMPLE_MIN`` sampled seeds) is
+    settled; the other matches of the other pairs are counted next, so that their seeds, cover
+    and seeded fits are exactly those of a full count (a count does not depend on which other
+    matches are counted; a sample that is the whole pair is the full count). The second search
+    also asks one match of every settled pair, whose count it ignores: both searches run the
+    same way whatever the data (a fixed number of host reads). Most pairs are settled by the
+    sample: the consensus, a kNN search of every match in both images, then costs a fifth to a
+    tenth (1k / 20k matches)."""
+    from .consistency import neighbour_consensus
+
+    k, shared_min = conf["consensus_k"], conf["seed_shared"]
+    sample = _evenly_spaced(mask, _SEED_SAMPLE)
+    shared = neighbour_consensus(kpts0, kpts1, mask, k=k, queries=sample)
+    seeds = sample & (shared >= shared_min)
+    whole = (sample == mask).all(-1)
+    m = seeds.sum(-1).to(torch.float64)
+    share = (explained & seeds).sum(-1).to(torch.float64) / m.clamp_min(1)
+    p = min(max(float(conf["seed_cover"]), 0.0), 1.0)
+    settled = ~whole & (m >= _SEED_SAMPLE_MIN) & (share >= p + _SEED_SAMPLE_Z * torch.sqrt(p * (1.0 - p) / m.clamp_min(1)))
+    counted = ~whole & ~settled
+    first = mask & (mask.long().cumsum(-1) == 1)
+    rest = torch.where(counted[:, None], mask & ~sample, first)
+    shared = torch.where(sample, shared, neighbour_consensus(kpts0, kpts1, mask, k=k, queries=rest))
+    seeds = torch.where(counted[:, None], mask & (shared >= shared_min), seeds)
+    return torch.where(settled[:, None], mask, seeds)  # settled: no seeded fits (seeds == mask)
+
+
 def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1, point_depth0, point_depth1, t_start) -> FilterResult:
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
@@ -633,7 +678,10 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
        seeded search samples and scores the seeds only, so where that model explains nearly
        all of them it would find it again (measured with the seeded fits forced everywhere:
        the seeded model never won above a cover of 0.86 at ``f_threshold``, 0.87 at twice it,
-       on the project's datasets and hard scenes). Such pairs skip the
+       on the project's datasets and hard scenes). With depth (and with
+       ``local_without_depth=False`` in 2D) the seeds decide nothing else, so their count runs
+       first on a sample of each pair and goes on to every match only where the sample cannot
+       settle the cover (:func:`_seeds_where_needed`: the same seeds where they are used). Such pairs skip the
        seeded homography too: the six goal datasets keep their masks bit for bit; on pycolmap's
        generated scenes (no dominant plane, where the seeded homography often won) verification
        keeps 0.02-0.03 % more matches, precision 0.0002-0.0003 lower, recall unchanged. Seeds rescue pairs
@@ -715,9 +763,6 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
                   chunk_budget=conf["chunk_budget"])
 
     # 1. seeds, and the global models fitted on all matches and on the seeds
-    shared, consensus_nn = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"], return_neighbours=True)
-    seeds = mask & (shared >= conf["seed_shared"])
-    seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
     sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
     f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"],
@@ -730,6 +775,12 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     ok_all = mask & epi_all.success[:, None]
     gate_all, _ = noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
     explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)  # the fit's own inliers: at low noise exactly as before
+    if with_depth or not conf["local_without_depth"]:  # no 2D local check to read the consensus's neighbour lists
+        seeds, consensus_nn = _seeds_where_needed(conf, kpts0, kpts1, mask, explained), None
+    else:
+        shared, consensus_nn = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"], return_neighbours=True)
+        seeds = mask & (shared >= conf["seed_shared"])
+    seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
     cover = (explained & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
     reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
     fitted2 = torch.cat([torch.arange(B, device=mask.device), B + torch.nonzero(reseed).flatten()])  # (B + m,), one host read

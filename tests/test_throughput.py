@@ -522,8 +522,10 @@ def test_plane_share_bounds_the_homography_search_where_no_plane_dominates(monke
 def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
     """Step 4's plain affine fits (is depth sharp?) run on at most ``_GAIN_SAMPLE`` candidates a
     problem, spread over its candidates, whose local fits come first (a second call fits the
-    others); on a pair with exact depth the sample reaches the verdict of every candidate: the
-    same masks and weights as with no bound."""
+    others from image 0, a third from image 1 only where image 0's disagrees); on a pair with
+    exact depth the sample reaches the verdict of every candidate: the same masks as with no
+    bound, and the same weights but where image 0 agrees outside the sample (its local ratio
+    alone, not the smaller of the two: a lower score, still above 0.5)."""
     import depthguided_torch.core.filter as filt
     from depthguided_torch.core import consistency
 
@@ -539,21 +541,26 @@ def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
 
     monkeypatch.setattr(consistency, "local_affine_residuals", spy)
     bounded = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
-    (sampled, compared), (others, none) = seen
-    assert none is None and torch.equal(sampled, compared)  # the sample's fits compare the two models, the others' do not
-    assert (sampled + others > filt._GAIN_SAMPLE).all()  # both views have more candidates than the sample
+    (sampled, compared), (others0, none0), (others1, none1) = seen
+    assert none0 is None and none1 is None and torch.equal(sampled, compared)  # the sample's fits compare the two models, the others' do not
+    assert (others0[1] == 0) and (others1[0] == 0)  # the second call fits image 0's view only, the third image 1's
+    assert (sampled[0] + others0[0] > filt._GAIN_SAMPLE) and 0 < others1[1] < others0[0] / 4  # image 1 where image 0 disagrees
     assert (compared <= filt._GAIN_SAMPLE).all() and (2 * compared > filt._GAIN_SAMPLE).all()  # every ceil(n / 256)-th
     monkeypatch.setattr(filt, "_GAIN_SAMPLE", 10**9)
     every = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
-    assert torch.equal(seen[2][1], seen[2][0]) and (seen[3][0] == 0).all()  # no bound: every candidate in the first call
-    assert torch.equal(bounded.inliers, every.inliers) and torch.equal(bounded.weights, every.weights)
+    assert torch.equal(seen[3][1], seen[3][0]) and (seen[4][0] == 0).all() and (seen[5][0] == 0).all()  # no bound: all in the first call
+    assert torch.equal(bounded.inliers, every.inliers)
+    same = bounded.weights == every.weights
+    assert same.float().mean() > 0.3 and (bounded.weights <= every.weights + 1e-12).all()
+    assert torch.equal(bounded.weights > 0.5, every.weights > 0.5)
 
 
 def test_abstaining_pairs_fit_no_local_model_beyond_the_sample(monkeypatch):
     """Step 5 reads the pair's coherence on the sample: in a pair whose matches do not share one
     local motion (points in a volume, no depth) the local check abstains, so no candidate beyond
     the sample is fitted, and every candidate of the gate is kept; a coherent pair in the same
-    batch is fitted in full, with the masks it gets alone."""
+    batch is fitted in full (from image 1 where image 0's fit disagrees), with the masks it gets
+    alone."""
     from scenes import volume_scene
 
     from depthguided_torch.core import consistency
@@ -575,9 +582,10 @@ def test_abstaining_pairs_fit_no_local_model_beyond_the_sample(monkeypatch):
     monkeypatch.setattr(consistency, "local_affine_residuals", spy)
     kw = {"strategy": "epipolar_local", "method": "magsac++", "seed": 0}
     both = dg.depth_guided_filter(k0, k1, mask=mask, **kw)
-    rest = seen[1]  # (2B,): image 0's view of each pair, then image 1's
-    assert rest[0] == 0 and rest[2] == 0  # the volume pair abstains: nothing beyond its sample
-    assert rest[1] > 0 and rest[3] > 0  # the stereo pair is judged in full
+    rest0, rest1 = seen[1], seen[2]  # (2B,) each: image 0's view of each pair, then image 1's
+    assert rest0[0] == rest0[2] == rest1[0] == rest1[2] == 0  # the volume pair abstains: nothing beyond its sample
+    assert rest0[1] > 0 and rest0[3] == 0  # the stereo pair is judged in full from image 0 ...
+    assert rest1[1] == 0 and rest1[3] < rest0[1]  # ... and from image 1 where image 0 disagrees
     alone = dg.depth_guided_filter(stereo["kpts0"], stereo["kpts1"], **kw)
     assert torch.equal(both.inliers[1, : stereo["kpts0"].shape[0]], alone.inliers)
 

@@ -104,7 +104,9 @@ class FilterResult:
             error to tolerance (0.5 at the tolerance): the gate's ``r`` is the smaller of the
             Sampson distance over the pair's gate (``f_threshold`` or wider, see ``noise_sigmas``) and the global homography's transfer error over
             ``threshold``, the local ``r`` the smaller over the two views of the error to the
-            neighbours' prediction over its limit; 0 on padding and where no local check ran (matches outside the epipolar gate).
+            neighbours' prediction over its limit (image 0's alone where it agrees, outside the
+            pair's sample of ``_GAIN_SAMPLE`` candidates: image 1's is fitted only where image
+            0's disagrees); 0 on padding and where no local check ran (matches outside the epipolar gate).
             ``weights > 0.5`` agrees with ``inliers`` except within a few per cent of a tolerance.
         inliers0, inliers1: bool, inlier of its cluster's model in image 0's / image 1's clustering.
         depth_used: whether depth guided the clustering.
@@ -591,22 +593,31 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
     # candidates' local fits are needed only in coherent pairs
     best_err = torch.minimum(*[torch.where(r.enough, r.err, torch.full_like(r.err, float("inf"))) for r in first])
     coherent = ~(median_over(best_err, sample)[:, None] > conf["coherence_ratio"] * tol)  # (B, 1); no candidates: coherent
-    rest = fit_local(cand2 & ~sample2 & coherent.repeat(2, 1), False)
-    local = [_merge_local(a, b, sample) for a, b in zip(first, rest)]
     # 4. is depth sharp? Exact depth of a scene with parallax cuts the local prediction error;
     # blunt depth (monocular noise, blurred edges) or a scene without parallax does not. Where it
     # is blunt, a match is rejected only when it also misses by extrapolation_ratio of its
-    # neighbourhood radius: isolated true matches survive, decisive outliers do not.
+    # neighbourhood radius: isolated true matches survive, decisive outliers do not (read on the
+    # sample, whose fits are the first call's)
     slack = torch.zeros(B, 1, dtype=torch.float64, device=mask.device)
     if with_depth:
         gain = torch.stack([median_over(r.plain_err, sample) / median_over(r.err, sample).clamp_min(1e-9)
-                            for r in local]).mean(0)  # plain affine maps on the same neighbourhoods
+                            for r in first]).mean(0)  # plain affine maps on the same neighbourhoods
         blunt = ~(gain >= conf["parallax_gain"])  # a pair without candidates counts as blunt
         slack = conf["extrapolation_ratio"] * blunt.to(torch.float64)[:, None]
+
+    def limit_of(r):
+        return torch.maximum(torch.maximum(3.0 * r.spread, tol), slack.clamp_min(conf["radius_tolerance"]) * r.radius)
+
+    # the other candidates of coherent pairs: a candidate passes if either view agrees, so view 1
+    # is fitted only where view 0 disagrees (the same verdicts as fitting both everywhere)
+    todo, none = candidates & ~sample & coherent, torch.zeros_like(candidates)
+    view0 = _merge_local(first[0], fit_local(torch.cat([todo, none]), False)[0], sample)
+    disagrees = todo & ~(view0.enough & (view0.err < limit_of(view0)))
+    view1 = _merge_local(first[1], fit_local(torch.cat([none, disagrees]), False)[1], sample)
     consistent = torch.zeros_like(mask)
     local_r2 = torch.full(mask.shape, float("inf"), dtype=torch.float64, device=mask.device)
-    for r in local:
-        limit = torch.maximum(torch.maximum(3.0 * r.spread, tol), slack.clamp_min(conf["radius_tolerance"]) * r.radius)
+    for r in (view0, view1):
+        limit = limit_of(r)
         consistent = consistent | (r.enough & (r.err < limit))
         ratio2 = r.err_sq / limit.square().clamp_min(1e-300)
         local_r2 = torch.minimum(local_r2, torch.where(r.enough, ratio2, torch.full_like(ratio2, float("inf"))))

@@ -76,7 +76,7 @@ default_conf = {
     "seed_shared": 2,  # shared neighbours that make a seed
     "seed_cover": 0.9,  # the seeded global fits run only for pairs whose all-matches fundamental matrix explains less than this share of the seeds within the pair's noise-adaptive gate (see noise_sigmas; the seeded search samples and scores the seeds only: it would find that model again); above 1: every pair
     "noise_sigmas": None,  # the epipolar gate widens to this many times the pair's keypoint noise, estimated from its Sampson distances; None = 4 with depth, 3 without (the gate alone decides more there); 0: fixed f_threshold
-    "search_noise_bound": False,  # the fundamental matrix's search stops by its first model's inliers within the pair's noise-adaptive gate (noise_sigmas) instead of within f_threshold, which noisy keypoints undercount (core.epipolar.fit_fundamentals' bound_sigmas; models are still scored at f_threshold): fewer hypotheses where keypoints are noisy (verify at 1.2 px 0.79x the time) at a small cost in recall at 1.5 px of noise and more (about 1 point at 2-3 px); verify turns it on
+    "search_noise_bound": False,  # the fundamental matrix's search stops by its first model's inliers within the pair's noise-adaptive gate (noise_sigmas) instead of within f_threshold, which noisy keypoints undercount (core.epipolar.fit_fundamentals' bound_sigmas; models are still scored at f_threshold), and the global homography's plane_share counts F's inliers within that gate too: fewer hypotheses where keypoints are noisy (verify at 1.2 px 0.79x the time, with depth 0.90x more for the homography) at a small cost in recall at 1.5 px of noise and more (about 1 point at 2-3 px); verify turns it on
     "radius_tolerance": 0.05,  # the local tolerance is at least this share of the neighbourhood's radius: a first-order local model errs more the farther its neighbours (sparse matches)
     "plane_iters": None,  # hypotheses at most of the global homography; None = max_iters. 1000 halves its search where no plane dominates (it runs all max_iters there): the 6 goal datasets keep their masks, the hard scenes move within their seed noise (F1 -0.003 / +0.002 on seeds 1000- / 3000-, 3 seeds)
     "plane_share": 0.5,  # the global homography's search stops once a plane explaining this share of the fundamental matrix's inliers would have been found (with confidence); a plane explaining less makes no pair planar (planar_ratio, COLMAP's 0.8 for PLANAR); 0 = search up to plane_iters
@@ -806,7 +806,13 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     # the homography's search needs to find only a plane that explains plane_share of the
     # fundamental matrix's inliers among its rows (COLMAP's min_inlier_ratio, per problem)
     fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
-    plane_floor = conf["plane_share"] * (f_in2 & fit_masks).sum(-1).to(torch.float64) / fit_n
+    # with search_noise_bound F's inliers are counted within the pair's noise-adaptive gate, as
+    # for F's own bound: a fixed gate undercounts them at high keypoint noise and the plane's
+    # search then runs on for a plane explaining a share of too few
+    f_in_floor = f_in2
+    if conf["search_noise_bound"]:
+        f_in_floor = (f_err2 <= gate_all.repeat(2, 1).square()) & real2 & epi2.success[:, None]
+    plane_floor = conf["plane_share"] * (f_in_floor & fit_masks).sum(-1).to(torch.float64) / fit_n
     glob2 = _two_halves(fit_homographies(k0x2[fitted2], k1x2[fitted2], fit_masks[fitted2], **{**fit_kw, "max_iters": plane_iters},
                                          min_inlier_ratio=plane_floor[fitted2]), fitted2, B)
     h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())

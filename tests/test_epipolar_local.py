@@ -155,9 +155,15 @@ def test_sampled_seed_counts_give_the_full_counts_results(monkeypatch):
     seeds = calls[-1]
     assert torch.equal(seeds[0], mask[0])  # settled: no seeded fits
     assert (seeds[1] != mask[1]).any() and (seeds[2] != mask[2]).any()  # counted: seeds of their own
+    every_pair = dg.depth_guided_filter(k0, k1, mask=mask, point_depth0=depth, point_depth1=depth, strategy="epipolar_local",
+                                        method="magsac++", seed=0, seed_cover=1.5)  # above 1: every pair's seeded fits run
+    assert (calls[-1][0] != mask[0]).any()  # so none is settled
     monkeypatch.setattr(filter_module, "_SEED_SAMPLE", 10**6)  # every pair counted whole
     full = run()
     assert torch.equal(lazy.inliers, full.inliers) and torch.equal(lazy.fundamental, full.fundamental)
+    every_full = dg.depth_guided_filter(k0, k1, mask=mask, point_depth0=depth, point_depth1=depth, strategy="epipolar_local",
+                                        method="magsac++", seed=0, seed_cover=1.5)
+    assert torch.equal(every_pair.inliers, every_full.inliers)
 
 
 def test_parallax_term_predicts_across_a_depth_edge():

@@ -665,8 +665,11 @@ def _seeds_where_needed(conf, kpts0, kpts1, mask, explained) -> torch.Tensor:
     whole = (sample == mask).all(-1)
     m = seeds.sum(-1).to(torch.float64)
     share = (explained & seeds).sum(-1).to(torch.float64) / m.clamp_min(1)
-    p = min(max(float(conf["seed_cover"]), 0.0), 1.0)
-    settled = ~whole & (m >= _SEED_SAMPLE_MIN) & (share >= p + _SEED_SAMPLE_Z * torch.sqrt(p * (1.0 - p) / m.clamp_min(1)))
+    p = float(conf["seed_cover"])
+    if p > 1.0:  # every pair's seeded fits run (seed_cover above 1): none is settled
+        settled = torch.zeros_like(whole)
+    else:
+        settled = ~whole & (m >= _SEED_SAMPLE_MIN) & (share >= p + _SEED_SAMPLE_Z * torch.sqrt(p * (1.0 - p) / m.clamp_min(1)))
     counted = ~whole & ~settled
     first = mask & (mask.long().cumsum(-1) == 1)
     rest = torch.where(counted[:, None], mask & ~sample, first)

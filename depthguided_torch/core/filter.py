@@ -105,7 +105,7 @@ class FilterResult:
             Sampson distance over the pair's gate (``f_threshold`` or wider, see ``noise_sigmas``) and the global homography's transfer error over
             ``threshold``, the local ``r`` the smaller over the two views of the error to the
             neighbours' prediction over its limit (image 0's alone where it agrees, outside the
-            pair's sample of ``_GAIN_SAMPLE`` candidates: image 1's is fitted only where image
+            pair's sample of at most 256 candidates: image 1's is fitted only where image
             0's disagrees); 0 on padding and where no local check ran (matches outside the epipolar gate).
             ``weights > 0.5`` agrees with ``inliers`` except within a few per cent of a tolerance.
         inliers0, inliers1: bool, inlier of its cluster's model in image 0's / image 1's clustering.
@@ -652,8 +652,8 @@ def _seeds_where_needed(conf, kpts0, kpts1, mask, explained) -> torch.Tensor:
     settled; the other matches of the other pairs are counted next, so that their seeds, cover
     and seeded fits are exactly those of a full count (a count does not depend on which other
     matches are counted; a sample that is the whole pair is the full count). The second search
-    also asks one match of every settled pair, whose count it ignores: both searches run the
-    same way whatever the data (a fixed number of host reads). Most pairs are settled by the
+    also asks one match of every other pair among its first few, and ignores it: both searches
+    run the same way whatever the data (a fixed number of host reads). Most pairs are settled by the
     sample: the consensus, a kNN search of every match in both images, then costs a fifth to a
     tenth (1k / 20k matches)."""
     from .consistency import neighbour_consensus
@@ -671,9 +671,12 @@ def _seeds_where_needed(conf, kpts0, kpts1, mask, explained) -> torch.Tensor:
     else:
         settled = ~whole & (m >= _SEED_SAMPLE_MIN) & (share >= p + _SEED_SAMPLE_Z * torch.sqrt(p * (1.0 - p) / m.clamp_min(1)))
     counted = ~whole & ~settled
-    first = mask & (mask.long().cumsum(-1) == 1)
-    rest = torch.where(counted[:, None], mask & ~sample, first)
-    shared = torch.where(sample, shared, neighbour_consensus(kpts0, kpts1, mask, k=k, queries=rest))
+    # the other pairs take part with their first match asking among their first 2k + 2 (a tree
+    # of a few points: the search's cost is the counted pairs'; its path does not change)
+    rank = mask.long().cumsum(-1)
+    rest = torch.where(counted[:, None], mask & ~sample, mask & (rank == 1))
+    among = torch.where(counted[:, None], mask, mask & (rank <= 2 * k + 2))
+    shared = torch.where(sample, shared, neighbour_consensus(kpts0, kpts1, among, k=k, queries=rest))
     seeds = torch.where(counted[:, None], mask & (shared >= shared_min), seeds)
     return torch.where(settled[:, None], mask, seeds)  # settled: no seeded fits (seeds == mask)
 

@@ -577,9 +577,17 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
     sample = _evenly_spaced(candidates, _GAIN_SAMPLE)
     sample2 = sample.repeat(2, 1)
     # without depth both views search the images' own coordinates, as the consensus did over
-    # all matches: the candidates' neighbours are read from its lists where they hold enough;
-    # with depth one search in pseudo-3D serves both calls below
-    local_nn = knn_indices(cat(2), cand2, k, queries=cand2) if with_depth else knn_within(cat(2), cand2, k, consensus_nn)
+    # all matches: the candidates' neighbours are read from its lists where they hold enough.
+    # With depth the pseudo-3D search runs per view: image 0's for every candidate, image 1's
+    # for the sample here and below for the candidates image 0's fit rejects (each also asks
+    # one candidate of every pair, so that the searches run the same way whatever the data)
+    one = candidates & (candidates.long().cumsum(-1) == 1)
+    if with_depth:
+        feats = cat(2)
+        local_nn = torch.cat([knn_indices(feats[:B], candidates, k, queries=candidates),
+                              knn_indices(feats[B:], candidates, k, queries=sample | one)], 0)
+    else:
+        local_nn = knn_within(cat(2), cand2, k, consensus_nn)
 
     def fit_local(queries, compare_plain):
         return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=queries,
@@ -613,6 +621,9 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
     todo, none = candidates & ~sample & coherent, torch.zeros_like(candidates)
     view0 = _merge_local(first[0], fit_local(torch.cat([todo, none]), False)[0], sample)
     disagrees = todo & ~(view0.enough & (view0.err < limit_of(view0)))
+    if with_depth:  # (fit_local reads local_nn when called)
+        nn1 = knn_indices(feats[B:], candidates, k, queries=disagrees | one)
+        local_nn = torch.cat([local_nn[:B], torch.where(disagrees[..., None], nn1, local_nn[B:])], 0)
     view1 = _merge_local(first[1], fit_local(torch.cat([none, disagrees]), False)[1], sample)
     consistent = torch.zeros_like(mask)
     local_r2 = torch.full(mask.shape, float("inf"), dtype=torch.float64, device=mask.device)

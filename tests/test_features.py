@@ -606,7 +606,11 @@ def test_filtered_kornia_matches_round_trip():
 
 def test_round_trip_through_the_filter():
     """LightGlue-style matches of a two-plane scene with outliers: the filter's verdict in matches0 form."""
-    from depthguided_torch import depth_guided_filter, filtered_lightglue_matches, matches_from_lightglue
+    from depthguided_torch import (
+        depth_guided_filter,
+        filtered_lightglue_matches,
+        matches_from_lightglue,
+    )
 
     g = torch.Generator().manual_seed(0)
     n_true, n_false = 300, 100

@@ -552,6 +552,15 @@ def _merge_local(first, rest, sample: torch.Tensor):
     return type(first)(**merged, plain_err=plain)
 
 
+def epipolar_threshold(conf: dict, with_depth: bool) -> float:
+    """The epipolar gate's threshold of ``epipolar_local`` in px before noise widens it:
+    ``f_threshold``, or by default half of ``threshold`` with depth (the depth-guided local check
+    is sharp) and two thirds of it without. ``conf``: a complete filter configuration."""
+    if conf["f_threshold"] is not None:
+        return conf["f_threshold"]
+    return (0.5 if with_depth else 2.0 / 3.0) * conf["threshold"]
+
+
 def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B):
     """Steps 3-5 of :func:`_run_epipolar_local`: which candidates agree with their neighbours'
     local motion (``keep``, ``(B, N)``) and each one's squared ratio of error to limit (0 where
@@ -785,7 +794,7 @@ def _run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, depth0, depth1
     with_depth = d0 is not None
     # with depth the parallax-aware local check is sharp: a tight gate and tolerance; without
     # depth the local model is a plain affine map and needs more room
-    f_thr = conf["f_threshold"] if conf["f_threshold"] is not None else (0.5 if with_depth else 2.0 / 3.0) * thr
+    f_thr = epipolar_threshold(conf, with_depth)
     tol = conf["local_tolerance"] if conf["local_tolerance"] is not None else (4.0 / 3.0 if with_depth else 8.0 / 3.0) * thr
     fit_kw = dict(method=conf["method"], threshold=thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"],
                   chunk_budget=conf["chunk_budget"])

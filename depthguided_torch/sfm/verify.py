@@ -117,7 +117,12 @@ import numpy as np
 import torch
 
 from ..core.check import describe
-from ..core.filter import STRATEGIES, depth_guided_filter
+from ..core.filter import (
+    STRATEGIES,
+    default_conf,
+    depth_guided_filter,
+    epipolar_threshold,
+)
 from .errors import BadMatchesError, SfmInputError
 from .essential import fit_essential, search_essentials
 
@@ -490,7 +495,7 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, mi
         return kept, E, F, f_in, n_e
     at = ci[local]
     Ka, Kb = K0[local], K1[local]
-    gate = conf.get("f_threshold") or (0.5 if with_depth else 2.0 / 3.0) * conf["threshold"]  # the filter's default gate
+    gate = epipolar_threshold({**default_conf, **conf}, with_depth)  # the filter's gate
     found, inl, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=_resolve_seed(conf["seed"]))
     to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
     own = ((sampson_distance_sq(to_F(E[at]), x0[at], x1[at]) <= gate * gate) & kept[at]).sum(-1)

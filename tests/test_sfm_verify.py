@@ -330,6 +330,11 @@ def test_batches_hold_at_most_batch_size_pairs_and_batch_matches_matches():
     assert len(_batches(list(range(100)), [50] * 100, 256, 20000)) == 1
     assert [len(b) for b in _batches(list(range(100)), [50] * 100, 256, 20000, workers=2)] == [25] * 4
     assert [len(b) for b in _batches(list(range(40)), [1300] * 40, 256, 20000)] == [15, 15, 10]
+    # the default budget: pairs of 1,304 matches (pycolmap's 24-image scenes) go 46 to a batch,
+    # and a 2-worker pool's 276 pairs make 6 even batches (3 a worker)
+    from depthguided_torch.sfm.options import VerifyOptions
+    default = VerifyOptions().batch_matches
+    assert [len(b) for b in _batches(list(range(276)), [1304] * 276, 256, default, workers=2)] == [46] * 6
     with pytest.raises(ValueError, match="batch_matches"):
         _batches(items, counts, 3, 0)
 

@@ -19,7 +19,7 @@ def add_sfm_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth-family", default="auto", help="depth-anything-v2, midas, depth-pro or auto")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--batch-size", type=int, default=256, help="pairs per batch at most")
-    p.add_argument("--batch-matches", type=int, default=20000,
+    p.add_argument("--batch-matches", type=int, default=60000,
                    help="putative matches per batch at most (a pair with more is a batch of its own)")
     p.add_argument("--processes", default="auto",
                    help="CPU processes verifying batches side by side (default auto: one per torch thread when verifying "

@@ -217,7 +217,7 @@ class HlocPlan:
     batches: list[list[tuple[str, str, str]]]
 
 
-def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = 256, batch_matches: int = 20000,
+def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = 256, batch_matches: int = 60000,
               workers: int = 1, depth_dir=None) -> HlocPlan:
     """Plan a run in hloc mode (:func:`verify_hloc` and its Ray form), checking everything first.
 
@@ -293,7 +293,7 @@ def verify_colmap_database(database, *, pairs=None, **options) -> VerifySummary:
             (width, height)) -> (N,)`` depth per keypoint), ``depth_family``; the filter's
             ``strategy`` (``"epipolar_local"``), ``method`` (``"magsac++"``), ``threshold`` (3 px),
             ``seed`` (0), ``filter_conf``; ``device`` (None: CUDA when available); ``batch_size``
-            (256 pairs a batch at most) and ``batch_matches`` (20,000 putative matches a batch at
+            (256 pairs a batch at most) and ``batch_matches`` (60,000 putative matches a batch at
             most, see :func:`_batches`); ``processes`` (None: one per torch thread on the CPU where workers fork,
             else 1; 1: in this process; more: a pool of CPU processes verifying batches side by
             side; bit-identical results either way, see :mod:`.processes`);

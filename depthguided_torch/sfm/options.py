@@ -49,7 +49,7 @@ class VerifyOptions:
     filter_conf: dict | None = None  # further filter options (depthguided_torch.default_conf; not strategy, method, threshold, seed)
     device: Any = None  # where the filter runs: None = CUDA when available, else the CPU (the CPU with processes > 1)
     batch_size: int = 256  # pairs per batch at most
-    batch_matches: int = 20000  # putative matches per batch at most (a pair with more is a batch of its own): about 16 pairs of 1,300 matches, 100-250 small ones
+    batch_matches: int = 60000  # putative matches per batch at most (a pair with more is a batch of its own): about 46 pairs of 1,300 matches, at most batch_size small ones; on the CPU lowered so that the default pool gets two batches per worker (see .drivers._batches)
     processes: int | None = None  # CPU processes verifying batches side by side: None = one per torch thread where the run is on the CPU and workers fork (Linux), else 1; > 1: a local pool, the CPU only (see .processes)
     min_num_inliers: int = 15  # fewer kept matches make a pair DEGENERATE (COLMAP's default)
     calibrated_search: bool = True  # with intrinsics: where E explains fewer than 95 % of F's kept inliers, E searched among all the pair's matches, its inliers kept where it explains more (see .verify)

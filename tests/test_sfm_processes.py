@@ -191,5 +191,8 @@ def test_the_batching_benchmark_runs_and_writes_its_table(tmp_path, capsys):
     got = json.loads(out.read_text())
     (row,) = got["rows"]
     assert row["pairs"] == 6 and row["matches_per_pair"] > 0
-    assert len(row["median_s"]) == 5 and all(v > 0 for v in row["median_s"].values())
+    # pycolmap, 16 pairs a batch in 1 and 2 processes, and each budget (60,000 and 20,000) in one
+    # process and in the default pool
+    assert len(row["median_s"]) == 7 and all(v > 0 for v in row["median_s"].values())
+    assert sum(label.startswith("budget 60000") for label in row["median_s"]) == 2
     assert "matches a pair" in capsys.readouterr().out

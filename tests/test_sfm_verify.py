@@ -339,6 +339,24 @@ def test_batches_hold_at_most_batch_size_pairs_and_batch_matches_matches():
         _batches(items, counts, 3, 0)
 
 
+def test_the_command_lines_batch_defaults_are_the_apis():
+    """``--batch-size`` / ``--batch-matches`` default to ``VerifyOptions``' values (and so to
+    ``plan_hloc``'s): the command line imports no sfm module to build its parser."""
+    import argparse
+    import inspect
+
+    from depthguided_torch.cli.verify import add_sfm_options
+    from depthguided_torch.sfm.drivers import plan_hloc
+    from depthguided_torch.sfm.options import VerifyOptions
+
+    p = argparse.ArgumentParser()
+    add_sfm_options(p)
+    ns = p.parse_args([])
+    params = inspect.signature(plan_hloc).parameters
+    assert ns.batch_size == VerifyOptions.batch_size == params["batch_size"].default
+    assert ns.batch_matches == VerifyOptions.batch_matches == params["batch_matches"].default
+
+
 @pytest.mark.slow
 def test_a_plane_dominated_pair_keeps_its_matches_off_the_plane():
     """Rendered urban pair 2: 98.5 % of its true matches lie on the ground plane. The filter's 2D

@@ -217,7 +217,8 @@ class HlocPlan:
     batches: list[list[tuple[str, str, str]]]
 
 
-def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = 256, batch_matches: int = 60000,
+def plan_hloc(features, matches, pairs, out, *, overwrite: bool = False, batch_size: int = VerifyOptions.batch_size,
+              batch_matches: int = VerifyOptions.batch_matches,
               workers: int = 1, depth_dir=None) -> HlocPlan:
     """Plan a run in hloc mode (:func:`verify_hloc` and its Ray form), checking everything first.
 

@@ -16,12 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-onnx = pytest.importorskip("onnx")
-ort = pytest.importorskip("onnxruntime")
-
-from depthguided_torch.core.check import InvalidInputError  # noqa: E402
-from depthguided_torch.depth import sources as ds  # noqa: E402
-from depthguided_torch.depth.sources import (  # noqa: E402
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.depth import sources as ds
+from depthguided_torch.depth.sources import (
     DepthModelError,
     DepthModelNotFoundError,
     OnnxDepth,
@@ -29,6 +26,9 @@ from depthguided_torch.depth.sources import (  # noqa: E402
     build_depth_estimator,
     detect_depth_family,
 )
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)

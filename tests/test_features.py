@@ -8,11 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-kornia = pytest.importorskip("kornia")
-skimage_data = pytest.importorskip("skimage.data")
-
-from depthguided_torch.core.check import InvalidInputError  # noqa: E402
-from depthguided_torch.matching.features import (  # noqa: E402
+from depthguided_torch.core.check import InvalidInputError
+from depthguided_torch.matching.features import (
     FEATURE_TYPES,
     ExtractMatchResult,
     Features,
@@ -23,6 +20,9 @@ from depthguided_torch.matching.features import (  # noqa: E402
     matches_from_kornia,
     matches_from_lightglue,
 )
+
+kornia = pytest.importorskip("kornia")
+skimage_data = pytest.importorskip("skimage.data")
 
 KF = kornia.feature
 

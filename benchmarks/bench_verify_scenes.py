@@ -24,6 +24,17 @@ the true matches, mean per-pair F1 (0 for a pair with nothing kept), pose AUC@5/
 inlier matches through the harness's one essential-matrix estimator (``evaluation.pose``;
 a DEGENERATE pair has no pose), the configurations written, and the verification's wall time.
 
+The same figures again on the pairs that support can decide (a second table, ``decidable`` in the
+JSON): a pair is left out at ratio ``r`` (``--decidable-ratios``, default 1.0 and 0.9) where
+another rigid motion among its false matches explains at least ``r`` times the matches the true
+motion explains (:func:`~depthguided_torch.evaluation.ambiguity.rigid_alternative`, 1.5 px,
+three RANSAC seeds, as ``benchmarks/hard_ambiguity.py``). At 1.0 these are the pairs that
+``hard_ambiguity.py`` calls ambiguous; 0.9 leaves out near ties as well, where the alternative's
+support, itself the best of three RANSAC runs, and the true motion's differ by less than a tenth.
+On such pairs every verifier that keeps the best-supported motion, or a mixture of two, is
+right or wrong by luck. The JSON also holds every pair's counts (true positives, kept, true
+matches, pose error) for each verifier and run.
+
     python benchmarks/bench_verify_scenes.py [--datasets synthetic:20 synthetic-hard:20@1000 ...]
 """
 
@@ -49,6 +60,7 @@ for path in (ROOT, ROOT / "benchmarks"):
 from bench_verify import write_result
 
 import depthguided_torch as dg
+from depthguided_torch.evaluation.ambiguity import rigid_alternative
 from depthguided_torch.evaluation.datasets import load_dataset
 from depthguided_torch.evaluation.depth_errors import with_depth_error
 from depthguided_torch.evaluation.pose import kept_pose_error, pair_pose, pose_auc
@@ -105,24 +117,69 @@ def kept_masks(path: str, pairs, ids: dict) -> tuple[dict, collections.Counter]:
     return masks, configs
 
 
-def scores(pairs, masks: dict) -> dict:
-    tp = kept = true = 0
-    f1s, errors = [], []
+def pair_counts(pairs, masks: dict) -> dict:
+    """``{pair name: {"tp", "kept", "true", "pose_error"}}`` of the inlier matches ``masks``
+    (pose error in degrees through the harness's estimator; inf where it finds no pose)."""
+    out = {}
     for pair in pairs:
         keep, truth = masks[pair.name], np.asarray(pair.truth, bool)
-        t = int((keep & truth).sum())
-        tp, kept, true = tp + t, kept + int(keep.sum()), true + int(truth.sum())
-        p = t / keep.sum() if keep.sum() else 0.0
-        r = t / truth.sum() if truth.sum() else 0.0
-        f1s.append(2 * p * r / (p + r) if p + r else 0.0)
-        errors.append(kept_pose_error(pair, keep)["error"])
-    auc = pose_auc(errors)
+        out[pair.name] = {"tp": int((keep & truth).sum()), "kept": int(keep.sum()), "true": int(truth.sum()),
+                          "pose_error": float(kept_pose_error(pair, keep)["error"])}
+    return out
+
+
+def scores(counts: dict, names=None) -> dict:
+    """Micro precision / recall, mean per-pair F1 and pose AUC of the pairs ``names`` (None:
+    all) of :func:`pair_counts`' result."""
+    rows = [counts[n] for n in (counts if names is None else names)]
+    tp, kept, true = (sum(r[k] for r in rows) for k in ("tp", "kept", "true"))
+    f1s = []
+    for r in rows:
+        p = r["tp"] / r["kept"] if r["kept"] else 0.0
+        q = r["tp"] / r["true"] if r["true"] else 0.0
+        f1s.append(2 * p * q / (p + q) if p + q else 0.0)
+    auc = pose_auc([r["pose_error"] for r in rows])
     return {"precision": tp / kept if kept else float("nan"), "recall": tp / true if true else float("nan"),
             "f1_mean": float(np.mean(f1s)), "auc5": 100 * auc[0], "auc10": 100 * auc[1], "auc20": 100 * auc[2],
             "kept": kept, "true": true}
 
 
-def run_dataset(spec: str, work: str, processes: int, colmap_runs: int) -> dict:
+def mean_row(runs: list) -> dict:
+    """The mean of the runs' figures (the configurations of the first run)."""
+    r = {k: float(np.mean([x[k] for x in runs])) for k in runs[0] if k not in ("configs", "pairs")}
+    if "configs" in runs[0]:
+        r["configs"] = runs[0]["configs"]
+    if len(runs) > 1:
+        r.update(runs=len(runs), f1_runs=[x["f1_mean"] for x in runs], auc10_runs=[x["auc10"] for x in runs],
+                 recall_runs=[x["recall"] for x in runs], precision_runs=[x["precision"] for x in runs])
+    return r
+
+
+def relative_to_colmap(rows: dict) -> None:
+    ref = rows[COLMAP]
+    for r in rows.values():
+        r["precision_minus_colmap"] = r["precision"] - ref["precision"]
+        r["recall_minus_colmap_points"] = 100 * (r["recall"] - ref["recall"])
+        r["auc10_minus_colmap"] = r["auc10"] - ref["auc10"]
+
+
+def decidable(pairs, per_run: dict, ratios) -> dict:
+    """The figures of every verifier on the pairs that support can decide at each ratio (see
+    the module doc): ``{ratio: {"pairs", "left_out", "rows"}}``, with the pairs' supports."""
+    support = {p.name: rigid_alternative(p) for p in pairs}
+    out = {}
+    for ratio in ratios:
+        names = [p.name for p in pairs if support[p.name]["alternative_support"] < ratio * support[p.name]["true_support"]]
+        entry = {"pairs": len(names), "left_out": sorted(set(support) - set(names)), "rows": {}}
+        if names:
+            entry["rows"] = {label: mean_row([scores(c, names) for c in runs]) for label, runs in per_run.items()}
+            relative_to_colmap(entry["rows"])
+        out[f"{ratio:g}"] = entry
+    return {"support": {n: {k: support[n][k] for k in ("true_support", "alternative_support")} for n in support},
+            "ratios": out}
+
+
+def run_dataset(spec: str, work: str, processes: int, colmap_runs: int, ratios=(1.0, 0.9)) -> dict:
     import pycolmap
 
     pairs = load_dataset(spec)
@@ -138,9 +195,9 @@ def run_dataset(spec: str, work: str, processes: int, colmap_runs: int) -> dict:
     pairs_txt = os.path.join(work, "pairs.txt")
     with open(pairs_txt, "w") as f:
         f.writelines(f"{p.name}/0 {p.name}/1\n" for p in pairs)
-    rows = {}
+    rows, per_run = {}, {}
     for label in [COLMAP, *OURS, *COLMAP_RULES]:
-        runs = []
+        runs, counts = [], []
         for run in range(colmap_runs if label == COLMAP else 1):
             path = os.path.join(work, f"{len(rows)}_{run}.db")
             shutil.copy(base, path)
@@ -155,21 +212,23 @@ def run_dataset(spec: str, work: str, processes: int, colmap_runs: int) -> dict:
                                           point_depth=None if maps is None else (lambda name, kpts, wh, maps=maps: maps[name]))
             seconds = time.perf_counter() - t
             masks, configs = kept_masks(path, pairs, ids)
-            runs.append({"verify_s": seconds, **scores(pairs, masks), "configs": dict(configs)})
-        r = {k: float(np.mean([x[k] for x in runs])) for k in runs[0] if k != "configs"}
-        r["configs"] = runs[0]["configs"]
-        if len(runs) > 1:
-            r.update(runs=len(runs), f1_runs=[x["f1_mean"] for x in runs], auc10_runs=[x["auc10"] for x in runs],
-                     recall_runs=[x["recall"] for x in runs], precision_runs=[x["precision"] for x in runs])
-        rows[label] = r
+            counts.append(pair_counts(pairs, masks))
+            runs.append({"verify_s": seconds, **scores(counts[-1]), "configs": dict(configs)})
+        rows[label] = r = mean_row(runs)
+        per_run[label] = counts
         print(f"  {spec}: {label}: P {r['precision']:.4f} R {r['recall']:.4f} F1 {r['f1_mean']:.4f} "
               f"AUC@10 {r['auc10']:.1f}", file=sys.stderr, flush=True)
-    ref = rows[COLMAP]
-    for r in rows.values():
-        r["precision_minus_colmap"] = r["precision"] - ref["precision"]
-        r["recall_minus_colmap_points"] = 100 * (r["recall"] - ref["recall"])
-        r["auc10_minus_colmap"] = r["auc10"] - ref["auc10"]
-    return {"dataset": spec, "pairs": len(pairs), "true_share": ref["true"] / sum(len(p.kpts0) for p in pairs), "rows": rows}
+    relative_to_colmap(rows)
+    return {"dataset": spec, "pairs": len(pairs), "true_share": rows[COLMAP]["true"] / sum(len(p.kpts0) for p in pairs),
+            "rows": rows, "decidable": decidable(pairs, per_run, ratios), "pair_counts": per_run}
+
+
+def _line(where: str, label: str, r: dict, seconds: bool = True) -> str:
+    if "runs" in r:
+        label = f"{label} (mean of {r['runs']} seeds; AUC@10 {min(r['auc10_runs']):.1f}-{max(r['auc10_runs']):.1f})"
+    return (f"| {where} | {label} | {r['precision']:.4f} | {r['recall']:.4f} | {r['precision_minus_colmap']:+.4f} | "
+            f"{r['recall_minus_colmap_points']:+.1f} | {r['f1_mean']:.4f} | {r['auc5']:.1f} | {r['auc10']:.1f} | "
+            f"{r['auc20']:.1f} |" + (f" {r['verify_s']:.1f} |" if seconds else ""))
 
 
 def table(results: list) -> str:
@@ -177,12 +236,18 @@ def table(results: list) -> str:
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for res in results:
         for label, r in res["rows"].items():
-            if "runs" in r:
-                label = f"{label} (mean of {r['runs']} seeds; AUC@10 {min(r['auc10_runs']):.1f}-{max(r['auc10_runs']):.1f})"
-            lines.append(f"| {res['dataset']} ({res['pairs']} pairs, {100 * res['true_share']:.0f} % true) | {label} | "
-                         f"{r['precision']:.4f} | {r['recall']:.4f} | {r['precision_minus_colmap']:+.4f} | "
-                         f"{r['recall_minus_colmap_points']:+.1f} | {r['f1_mean']:.4f} | {r['auc5']:.1f} | {r['auc10']:.1f} | "
-                         f"{r['auc20']:.1f} | {r['verify_s']:.1f} |")
+            lines.append(_line(f"{res['dataset']} ({res['pairs']} pairs, {100 * res['true_share']:.0f} % true)", label, r))
+    return "\n".join(lines)
+
+
+def decidable_table(results: list) -> str:
+    """The figures on the pairs support can decide (see the module doc), per ratio."""
+    lines = ["| dataset | pairs kept (ratio) | verifier | P | R | dP | dR (pts) | F1 (mean) | AUC@5 | AUC@10 | AUC@20 |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for res in results:
+        for ratio, entry in res["decidable"]["ratios"].items():
+            for label, r in entry["rows"].items():
+                lines.append(_line(f"{res['dataset']} | {entry['pairs']} of {res['pairs']} (< {ratio})", label, r, seconds=False))
     return "\n".join(lines)
 
 
@@ -191,8 +256,12 @@ def main(argv=None) -> int:
     p.add_argument("--datasets", nargs="+", default=["synthetic:20", "synthetic-hard:20@1000", "synthetic-hard:20@2000"])
     p.add_argument("--processes", type=int, default=1, help="our verification's processes")
     p.add_argument("--colmap-runs", type=int, default=5, help="pycolmap runs (RANSAC seeds 0 .. N-1); its rows are their means")
+    p.add_argument("--decidable-ratios", default="1.0,0.9",
+                   help="comma-separated: the second table leaves out the pairs where another rigid motion explains "
+                        "at least this share of the true motion's support")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_verify_scenes.json"))
     args = p.parse_args(argv)
+    ratios = [float(r) for r in args.decidable_ratios.split(",") if r.strip()]
     import torch
 
     results = []
@@ -200,8 +269,8 @@ def main(argv=None) -> int:
         for i, spec in enumerate(args.datasets):
             folder = os.path.join(work, str(i))
             os.makedirs(folder)
-            results.append(run_dataset(spec, folder, args.processes, args.colmap_runs))
-    text = table(results)
+            results.append(run_dataset(spec, folder, args.processes, args.colmap_runs, ratios))
+    text = table(results) + "\n\nOn the pairs support can decide:\n\n" + decidable_table(results)
     print(text)
     out = {"command": " ".join(["python", "benchmarks/bench_verify_scenes.py", *(argv if argv is not None else sys.argv[1:])]),
            "processes": args.processes, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),

@@ -2,6 +2,7 @@
 
     python benchmarks/goal.py            # prints Markdown tables, writes results/goal.json
     python benchmarks/goal.py DIR        # the eval_*.json of another folder (writes DIR/goal.json)
+    python benchmarks/goal.py --held-out # the held-out hard sets (results/heldout: benchmarks/run_heldout_evals.py)
 
 Goal: on every dataset the recommended strategy (``el-magsac++``: ``strategy="epipolar_local"``,
 MAGSAC++) reaches an F1 at least that of the best peer *at its best threshold for that dataset*
@@ -21,6 +22,7 @@ threshold and the verdicts are read off the means, not off one seed's luck; the 
 number of seeds and the range of ours over them.
 """
 
+import argparse
 import json
 import math
 import os
@@ -48,6 +50,14 @@ DATASETS = [
     ("eval_synthetic_hard20_1000", "Hard urban UAV (20, seeds 1000-), exact depth"),
     ("eval_synthetic_hard20_2000", "Hard urban UAV (20, seeds 2000-), exact depth"),
     ("eval_synthetic_hard20_2000_monocular", "Hard urban UAV (20, seeds 2000-), --depth-error monocular"),
+]
+#: ``--held-out``: the hard sets drawn after the defaults were fixed (benchmarks/run_heldout_evals.py writes
+#: them into results/heldout)
+HELDOUT = [
+    ("eval_synthetic_hard20_8000", "Hard urban UAV (20, seeds 8000-, held out), exact depth"),
+    ("eval_synthetic_hard20_8000_monocular", "Hard urban UAV (20, seeds 8000-, held out), --depth-error monocular"),
+    ("eval_synthetic_hard20_9000", "Hard urban UAV (20, seeds 9000-, held out), exact depth"),
+    ("eval_synthetic_hard20_9000_monocular", "Hard urban UAV (20, seeds 9000-, held out), --depth-error monocular"),
 ]
 OURS = "el-magsac++"
 OURS_2D = "el-2d-magsac++"  # the same strategy without depth (issue 17's depth goal)
@@ -240,10 +250,12 @@ def decidable_subset(result, ambiguous):
     return {**result, "pairs": [result["pairs"][i] for i in keep], "methods": methods}
 
 
-def main(results=RESULTS):
+def main(results=RESULTS, datasets=None):
+    """The goal tables of the evaluations ``datasets`` (``(file name, label)`` pairs; None:
+    :data:`DATASETS`) in the folder ``results``; writes ``results/goal.json``."""
     rows = {}
     ambiguity = ambiguous_pairs(results)
-    for name, label in DATASETS:
+    for name, label in DATASETS if datasets is None else datasets:
         runs = []
         for path in _seed_files(results, name):
             with open(path) as f:
@@ -324,4 +336,10 @@ def main(results=RESULTS):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else RESULTS)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", nargs="?", default=None,
+                    help="folder of the eval_*.json (goal.json is written there; default results/, with --held-out results/heldout/)")
+    ap.add_argument("--held-out", action="store_true", help="the held-out hard sets (HELDOUT) instead of DATASETS")
+    args = ap.parse_args()
+    folder = args.results or (os.path.join(RESULTS, "heldout") if args.held_out else RESULTS)
+    main(folder, HELDOUT if args.held_out else None)

@@ -12,6 +12,7 @@ order: its spread is what a single-order AUC difference has to exceed to mean an
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -46,8 +47,13 @@ def order_error(pair, kept, order, pose):
 
 
 def main(argv):
-    spec, out_path = argv[0], argv[-1]
-    extra = {"depth_error": "monocular"} if "mono" in argv[1:-1] else {}
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset", help="a dataset spec with poses (synthetic:20, synthetic-hard:20@1000, ...)")
+    ap.add_argument("mono", nargs="?", choices=["mono"], help="with --depth-error monocular")
+    ap.add_argument("out", help="the JSON to write")
+    args = ap.parse_args(argv)
+    spec, out_path = args.dataset, args.out
+    extra = {"depth_error": "monocular"} if args.mono else {}
     pairs = load_dataset(spec, **extra)
     res = evaluate(pairs, METHODS, seed=0, keep_masks=True)
     poses = [pair_pose(p) for p in pairs]

@@ -119,3 +119,33 @@ def test_the_decidable_subset_drops_the_ambiguous_pairs(goal, tmp_path, capsys):
     assert "| Hard urban UAV (20, seeds 1000-), exact depth | 1 of 2 | 0.9000 | P (F) |" in out
     saved = json.loads((tmp_path / "goal.json").read_text())["Hard urban UAV (20, seeds 1000-), exact depth"]
     assert saved["decidable"]["ambiguous"] == ["a"] and saved["decidable"]["pairs_kept"] == 1
+
+
+def test_the_held_out_sets_have_their_own_table(goal, tmp_path, capsys):
+    """``--held-out``: the sets of HELDOUT, read from the folder given, in place of DATASETS."""
+    (tmp_path / "eval_synthetic_hard20_8000.json").write_text(json.dumps(_result([0.97, 0.96])))
+    (tmp_path / "eval_adelaide.json").write_text(json.dumps(_result([0.5, 0.5])))
+    goal.main(str(tmp_path), goal.HELDOUT)
+    out = capsys.readouterr().out
+    assert "| Hard urban UAV (20, seeds 8000-, held out), exact depth | 1 | 0.9650 | P (F) | 1.5 px |" in out
+    assert "AdelaideRMF" not in out  # not a held-out set
+    assert list(json.loads((tmp_path / "goal.json").read_text())) == ["Hard urban UAV (20, seeds 8000-, held out), exact depth"]
+
+
+@pytest.mark.slow
+def test_the_held_out_evaluations_are_written_as_the_command_line_writes_them(tmp_path):
+    """run_heldout_evals.py on two rendered pairs: an evaluation per depth and seed, named as
+    goal.py --held-out reads them, with the command line's config; the pairs' ambiguity verdicts."""
+    run = load_benchmark_script("run_heldout_evals.py", "run_heldout_evals")
+    assert run.result_name("synthetic-hard:20@8000", "monocular", 2) == "eval_synthetic_hard20_8000_monocular_seed2"
+    assert run.main(["--specs", "synthetic-hard:2@8000", "--seeds", "0", "1", "--methods", "el-magsac++,cv2-f-magsac@1.5",
+                     "--results", str(tmp_path)]) == 0
+    names = sorted(f for f in os.listdir(tmp_path) if f.startswith("eval_"))
+    assert names == ["eval_synthetic_hard2_8000.json", "eval_synthetic_hard2_8000_monocular.json",
+                     "eval_synthetic_hard2_8000_monocular_seed1.json", "eval_synthetic_hard2_8000_seed1.json"]
+    mono = json.loads((tmp_path / "eval_synthetic_hard2_8000_monocular_seed1.json").read_text())
+    assert mono["config"]["depth_error"] == "monocular" and mono["config"]["seed"] == 1 and mono["seed"] == 1
+    assert mono["command"].startswith("depthguided eval --dataset synthetic-hard:2@8000 --depth-error monocular --seed 1")
+    assert set(mono["methods"]) == {"el-magsac++", "cv2-f-magsac@1.5"} and len(mono["pairs"]) == 2
+    verdicts = json.loads((tmp_path / "hard_ambiguity.json").read_text())["datasets"]["synthetic-hard:2@8000"]
+    assert set(verdicts) == {"hard_8000", "hard_8001"} and all("ambiguous" in v for v in verdicts.values())

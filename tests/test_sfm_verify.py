@@ -393,7 +393,42 @@ def test_the_rendered_scenes_benchmark_runs_and_writes_its_table(tmp_path, capsy
     for row in res["rows"].values():
         assert 0.9 < row["recall"] <= 1 and 0 <= row["auc10"] <= 100 and sum(row["configs"].values()) == 1
     assert len(res["rows"][bench.COLMAP]["auc10_runs"]) == 2
-    assert "AUC@10" in capsys.readouterr().out
+    # the rendered urban pair has no rival rigid motion: at either ratio the decidable pairs are all
+    # pairs, and their figures those of the whole set
+    (name,) = res["decidable"]["support"]
+    support = res["decidable"]["support"][name]
+    assert support["alternative_support"] < 0.9 * support["true_support"]
+    assert list(res["decidable"]["ratios"]) == ["1", "0.9"]
+    for entry in res["decidable"]["ratios"].values():
+        assert entry["pairs"] == 1 and entry["left_out"] == [] and list(entry["rows"]) == list(res["rows"])
+        for label, row in entry["rows"].items():
+            for key in ("precision", "recall", "auc10", "recall_minus_colmap_points"):
+                assert row[key] == pytest.approx(res["rows"][label][key])
+    assert len(res["pair_counts"][bench.COLMAP]) == 2 and res["pair_counts"][bench.COLMAP][0][name]["true"] > 0
+    printed = capsys.readouterr().out
+    assert "AUC@10" in printed and "On the pairs support can decide" in printed and "(< 0.9)" in printed
+
+
+def test_the_rendered_scenes_benchmark_leaves_out_the_pairs_another_motion_explains(monkeypatch):
+    """The decidable subsets: a pair whose rival rigid motion explains at least ``ratio`` times the
+    true motion's support is left out, and the figures are those of the others only."""
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("bench_verify_scenes.py", "bench_verify_scenes")
+    support = {"tie": (100, 95), "clear": (100, 40), "lost": (50, 80)}
+    monkeypatch.setattr(bench, "rigid_alternative", lambda pair: {"true_support": support[pair.name][0],
+                                                                   "alternative_support": support[pair.name][1]})
+    pairs = [type("Pair", (), {"name": n}) for n in support]
+    counts = {"tie": {"tp": 10, "kept": 20, "true": 10, "pose_error": 90.0},
+              "clear": {"tp": 30, "kept": 30, "true": 40, "pose_error": 1.0},
+              "lost": {"tp": 0, "kept": 5, "true": 10, "pose_error": 80.0}}
+    colmap = {n: {**c, "tp": c["tp"] // 2} for n, c in counts.items()}
+    out = bench.decidable(pairs, {bench.COLMAP: [colmap], "ours": [counts]}, [1.0, 0.9])
+    assert out["ratios"]["1"]["pairs"] == 2 and out["ratios"]["1"]["left_out"] == ["lost"]
+    assert out["ratios"]["0.9"]["pairs"] == 1 and out["ratios"]["0.9"]["left_out"] == ["lost", "tie"]
+    ours = out["ratios"]["0.9"]["rows"]["ours"]
+    assert ours["precision"] == 1.0 and ours["recall"] == 0.75 and ours["recall_minus_colmap_points"] == pytest.approx(37.5)
+    assert out["ratios"]["1"]["rows"]["ours"]["recall"] == pytest.approx(40 / 50)
 
 
 @pytest.mark.slow

@@ -146,7 +146,7 @@ def scores(counts: dict, names=None) -> dict:
 
 def mean_row(runs: list) -> dict:
     """The mean of the runs' figures (the configurations of the first run)."""
-    r = {k: float(np.mean([x[k] for x in runs])) for k in runs[0] if k not in ("configs", "pairs")}
+    r = {k: float(np.mean([x[k] for x in runs])) for k in runs[0] if k != "configs"}
     if "configs" in runs[0]:
         r["configs"] = runs[0]["configs"]
     if len(runs) > 1:
@@ -164,8 +164,9 @@ def relative_to_colmap(rows: dict) -> None:
 
 
 def decidable(pairs, per_run: dict, ratios) -> dict:
-    """The figures of every verifier on the pairs that support can decide at each ratio (see
-    the module doc): ``{ratio: {"pairs", "left_out", "rows"}}``, with the pairs' supports."""
+    """The figures of every verifier (``per_run``: its runs' :func:`pair_counts`) on the pairs
+    that support can decide at each ratio (see the module doc): ``{"support": {pair:
+    {"true_support", "alternative_support"}}, "ratios": {ratio: {"pairs", "left_out", "rows"}}}``."""
     support = {p.name: rigid_alternative(p) for p in pairs}
     out = {}
     for ratio in ratios:

@@ -155,14 +155,31 @@ def test_superansac_homography_known_case():
     assert p > 0.9 and r > 0.95
 
 
+def _masks_in_a_fresh_process(fn: str, seeds) -> list:
+    """``peers.<fn>(pair, 3.0, s)`` for each seed, run in a new interpreter, as hex strings."""
+    import os
+    import subprocess
+    import sys
+
+    code = (f"import sys, numpy as np; sys.path.insert(0, {os.path.dirname(__file__)!r}); "
+            "from test_peers import _homography_pair; from depthguided_torch.evaluation import peers; "
+            "pair = _homography_pair(n_in=60, n_out=140, seed=3); "  # low inlier ratio: runs differ by seed
+            f"print(' '.join(np.packbits(peers.{fn}(pair, 3.0, s)).tobytes().hex() for s in {list(seeds)!r}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return out.stdout.split()
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("module, fn", [("poselib", "poselib_fundamental"), ("pydegensac", "degensac_fundamental")])
 def test_seeded_peers_use_the_seed(module, fn):
+    """The same seed gives the same inliers in a new process (as a rerun of an evaluation), and
+    other seeds other inliers. In fresh interpreters: pydegensac draws from the C library's
+    ``rand()`` after ``srand(seed)``, and once in a full test run (session 27's CI, 20 of 200
+    matches) its seed-0 result differed from an earlier seed-0 call in the same process."""
     pytest.importorskip(module)
-    pair = _homography_pair(n_in=60, n_out=140, seed=3)  # low inlier ratio: runs differ by seed
-    f = getattr(peers, fn)
-    runs = {s: f(pair, 3.0, s) for s in range(6)}
-    np.testing.assert_array_equal(runs[0], f(pair, 3.0, 0))
-    assert any((runs[s] != runs[0]).any() for s in range(1, 6)), "the seed changes nothing"
+    runs = _masks_in_a_fresh_process(fn, range(6))
+    assert _masks_in_a_fresh_process(fn, [0]) == runs[:1]
+    assert any(r != runs[0] for r in runs[1:]), "the seed changes nothing"
 
 
 @pytest.mark.parametrize("module, fn", NEW_F_PEERS + [("pysuperansac", "superansac_homography")])

@@ -434,7 +434,7 @@ def test_eval_cli_resume_refuses_other_options(pairs_file, tmp_path, monkeypatch
     assert _eval(pairs_file, tmp_path)[0] == 0
     calls.clear()
     capsys.readouterr()
-    rc, out, _ = _eval(pairs_file, tmp_path, "--resume", *change)
+    rc, _, _ = _eval(pairs_file, tmp_path, "--resume", *change)
     err = capsys.readouterr().err
     assert rc == 2 and message in err and "--resume" in err and calls == []  # refused before any work
     (tmp_path / "res.json.d" / "options.json").unlink()  # the parts themselves carry their options too

@@ -221,7 +221,7 @@ def run_dataset(spec: str, work: str, processes: int, colmap_runs: int, ratios=(
               f"AUC@10 {r['auc10']:.1f}", file=sys.stderr, flush=True)
     relative_to_colmap(rows)
     return {"dataset": spec, "pairs": len(pairs), "true_share": rows[COLMAP]["true"] / sum(len(p.kpts0) for p in pairs),
-            "rows": rows, "decidable": decidable(pairs, per_run, ratios), "pair_counts": per_run}
+            "rows": rows, "decidable": decidable(pairs, per_run, ratios) if ratios else None, "pair_counts": per_run}
 
 
 def _line(where: str, label: str, r: dict, seconds: bool = True) -> str:
@@ -246,7 +246,7 @@ def decidable_table(results: list) -> str:
     lines = ["| dataset | pairs kept (ratio) | verifier | P | R | dP | dR (pts) | F1 (mean) | AUC@5 | AUC@10 | AUC@20 |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for res in results:
-        for ratio, entry in res["decidable"]["ratios"].items():
+        for ratio, entry in (res["decidable"] or {"ratios": {}})["ratios"].items():
             for label, r in entry["rows"].items():
                 lines.append(_line(f"{res['dataset']} | {entry['pairs']} of {res['pairs']} (< {ratio})", label, r, seconds=False))
     return "\n".join(lines)
@@ -259,7 +259,7 @@ def main(argv=None) -> int:
     p.add_argument("--colmap-runs", type=int, default=5, help="pycolmap runs (RANSAC seeds 0 .. N-1); its rows are their means")
     p.add_argument("--decidable-ratios", default="1.0,0.9",
                    help="comma-separated: the second table leaves out the pairs where another rigid motion explains "
-                        "at least this share of the true motion's support")
+                        "at least this share of the true motion's support ('': no second table, no rival search)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_verify_scenes.json"))
     args = p.parse_args(argv)
     ratios = [float(r) for r in args.decidable_ratios.split(",") if r.strip()]
@@ -271,7 +271,7 @@ def main(argv=None) -> int:
             folder = os.path.join(work, str(i))
             os.makedirs(folder)
             results.append(run_dataset(spec, folder, args.processes, args.colmap_runs, ratios))
-    text = table(results) + "\n\nOn the pairs support can decide:\n\n" + decidable_table(results)
+    text = table(results) + ("\n\nOn the pairs support can decide:\n\n" + decidable_table(results) if ratios else "")
     print(text)
     out = {"command": " ".join(["python", "benchmarks/bench_verify_scenes.py", *(argv if argv is not None else sys.argv[1:])]),
            "processes": args.processes, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(),

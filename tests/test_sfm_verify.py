@@ -429,6 +429,9 @@ def test_the_rendered_scenes_benchmark_leaves_out_the_pairs_another_motion_expla
     ours = out["ratios"]["0.9"]["rows"]["ours"]
     assert ours["precision"] == 1.0 and ours["recall"] == 0.75 and ours["recall_minus_colmap_points"] == pytest.approx(37.5)
     assert out["ratios"]["1"]["rows"]["ours"]["recall"] == pytest.approx(40 / 50)
+    table = bench.decidable_table([{"dataset": "d", "pairs": 3, "decidable": out}])
+    assert table.count("\n") == 1 + 2 + 2 and "| d | 1 of 3 (< 0.9) | ours | 1.0000 | 0.7500 |" in table
+    assert bench.decidable_table([{"dataset": "d", "pairs": 3, "decidable": None}]).count("\n") == 1  # --decidable-ratios ''
 
 
 @pytest.mark.slow

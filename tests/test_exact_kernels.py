@@ -17,12 +17,12 @@ from depthguided_torch.core.consistency import (
     _sq_dist_rows,
     local_affine_residuals,
 )
-from depthguided_torch.core.robust import (
+from depthguided_torch.core.sampling import (
     _M32,
     _hash32,
     _hash32_int,
-    _sample_indices,
     _sampler_constants,
+    sample_indices,
 )
 
 
@@ -47,7 +47,7 @@ def reference_samples(seed, n, first, count, m, salt):
 
 def test_eight_point_sampler_equals_the_skip_loop():
     n = torch.tensor([8, 9, 13, 100, 4097])
-    got = _sample_indices(5, n, 64, 40, m=8, salt=0x68E31DA4)
+    got = sample_indices(5, n, 64, 40, m=8, salt=0x68E31DA4)
     assert torch.equal(got, reference_samples(5, n, 64, 40, 8, 0x68E31DA4))
     assert all(len(set(row)) == 8 for row in got.reshape(-1, 8).tolist())
     assert bool((got < n[:, None, None]).all())

@@ -226,13 +226,13 @@ def test_cuda_matches_quality(method):
 def test_pretest_keeps_quality_and_chunk_independence(method, monkeypatch):
     """The search's pre-test (hypotheses scored on all rows only if they do well on a fixed
     subset) finds models as good as scoring every hypothesis, whatever the chunking."""
-    from depthguided_torch.core import robust
+    from depthguided_torch.core import homography_search
 
     src, dst, truth, _ = make_problems(6, 400, outliers=0.5, noise=1.0, seed=21)
     a = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2)
     b = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2, chunk_budget=400 * 5)
     assert torch.equal(a.inliers, b.inliers) and torch.equal(a.num_iterations, b.num_iterations)
-    monkeypatch.setattr(robust, "_PRETEST_ROWS", 10**6)  # pre-test off: every hypothesis scored
+    monkeypatch.setattr(homography_search, "_PRETEST_ROWS", 10**6)  # pre-test off: every hypothesis scored
     full = dg.fit_homographies(src.float(), dst.float(), method=method, seed=2)
     ra, pa = recall_precision(a.inliers, truth)
     rf, pf = recall_precision(full.inliers, truth)
@@ -260,14 +260,14 @@ def test_search_rounds_equal_one_hypothesis_at_a_time(method, monkeypatch):
     emulated on the device) give bit-identical results to a search that evaluates one hypothesis
     per round for every problem that has not stopped (a sequential loop), and to slices of a
     few hypotheses."""
-    from depthguided_torch.core import robust
+    from depthguided_torch.core import homography_search
 
     src, dst, mask = _mixed_problems()
     kw = {"method": method, "seed": 4, "max_iters": 300}
     planned = dg.fit_homographies(src, dst, mask, **kw)
     sliced = dg.fit_homographies(src, dst, mask, chunk_budget=3 * 300, **kw)
-    monkeypatch.setattr(robust, "_round_caps", lambda method, lmeds_iters, max_iters: list(range(1, max_iters + 1)))
-    monkeypatch.setattr(robust, "_MIN_GROUP", 1)
+    monkeypatch.setattr(homography_search, "_round_caps", lambda method, lmeds_iters, max_iters: list(range(1, max_iters + 1)))
+    monkeypatch.setattr(homography_search, "_MIN_GROUP", 1)
     sequential = dg.fit_homographies(src, dst, mask, **kw)
     assert sequential.num_iterations[1] > 64  # the hard problem needs several rounds
     for other in (sliced, sequential):
@@ -318,12 +318,12 @@ def test_refinement_steps_gathered_or_gated_give_the_same_fit(method, monkeypatc
     """A refinement step that only some problems take runs on them gathered or, when they are
     most of the batch, on every problem with the others' updates dropped: the same fits, bit
     for bit (the test sees steps that some but not all problems take)."""
-    from depthguided_torch.core import robust
+    from depthguided_torch.core import homography_refinement
 
     src, dst, _, _ = make_problems(48, 200, outliers=0.5, noise=2.0, seed=17)
     s, d = src.float(), dst.float()
     partial = []
-    view = robust._LiveView
+    view = homography_refinement._LiveView
 
     class Spy(view):
         def __init__(self, system, live):
@@ -331,10 +331,10 @@ def test_refinement_steps_gathered_or_gated_give_the_same_fit(method, monkeypatc
             if live is not None and 0 < live.numel() < system.mask.shape[0]:
                 partial.append(live.numel())
 
-    monkeypatch.setattr(robust, "_LiveView", Spy)
+    monkeypatch.setattr(homography_refinement, "_LiveView", Spy)
     fits = []
     for share in (0.0, 2.0):  # never gather, always gather
-        monkeypatch.setattr(robust, "_GATHER_BELOW", share)
+        monkeypatch.setattr(homography_refinement, "_GATHER_BELOW", share)
         fits.append(dg.fit_homographies(s, d, method=method, seed=2))
     assert partial
     for name in ("H", "inliers", "weights", "num_inliers", "success", "num_iterations"):
@@ -345,19 +345,19 @@ def test_checkpoint_stop_keeps_the_best_of_the_hypotheses_drawn():
     """A problem stopped at a checkpoint (its bound lowered by the re-fitted best's inlier count)
     ends with the best of the hypotheses it drew: the same fit as a search limited to them;
     without the checkpoints it would have drawn more."""
-    from depthguided_torch.core import robust
+    from depthguided_torch.core import homography_search
 
     src, dst, truth, _ = make_problems(24, 200, outliers=0.45, noise=1.0, seed=41)
     s, d = src.float(), dst.float()
     for method in ("ransac", "magsac++"):
         fit = dg.fit_homographies(s, d, method=method, seed=1)
-        at_checkpoint = fit.num_iterations == robust._FIRST_CHUNK
-        limited = dg.fit_homographies(s, d, method=method, seed=1, max_iters=robust._FIRST_CHUNK)
+        at_checkpoint = fit.num_iterations == homography_search._FIRST_CHUNK
+        limited = dg.fit_homographies(s, d, method=method, seed=1, max_iters=homography_search._FIRST_CHUNK)
         assert at_checkpoint.any()
         for name in ("H", "inliers", "weights"):
             assert torch.equal(getattr(fit, name)[at_checkpoint], getattr(limited, name)[at_checkpoint]), name
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(robust, "_checkpoints", lambda method, max_iters: frozenset())
+            mp.setattr(homography_search, "_checkpoints", lambda method, max_iters: frozenset())
             without = dg.fit_homographies(s, d, method=method, seed=1)
         assert (without.num_iterations[at_checkpoint] >= fit.num_iterations[at_checkpoint]).all()
         assert (without.num_iterations > fit.num_iterations).any()
@@ -370,7 +370,7 @@ def test_checkpoint_stop_keeps_the_best_of_the_hypotheses_drawn():
 def test_smallest_eigenvector_matches_eigh():
     """The DLT's inverse iteration from a nearby start gives eigh's eigenvector of the smallest
     eigenvalue (up to sign), also for an exactly singular normal matrix."""
-    from depthguided_torch.core.robust import _smallest_eigenvector, _with_shift
+    from depthguided_torch.core.homography_refinement import _smallest_eigenvector, _with_shift
 
     g = torch.Generator().manual_seed(3)
     A = torch.randn(32, 9, 40, generator=g, dtype=torch.float64)
@@ -391,12 +391,12 @@ def test_system_dlt_matches_eigh_of_the_normal_matrix():
     """The refinement's DLT (normal matrix from the distinct entries of q q^T, the inverse
     iteration's shift folded into its map) gives the eigenvector of the smallest eigenvalue of
     the plain DLT normal matrix ``sum_k w_k (a_k a_k^T + b_k b_k^T)`` (eigh), padding excluded."""
-    from depthguided_torch.core.robust import _System
+    from depthguided_torch.core.homography_refinement import DLTSystem
 
     src, dst, _, _ = make_problems(16, 120, outliers=0.0, noise=1.0, seed=21)
     mask = torch.rand(16, 120, generator=torch.Generator().manual_seed(2)) < 0.7
     w = torch.rand(16, 120, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * mask
-    system = _System(src, dst, mask)
+    system = DLTSystem(src, dst, mask)
     q = torch.cat([system.s, torch.ones_like(system.s[..., :1])], -1)  # (P, K, 3)
     zero = torch.zeros_like(q)
     a = torch.cat([-q, zero, system.d[..., :1] * q], -1)
@@ -413,17 +413,13 @@ def test_system_dlt_matches_eigh_of_the_normal_matrix():
 def test_magsac_terms_equal_loss_and_weight():
     """The refinement's one-pass MAGSAC++ terms: magsac_weight's weights exactly, magsac_loss's
     summed loss up to rounding, padding excluded."""
-    from depthguided_torch.core.robust import (
-        _magsac_terms,
-        _System,
-        magsac_loss,
-        magsac_weight,
-    )
+    from depthguided_torch.core.homography_refinement import DLTSystem, _magsac_terms
+    from depthguided_torch.core.magsac import magsac_loss, magsac_weight
 
     g = torch.Generator().manual_seed(4)
     src = torch.rand(3, 50, 2, generator=g, dtype=torch.float64) * 100
     mask = torch.rand(3, 50, generator=g) < 0.8
-    system = _System(src, src, mask)
+    system = DLTSystem(src, src, mask)
     err2 = torch.rand(3, 50, generator=g, dtype=torch.float64) * 300  # beyond 3.64 * 3 px too
     sigma = torch.full((3, 1), 3.0, dtype=torch.float64)
     loss, weight = _magsac_terms(system, err2, sigma)
@@ -436,12 +432,12 @@ def test_magsac_terms_equal_loss_and_weight():
 def test_score_tiers_do_not_change_results(method, monkeypatch):
     """Scoring a slice's problems in two tiers (by how many hypotheses each kept) gives the
     same fits as padding every problem to the largest count."""
-    from depthguided_torch.core import robust
+    from depthguided_torch.core import homography_search
 
     src, dst, mask = _mixed_problems()
-    monkeypatch.setattr(robust, "_GROUP_OVERHEAD", 0)  # split wherever it saves anything
+    monkeypatch.setattr(homography_search, "_GROUP_OVERHEAD", 0)  # split wherever it saves anything
     tiers = dg.fit_homographies(src, dst, mask, method=method, seed=5)
-    monkeypatch.setattr(robust, "_GROUP_OVERHEAD", 2**62)  # never split
+    monkeypatch.setattr(homography_search, "_GROUP_OVERHEAD", 2**62)  # never split
     one = dg.fit_homographies(src, dst, mask, method=method, seed=5)
     for name in ("H", "inliers", "weights", "num_iterations"):
         assert torch.equal(getattr(tiers, name), getattr(one, name)), name

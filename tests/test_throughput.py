@@ -430,7 +430,7 @@ def test_sequential_winner_equals_a_chunk_by_chunk_search():
     own planned chunks."""
     import math
 
-    from depthguided_torch.core import epipolar, robust
+    from depthguided_torch.core import epipolar, sampling
 
     g = torch.Generator().manual_seed(0)
     G, chunk, done, max_iters, conf = 40, 8, 8, 70, 0.999
@@ -440,7 +440,7 @@ def test_sequential_winner_equals_a_chunk_by_chunk_search():
     best = torch.randint(-1, 30, (G,), generator=g)
     Fc = torch.randn(G, C, 3, 3, generator=g, dtype=torch.float64)
     best_F = torch.randn(G, 3, 3, generator=g, dtype=torch.float64)
-    bound_of = lambda b, m: robust._iteration_bound(b, m, conf, max_iters, sample_size=8)
+    bound_of = lambda b, m: sampling.iteration_bound(b, m, conf, max_iters, sample_size=8)
     nch = -(-C // chunk)
     # each problem's own plan: all chunks (the bound alone stops it), or fewer (bound_sigmas' plan)
     for own in (torch.full((G,), nch), torch.randint(1, nch + 1, (G,), generator=g)):

@@ -2,7 +2,11 @@
 
 - :mod:`.check`: input checks and the typed :class:`~.check.InvalidInputError`;
 - :mod:`.geometry`: normalisation, DLT, transfer errors;
-- :mod:`.robust`: the batched masked robust homography engine (RANSAC, LMedS, MAGSAC++);
+- :mod:`.robust`: the batched masked robust homography engine (RANSAC, LMedS, MAGSAC++), with
+  :mod:`.homography_search` (its hypothesis search) and :mod:`.homography_refinement` (its
+  DLT refinement);
+- :mod:`.sampling`: counter-based minimal samples and the iteration bound of every robust search;
+- :mod:`.magsac`: MAGSAC++'s loss and weights;
 - :mod:`.epipolar`: the batched robust fundamental matrix and Sampson distances;
 - :mod:`.parallax`: plane and parallax: fundamental matrices completed from a plane, and how well
   a model's parallax follows depth;

@@ -31,7 +31,7 @@ import torch
 from .check import InvalidInputError, check_positive, describe
 from .geometry import apply_transform, normalization_transform
 from .noise import noise_adaptive_gate
-from .robust import _iteration_bound, _resolve_seed, _sample_indices
+from .sampling import iteration_bound, resolve_seed, sample_indices
 
 __all__ = ["FundamentalFit", "fit_fundamentals", "sampson_distance_sq"]
 
@@ -179,7 +179,7 @@ def fit_fundamentals(
         raise InvalidInputError(f"src and dst must be tensors of the same shape (P, K, 2), got {describe(src)} and {describe(dst)}")
     check_positive("threshold", threshold)
     check_positive("bound_sigmas", bound_sigmas, allow_zero=True)
-    seed = _resolve_seed(seed)
+    seed = resolve_seed(seed)
     P, K, _ = src.shape
     device = src.device
     dtype = torch.float64 if src.dtype == torch.float64 else torch.float32
@@ -272,7 +272,7 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, 
     all of them as alone (see :func:`_prescore_rows`). ``feat_c``: the block's
     :func:`_scoring_features` of its compacted pixel rows (``rows`` real)."""
     A, K = len(act), feat_c.shape[1]
-    idx = _sample_indices(seed, n[act], done, C, m=8, salt=0x68E31DA4)
+    idx = sample_indices(seed, n[act], done, C, m=8, salt=0x68E31DA4)
 
     def g(pts):
         return pts[act].gather(1, idx.reshape(A, -1, 1).expand(-1, -1, 2)).reshape(A, C, 8, 2)
@@ -399,7 +399,7 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
     best_F = torch.zeros(P, 3, 3, dtype=torch.float64, device=device)
     best = torch.full((P,), -1, dtype=torch.long, device=device)
     score = lambda ids, done, C: _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed)
-    bound_of = lambda best_, n_: _iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
+    bound_of = lambda best_, n_: iteration_bound(best_, n_, confidence, max_iters, sample_size=8)
     everyone = torch.arange(P, device=device)
 
     def pix(Fn):

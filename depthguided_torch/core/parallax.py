@@ -44,7 +44,7 @@ from .geometry import (
     normalization_transform,
     transfer_error_sq,
 )
-from .robust import _resolve_seed, _sample_indices
+from .sampling import resolve_seed, sample_indices
 
 __all__ = ["depth_consistent_refit", "parallax_depth_consistency", "plane_parallax_fundamentals", "projective_parallax"]
 
@@ -83,7 +83,7 @@ def plane_parallax_fundamentals(
     check_positive("threshold", threshold)
     check_positive("plane_threshold", plane_threshold)
     check_positive("samples", samples, integer=True)
-    seed = _resolve_seed(seed)
+    seed = resolve_seed(seed)
     P, K = src.shape[0], src.shape[1]
     device = src.device
     src, dst, H = src.double(), dst.double(), H.double()
@@ -100,7 +100,7 @@ def plane_parallax_fundamentals(
     order = torch.argsort((~off).to(torch.int8), dim=1, stable=True)  # the rows off the plane first
     ones = torch.ones_like(src[..., :1])
     lines = torch.linalg.cross(torch.cat([src, ones], -1) @ Hs.transpose(-1, -2), torch.cat([dst, ones], -1))  # through H x and x'
-    pick = _sample_indices(seed, n_off.clamp_min(2), 0, samples, m=2, salt=_PARALLAX_SALT)  # (P, C, 2)
+    pick = sample_indices(seed, n_off.clamp_min(2), 0, samples, m=2, salt=_PARALLAX_SALT)  # (P, C, 2)
     rows = order.gather(1, pick.reshape(P, -1).clamp(max=K - 1)).view(P, samples, 2)  # (fewer than 2 off the plane: fails below)
     take = lambda j: lines.gather(1, rows[..., j, None].expand(-1, -1, 3))
     e = torch.linalg.cross(take(0), take(1))  # (P, C, 3): the epipoles in image 1

@@ -9,7 +9,7 @@ distances in pixels): verification's E of the matches the filter kept.
 sample), batched over pairs, the models ranked by their inliers in Sampson distance on camera
 coordinates (float32, the threshold over the mean focal length, as OpenCV and PoseLib rank
 them), with the project's counter-based sampler
-(:func:`~depthguided_torch.core.robust._sample_indices`: a pair's samples depend on its seed and
+(:func:`~depthguided_torch.core.sampling.sample_indices`: a pair's samples depend on its seed and
 match count only, not on its batch) and the usual adaptive stop (an all-inlier sample of five
 drawn with ``confidence``); the winner's inliers are those in pixels (Sampson distance of
 ``K1^-T E K0^-1``), and :func:`fit_essential` on them replaces it where that lowers the MSAC
@@ -206,7 +206,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
     from kornia.geometry.epipolar.essential import run_5point
 
     from ..core.epipolar import _sampson_features, _sampson_many, sampson_distance_sq
-    from ..core.robust import _iteration_bound, _sample_indices
+    from ..core.sampling import iteration_bound, sample_indices
 
     P, K = mask.shape
     dev, dtype = x0.device, x0.dtype
@@ -238,7 +238,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
             start += len(chunk)
             ids = torch.tensor(chunk, device=dev)
             Pa = len(chunk)
-            idx = _sample_indices(seed, n[ids], done, C, m=5, salt=_FIVE_POINT_SALT)  # (Pa, C, 5)
+            idx = sample_indices(seed, n[ids], done, C, m=5, salt=_FIVE_POINT_SALT)  # (Pa, C, 5)
             at = idx.reshape(Pa, C * 5, 1).expand(-1, -1, 2)
             s0, s1 = (y[ids].gather(1, at).reshape(Pa * C, 5, 2) for y in (y0, y1))
             E = run_5point(s0, s1).reshape(Pa, C * 10, 3, 3)  # NaN where a sample has fewer real roots
@@ -255,7 +255,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
             best_E[ids] = torch.where(better[:, None, None], E[torch.arange(Pa, device=dev), j], best_E[ids])
         done += C
         size = min(2 * size, _MAX_ROUND)
-        bound = _iteration_bound(best, n, confidence, max_iters, sample_size=5).tolist()  # one host read a round
+        bound = iteration_bound(best, n, confidence, max_iters, sample_size=5).tolist()  # one host read a round
         live = [p for p in live if done < bound[p]]
     success = best >= 5
     everyone = torch.arange(P, device=dev)

@@ -486,7 +486,7 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, mi
     become the kept matches, E that model, F ``K1^-T E K0^-1`` and F's and E's inliers those
     matches. Returns the updated ``kept, E, F, f_in, n_e``."""
     from ..core.epipolar import sampson_distance_sq
-    from ..core.robust import _resolve_seed
+    from ..core.sampling import resolve_seed
 
     n_f = f_in.sum(-1)
     suspect = f_ok[ci] & (n_e[ci] < min_ef * n_f[ci])
@@ -496,7 +496,7 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, mi
     at = ci[local]
     Ka, Kb = K0[local], K1[local]
     gate = epipolar_threshold({**default_conf, **conf}, with_depth)  # the filter's gate
-    found, inl, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=_resolve_seed(conf["seed"]))
+    found, inl, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=resolve_seed(conf["seed"]))
     to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
     own = ((sampson_distance_sq(to_F(E[at]), x0[at], x1[at]) <= gate * gate) & kept[at]).sum(-1)
     wins = ok & (inl.sum(-1) > own)

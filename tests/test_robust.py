@@ -370,7 +370,10 @@ def test_checkpoint_stop_keeps_the_best_of_the_hypotheses_drawn():
 def test_smallest_eigenvector_matches_eigh():
     """The DLT's inverse iteration from a nearby start gives eigh's eigenvector of the smallest
     eigenvalue (up to sign), also for an exactly singular normal matrix."""
-    from depthguided_torch.core.homography_refinement import _smallest_eigenvector, _with_shift
+    from depthguided_torch.core.homography_refinement import (
+        _smallest_eigenvector,
+        _with_shift,
+    )
 
     g = torch.Generator().manual_seed(3)
     A = torch.randn(32, 9, 40, generator=g, dtype=torch.float64)

@@ -130,7 +130,7 @@ def test_sampled_seed_counts_give_the_full_counts_results(monkeypatch):
     masks equal those of counting every match (``_SEED_SAMPLE`` above the pair sizes), on a
     batch that holds a pair the sample settles, one it cannot (12 % inliers: seeded) and one
     small enough to be counted whole."""
-    import depthguided_torch.core.filter as filter_module
+    from depthguided_torch.core import epipolar_local as strategy_module
 
     s = two_plane_scene(seed=2)
     pairs = [(s["kpts0"], s["kpts1"]), _seeded_fit_scene(96, 704, 5), (s["kpts0"][:200], s["kpts1"][:200])]
@@ -141,14 +141,14 @@ def test_sampled_seed_counts_give_the_full_counts_results(monkeypatch):
         k0[b, : len(a)], k1[b, : len(a)], mask[b, : len(a)] = a, c, True
     depth = torch.rand(3, N, generator=torch.Generator().manual_seed(0)) * 10 + 5
     calls = []
-    sampled = filter_module._seeds_where_needed
+    sampled = strategy_module._seeds_where_needed
 
     def spy(conf, kpts0, kpts1, mask_, explained):
         seeds = sampled(conf, kpts0, kpts1, mask_, explained)
         calls.append(seeds)
         return seeds
 
-    monkeypatch.setattr(filter_module, "_seeds_where_needed", spy)
+    monkeypatch.setattr(strategy_module, "_seeds_where_needed", spy)
     run = lambda: dg.depth_guided_filter(k0, k1, mask=mask, point_depth0=depth, point_depth1=depth, strategy="epipolar_local",
                                           method="magsac++", seed=0)
     lazy = run()
@@ -158,7 +158,7 @@ def test_sampled_seed_counts_give_the_full_counts_results(monkeypatch):
     every_pair = dg.depth_guided_filter(k0, k1, mask=mask, point_depth0=depth, point_depth1=depth, strategy="epipolar_local",
                                         method="magsac++", seed=0, seed_cover=1.5)  # above 1: every pair's seeded fits run
     assert (calls[-1][0] != mask[0]).any()  # so none is settled
-    monkeypatch.setattr(filter_module, "_SEED_SAMPLE", 10**6)  # every pair counted whole
+    monkeypatch.setattr(strategy_module, "_SEED_SAMPLE", 10**6)  # every pair counted whole
     full = run()
     assert torch.equal(lazy.inliers, full.inliers) and torch.equal(lazy.fundamental, full.fundamental)
     every_full = dg.depth_guided_filter(k0, k1, mask=mask, point_depth0=depth, point_depth1=depth, strategy="epipolar_local",

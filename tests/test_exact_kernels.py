@@ -133,7 +133,7 @@ def test_compare_plain_on_a_subset_of_the_queries(monkeypatch):
 
 
 def test_evenly_spaced_sample_keeps_small_rows_whole():
-    from depthguided_torch.core.filter import _evenly_spaced
+    from depthguided_torch.core.epipolar_local import _evenly_spaced
 
     where = torch.zeros(3, 50, dtype=torch.bool)
     where[0, ::2] = True  # 25

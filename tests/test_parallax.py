@@ -205,7 +205,7 @@ def test_completion_adds_one_host_read_whether_or_not_it_runs():
 
 
 def test_depth_choice_picks_the_more_consistent_fit_beyond_the_margin():
-    from depthguided_torch.core.filter import _depth_choice
+    from depthguided_torch.core.epipolar_local import _depth_choice
 
     # three pairs: the all-matches fits' shares first, then the seeded fits'
     share2 = torch.tensor([0.2, 0.9, 0.50, 0.9, 0.2, 0.52], dtype=torch.float64)
@@ -291,7 +291,7 @@ def test_depth_consistent_refit_of_no_rows_is_shaped():
 
 
 def test_depth_refit_rule_takes_the_refit_only_where_depth_follows_it_no_worse():
-    from depthguided_torch.core.filter import _depth_refit
+    from depthguided_torch.core.epipolar_local import _depth_refit
 
     x0, x1, truth, _, depth, F_fake, F_true = _fake_model_scene(0)
     mask = torch.ones_like(truth).repeat(3, 1)

@@ -406,12 +406,11 @@ def test_plane_iters_caps_the_global_homography_search(monkeypatch):
     """The global homography of epipolar_local runs at most ``plane_iters`` hypotheses (it
     serves the planar test; default: ``max_iters``); ``max_iters`` still bounds the fundamental
     matrix's search."""
-    from depthguided_torch.core import epipolar
-    from depthguided_torch.core import filter as filt
+    from depthguided_torch.core import epipolar, epipolar_local
 
     seen = {}
-    real_h, real_f = filt.fit_homographies, epipolar.fit_fundamentals
-    monkeypatch.setattr(filt, "fit_homographies", lambda *a, **k: (seen.setdefault("H", k["max_iters"]), real_h(*a, **k))[1])
+    real_h, real_f = epipolar_local.fit_homographies, epipolar.fit_fundamentals
+    monkeypatch.setattr(epipolar_local, "fit_homographies", lambda *a, **k: (seen.setdefault("H", k["max_iters"]), real_h(*a, **k))[1])
     monkeypatch.setattr(epipolar, "fit_fundamentals", lambda *a, **k: (seen.setdefault("F", k["max_iters"]), real_f(*a, **k))[1])
     p = stereo_pair(300, seed=5)
     dg.depth_guided_filter(p["kpts0"], p["kpts1"], strategy="epipolar_local", method="magsac++", seed=0, max_iters=1500)
@@ -501,11 +500,11 @@ def test_plane_share_bounds_the_homography_search_where_no_plane_dominates(monke
     searches up to ``max_iters`` as before. The kept matches of this scene do not change."""
     import math
 
-    from depthguided_torch.core import filter as filt
+    from depthguided_torch.core import epipolar_local
 
     seen = []
-    real_h = filt.fit_homographies
-    monkeypatch.setattr(filt, "fit_homographies", lambda *a, **k: seen.append((k.get("min_inlier_ratio"), real_h(*a, **k))) or seen[-1][1])
+    real_h = epipolar_local.fit_homographies
+    monkeypatch.setattr(epipolar_local, "fit_homographies", lambda *a, **k: seen.append((k.get("min_inlier_ratio"), real_h(*a, **k))) or seen[-1][1])
     k0, k1 = _volume_pair(600, seed=2)
     full = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, plane_share=0.0)
     ratio0, fit0 = seen.pop()
@@ -526,8 +525,7 @@ def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
     exact depth the sample reaches the verdict of every candidate: the same masks as with no
     bound, and the same weights but where image 0 agrees outside the sample (its local ratio
     alone, not the smaller of the two: a lower score, still above 0.5)."""
-    import depthguided_torch.core.filter as filt
-    from depthguided_torch.core import consistency
+    from depthguided_torch.core import consistency, epipolar_local
 
     pair = stereo_pair(900, seed=4)
     kw = {"point_depth0": pair["depth0"], "point_depth1": pair["depth1"], "strategy": "epipolar_local", "method": "magsac++", "seed": 0}
@@ -544,9 +542,9 @@ def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
     (sampled, compared), (others0, none0), (others1, none1) = seen
     assert none0 is None and none1 is None and torch.equal(sampled, compared)  # the sample's fits compare the two models, the others' do not
     assert (others0[1] == 0) and (others1[0] == 0)  # the second call fits image 0's view only, the third image 1's
-    assert (sampled[0] + others0[0] > filt._GAIN_SAMPLE) and 0 < others1[1] < others0[0] / 4  # image 1 where image 0 disagrees
-    assert (compared <= filt._GAIN_SAMPLE).all() and (2 * compared > filt._GAIN_SAMPLE).all()  # every ceil(n / 256)-th
-    monkeypatch.setattr(filt, "_GAIN_SAMPLE", 10**9)
+    assert (sampled[0] + others0[0] > epipolar_local._GAIN_SAMPLE) and 0 < others1[1] < others0[0] / 4  # image 1 where image 0 disagrees
+    assert (compared <= epipolar_local._GAIN_SAMPLE).all() and (2 * compared > epipolar_local._GAIN_SAMPLE).all()  # every ceil(n / 256)-th
+    monkeypatch.setattr(epipolar_local, "_GAIN_SAMPLE", 10**9)
     every = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
     assert torch.equal(seen[3][1], seen[3][0]) and (seen[4][0] == 0).all() and (seen[5][0] == 0).all()  # no bound: all in the first call
     assert torch.equal(bounded.inliers, every.inliers)
@@ -595,13 +593,12 @@ def test_seeded_fits_run_only_where_the_first_fit_leaves_seeds_unexplained(monke
     all-matches F explains less than ``seed_cover`` of the seeds (elsewhere the seeded search,
     which samples and scores the seeds only, would find that model again). Where they are
     skipped the result is the one with both fits everywhere (``seed_cover`` above 1)."""
-    from depthguided_torch.core import epipolar
-    from depthguided_torch.core import filter as filt
+    from depthguided_torch.core import epipolar, epipolar_local
 
     f_problems, h_problems = [], []
-    real_f, real_h = epipolar.fit_fundamentals, filt.fit_homographies
+    real_f, real_h = epipolar.fit_fundamentals, epipolar_local.fit_homographies
     monkeypatch.setattr(epipolar, "fit_fundamentals", lambda src, *a, **k: f_problems.append(src.shape[0]) or real_f(src, *a, **k))
-    monkeypatch.setattr(filt, "fit_homographies", lambda src, *a, **k: h_problems.append(src.shape[0]) or real_h(src, *a, **k))
+    monkeypatch.setattr(epipolar_local, "fit_homographies", lambda src, *a, **k: h_problems.append(src.shape[0]) or real_h(src, *a, **k))
     pairs = [_volume_pair(600, seed=s) for s in (2, 3, 4)]
     k0, k1 = torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
     both = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method="magsac++", seed=0, seed_cover=2.0)

@@ -13,7 +13,9 @@
 - :mod:`.lifting`: depth sampling and normalisation, pseudo-3D points;
 - :mod:`.clustering`: per-image DBSCAN (the one CPU hop) and packing clusters into problems;
 - :mod:`.consistency`: neighbourhoods and local motion checks;
-- :mod:`.filter`: :func:`~.filter.depth_guided_filter` and its strategies.
+- :mod:`.filter`: :func:`~.filter.depth_guided_filter`, its options and the paper's recipe;
+- :mod:`.epipolar_local`: the ``"epipolar_local"`` strategy;
+- :mod:`.filter_result`: :class:`~.filter_result.FilterResult`.
 
 This layer imports nothing else of the package.
 """

@@ -117,12 +117,8 @@ import numpy as np
 import torch
 
 from ..core.check import describe
-from ..core.filter import (
-    STRATEGIES,
-    default_conf,
-    depth_guided_filter,
-    epipolar_threshold,
-)
+from ..core.epipolar_local import epipolar_threshold
+from ..core.filter import STRATEGIES, default_conf, depth_guided_filter
 from .errors import BadMatchesError, SfmInputError
 from .essential import fit_essential, search_essentials
 

@@ -8,15 +8,12 @@ import torch
 
 from depthguided_torch.core import consistency, epipolar
 from depthguided_torch.core.consistency import (
-    _BIG,
     _affine_fit,
-    _kept_median,
     _lower_median,
-    _select_k,
-    _sq_dist,
-    _sq_dist_rows,
+    kept_median,
     local_affine_residuals,
 )
+from depthguided_torch.core.neighbours import _BIG, _select_k, _sq_dist, _sq_dist_rows
 from depthguided_torch.core.sampling import (
     _M32,
     _hash32,
@@ -214,7 +211,7 @@ def test_kept_median_equals_nanmedian():
     w = (torch.rand(300, 12, generator=g) > 0.5).double()
     w[5:10] = 0.0  # nothing kept: 0
     ref = torch.nan_to_num(torch.where(w > 0, res, torch.full_like(res, float("nan"))).nanmedian(-1).values, 0.0)
-    assert torch.equal(_kept_median(res, w), ref)
+    assert torch.equal(kept_median(res, w), ref)
 
 
 def test_fundamental_fit_of_a_problem_does_not_depend_on_its_batch():

@@ -10,13 +10,11 @@ from scenes import two_plane_scene
 
 import depthguided_torch as dg
 from depthguided_torch.core.consistency import (
-    _sq_dist,
-    knn_indices,
-    knn_within,
     local_affine_residuals,
     neighbour_consensus,
 )
 from depthguided_torch.core.epipolar import fit_fundamentals
+from depthguided_torch.core.neighbours import _sq_dist, knn_indices, knn_within
 
 
 def reference_knn(points, valid, k):

@@ -12,7 +12,8 @@
   a model's parallax follows depth;
 - :mod:`.lifting`: depth sampling and normalisation, pseudo-3D points;
 - :mod:`.clustering`: per-image DBSCAN (the one CPU hop) and packing clusters into problems;
-- :mod:`.consistency`: neighbourhoods and local motion checks;
+- :mod:`.neighbours`: the exact kNN search over matches (k-d tree on the CPU, grid elsewhere);
+- :mod:`.consistency`: neighbour consensus and local motion checks;
 - :mod:`.filter`: :func:`~.filter.depth_guided_filter`, its options and the paper's recipe;
 - :mod:`.epipolar_local`: the ``"epipolar_local"`` strategy;
 - :mod:`.filter_result`: :class:`~.filter_result.FilterResult`.

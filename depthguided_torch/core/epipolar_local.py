@@ -194,7 +194,8 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
     """Steps 3-5 of :func:`run_epipolar_local`: which candidates agree with their neighbours'
     local motion (``keep``, ``(B, N)``) and each one's squared ratio of error to limit (0 where
     the check abstains, inf where it could not judge)."""
-    from .consistency import knn_indices, knn_within, local_affine_residuals
+    from .consistency import local_affine_residuals
+    from .neighbours import knn_indices, knn_within
 
     # 3. depth-guided local motion, from both images
     if with_depth:

@@ -1,10 +1,10 @@
-"""The CPU k-d tree behind the exact neighbour search (:mod:`.consistency`).
+"""The CPU k-d tree behind the exact neighbour search (:mod:`.neighbours`).
 
 Two backends answer the same questions: `pykdtree <https://github.com/storpipfugl/pykdtree>`_
 (``pip install depthguided_torch[fast]``; LGPL-3.0, imported only here) when it is installed,
 else ``scipy.spatial.cKDTree``. Both return the exact ``k`` nearest points with their float64
 distances; the callers settle near ties with distances of their own (the rounding margins of
-:func:`~.consistency._settled_by_tree`, then an exact recomputation ordered by index), so the
+:func:`~.neighbours._settled_by_tree`, then an exact recomputation ordered by index), so the
 neighbour lists, and every result of the filter, are the same with either backend
 (``tests/test_kdtree.py``). What differs is the time: measured here (2 cores, one run), 1,000
 2D points asking their 25 nearest took 1.2-1.5 ms with pykdtree and 3.1-4.4 ms with scipy; 20,000

@@ -25,7 +25,7 @@ from typing import NamedTuple
 import torch
 
 from .check import check_positive
-from .consistency import _kept_median
+from .consistency import kept_median
 from .epipolar import (
     _SCORE_ELEMENTS,
     _SCORE_ELEMENTS_DEVICE,
@@ -242,8 +242,8 @@ def _depth_law(F, src, dst, inliers, depth) -> _DepthLaw:
         Xw = X * fit[..., None]
         beta = torch.linalg.solve(Xw.transpose(-1, -2) @ X + eye, (Xw * r[..., None]).sum(1))  # (P, 5)
         res = ((X * beta[:, None, :]).sum(-1) - r).abs()
-        fit = (w & (res <= 2.5 * _kept_median(res, fit)[:, None] + 1e-300)).double()
-    spread = _kept_median((r - _kept_median(r, wd)[:, None]).abs(), wd)  # the parallax's median absolute deviation
+        fit = (w & (res <= 2.5 * kept_median(res, fit)[:, None] + 1e-300)).double()
+    spread = kept_median((r - kept_median(r, wd)[:, None]).abs(), wd)  # the parallax's median absolute deviation
     return _DepthLaw(rows, w, res, fit > 0, spread)
 
 

@@ -2,7 +2,7 @@
 
     python benchmarks/goal.py            # prints Markdown tables, writes results/goal.json
     python benchmarks/goal.py DIR        # the eval_*.json of another folder (writes DIR/goal.json)
-    python benchmarks/goal.py --held-out # the held-out hard sets (results/heldout: benchmarks/run_heldout_evals.py)
+    python benchmarks/goal.py --held-out # the held-out sets (results/heldout: benchmarks/run_heldout_evals.py, Oxford graf)
 
 Goal: on every dataset the recommended strategy (``el-magsac++``: ``strategy="epipolar_local"``,
 MAGSAC++) reaches an F1 at least that of the best peer *at its best threshold for that dataset*
@@ -51,13 +51,15 @@ DATASETS = [
     ("eval_synthetic_hard20_2000", "Hard urban UAV (20, seeds 2000-), exact depth"),
     ("eval_synthetic_hard20_2000_monocular", "Hard urban UAV (20, seeds 2000-), --depth-error monocular"),
 ]
-#: ``--held-out``: the hard sets drawn after the defaults were fixed (benchmarks/run_heldout_evals.py writes
-#: them into results/heldout)
+#: ``--held-out``: the sets nobody tuned on, in results/heldout: the hard sets drawn after the defaults were fixed
+#: (benchmarks/run_heldout_evals.py writes them) and a real planar scene (Oxford graf, session 28)
 HELDOUT = [
     ("eval_synthetic_hard20_8000", "Hard urban UAV (20, seeds 8000-, held out), exact depth"),
     ("eval_synthetic_hard20_8000_monocular", "Hard urban UAV (20, seeds 8000-, held out), --depth-error monocular"),
     ("eval_synthetic_hard20_9000", "Hard urban UAV (20, seeds 9000-, held out), exact depth"),
     ("eval_synthetic_hard20_9000_monocular", "Hard urban UAV (20, seeds 9000-, held out), --depth-error monocular"),
+    # session 28: `depthguided eval --dataset oxford:../shared/data/oxford_graf [--seed 1|2]`, a real planar scene
+    ("eval_oxford_graf", "Oxford graf (2 pairs, planar, no depth, held out)"),
 ]
 OURS = "el-magsac++"
 OURS_2D = "el-2d-magsac++"  # the same strategy without depth (issue 17's depth goal)
@@ -339,7 +341,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", nargs="?", default=None,
                     help="folder of the eval_*.json (goal.json is written there; default results/, with --held-out results/heldout/)")
-    ap.add_argument("--held-out", action="store_true", help="the held-out hard sets (HELDOUT) instead of DATASETS")
+    ap.add_argument("--held-out", action="store_true", help="the held-out sets (HELDOUT) instead of DATASETS")
     args = ap.parse_args()
     folder = args.results or (os.path.join(RESULTS, "heldout") if args.held_out else RESULTS)
     main(folder, HELDOUT if args.held_out else None)

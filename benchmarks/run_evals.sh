@@ -30,4 +30,9 @@ run eval_table1_motorcycle --dataset middlebury --methods dg-ransac dg-lmeds dg-
 # optional, slow: run eval_table1_synthetic20 --dataset synthetic:20 --methods dg-ransac dg-lmeds dg-magsac++ --sweep-depth-range
 python benchmarks/depth_error_stats.py || echo "FAILED depth_error_stats"
 python benchmarks/goal.py || echo "FAILED goal"
+# held out (goal.py --held-out; the hard sets there: benchmarks/run_heldout_evals.py): a real planar scene, session 28
+run heldout/eval_oxford_graf --dataset oxford:../shared/data/oxford_graf
+for seed in 1 2; do run heldout/eval_oxford_graf_seed$seed --dataset oxford:../shared/data/oxford_graf --seed $seed; done
+rm -rf $R/heldout/eval_oxford_graf*.json.d $R/heldout/eval_oxford_graf*.md
+python benchmarks/goal.py --held-out || echo "FAILED goal --held-out"
 echo "=== done $(date +%T)"

@@ -40,7 +40,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Run the project's filters and the peers on a labelled dataset; print and write Table 2 "
                     "(macro averages, paired t-tests on F1) and the per-pair Tables 3-6.")
     p.add_argument("--dataset", required=True,
-                   help="middlebury | synthetic[:N] | synthetic-hard[:N[@SEED]] | suird:DIR | adelaide:DIR | pairs:FILE.json")
+                   help="middlebury | synthetic[:N] | synthetic-hard[:N[@SEED]] | suird:DIR | adelaide:DIR | oxford:DIR | pairs:FILE.json")
     p.add_argument("--methods", nargs="+", default=None,
                    help=f"names (space or comma separated), or all / project / peers (default all): {', '.join(METHODS)}")
     p.add_argument("--threshold", type=float, default=3.0, help="inlier threshold in pixels for every method (default 3)")
@@ -94,7 +94,7 @@ def _check_args(args) -> None:
     from ..evaluation.datasets import parse_dataset_spec
 
     kind, arg = parse_dataset_spec(args.dataset)
-    if kind in ("suird", "adelaide") and not os.path.isdir(arg):
+    if kind in ("suird", "adelaide", "oxford") and not os.path.isdir(arg):
         raise InvalidInputError(f"--dataset {args.dataset!r}: folder {arg!r} does not exist")
     if kind == "pairs" and not os.path.isfile(arg):
         raise InvalidInputError(f"--dataset {args.dataset!r}: file {arg!r} does not exist")
@@ -126,7 +126,7 @@ def _loader_kwargs(args) -> dict:
 
     kind, _ = parse_dataset_spec(args.dataset)
     kwargs = {}
-    if kind in ("middlebury", "synthetic", "synthetic-hard", "pairs"):
+    if kind in ("middlebury", "synthetic", "synthetic-hard", "oxford", "pairs"):
         kwargs.update(num_features=args.num_features)
         if kind != "middlebury":
             kwargs["sift"] = args.sift

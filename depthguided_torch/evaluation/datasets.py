@@ -21,6 +21,9 @@ dataset has them the images and depth maps.
 - ``adelaide:DIR``: AdelaideRMF (``<pair>_pts.txt`` lines ``x1 y1 1 x2 y2 1 label``, label > 0 true).
   SUIRD and AdelaideRMF have no depth; ``depth_dir`` supplies maps ``<pair>_0.<ext>`` and
   ``<pair>_1.<ext>`` (see :func:`load_depth_dir`).
+- ``oxford:DIR``: an Oxford affine-covariant sequence (a planar scene, ground-truth homographies
+  from image 1; :mod:`depthguided_torch.evaluation.oxford`), kornia-SIFT matches labelled by
+  their transfer error (3 px), no depth.
 - ``pairs:FILE.json``: a generic MegaDepth-like list of pairs with images, depth maps, intrinsics and
   relative pose; labels from reprojection with depth, or the Sampson distance (see :func:`load_pairs`).
 
@@ -271,8 +274,8 @@ def _suird_pair(root: str, name: str, meta: dict, with_images: bool, depth_dir: 
     pair = LabelledPair(name, k0, k1, lab, meta={"frame_wh": wh, **meta})
     if with_images and meta:
         imgs, where = meta["images"], f"SUIRD pair {name!r}"
-        pair.image0 = _resize(_read_pair_image(os.path.join(root, imgs["l"]["file"]), where), wh)
-        pair.image1 = _resize(_read_pair_image(os.path.join(root, imgs["r"]["file"]), where), wh)
+        pair.image0 = _resize(read_pair_image(os.path.join(root, imgs["l"]["file"]), where), wh)
+        pair.image1 = _resize(read_pair_image(os.path.join(root, imgs["r"]["file"]), where), wh)
     if depth_dir is not None:
         pair.depth0, pair.depth1 = load_depth_dir(depth_dir, name, (wh, wh), extra_stems=(f"{name}_l", f"{name}_r"))
     return pair
@@ -328,8 +331,8 @@ def _adelaide_pair(root: str, name: str, with_images: bool, depth_dir: Optional[
     )
     where = f"AdelaideRMF pair {name!r}"
     if with_images:
-        pair.image0 = _read_pair_image(os.path.join(root, f"{name}A.png"), where)
-        pair.image1 = _read_pair_image(os.path.join(root, f"{name}B.png"), where)
+        pair.image0 = read_pair_image(os.path.join(root, f"{name}A.png"), where)
+        pair.image1 = read_pair_image(os.path.join(root, f"{name}B.png"), where)
     if depth_dir is not None:
         whs = tuple(_image_wh(os.path.join(root, f"{name}{v}.png")) for v in "AB")
         pair.depth0, pair.depth1 = load_depth_dir(depth_dir, name, whs, extra_stems=(f"{name}A", f"{name}B"))
@@ -775,7 +778,8 @@ def _read_matches_npz(path: str, where: str):
     return k0, k1
 
 
-def _read_pair_image(path: str, where: str) -> np.ndarray:
+def read_pair_image(path: str, where: str) -> np.ndarray:
+    """The RGB image at ``path``; an unreadable one is an :class:`InvalidInputError` naming ``where``."""
     try:
         return _read_image(path)
     except OSError as exc:  # unreadable or not an image
@@ -852,8 +856,8 @@ def _posed_pair(path: str, i: int, entry, *, num_features: int = 4000, ratio: fl
     K0, K1 = _matrix(entry, "K0", [(3, 3)], where), _matrix(entry, "K1", [(3, 3)], where)
     R, t = _relative_pose(entry, where)
     p_im0, p_im1 = _pair_path(base, entry, "image0", where), _pair_path(base, entry, "image1", where)
-    im0 = _read_pair_image(p_im0, where) if p_im0 else None
-    im1 = _read_pair_image(p_im1, where) if p_im1 else None
+    im0 = read_pair_image(p_im0, where) if p_im0 else None
+    im1 = read_pair_image(p_im1, where) if p_im1 else None
     d0 = _read_pair_depth(_pair_path(base, entry, "depth0", where), im0)
     d1 = _read_pair_depth(_pair_path(base, entry, "depth1", where), im1)
     if (d0 is None) != (d1 is None):
@@ -874,7 +878,7 @@ def _posed_pair(path: str, i: int, entry, *, num_features: int = 4000, ratio: fl
 
 
 # ----------------------------------------------------------------------------- by name
-DATASET_KINDS = ("middlebury", "synthetic", "synthetic-hard", "suird", "adelaide", "pairs")
+DATASET_KINDS = ("middlebury", "synthetic", "synthetic-hard", "suird", "adelaide", "oxford", "pairs")
 
 
 def parse_dataset_spec(spec: str):
@@ -882,12 +886,12 @@ def parse_dataset_spec(spec: str):
 
     ``middlebury`` -> ``("middlebury", None)``; ``synthetic[:N]`` -> ``("synthetic", N)`` (default
     20); ``synthetic-hard[:N[@SEED]]`` -> ``("synthetic-hard", (N, SEED))`` (defaults 20 and 0);
-    ``suird:DIR``, ``adelaide:DIR`` and ``pairs:FILE`` -> ``(kind, path)``.
+    ``suird:DIR``, ``adelaide:DIR``, ``oxford:DIR`` and ``pairs:FILE`` -> ``(kind, path)``.
 
     Raises:
         InvalidInputError: an unknown kind or a missing / malformed argument.
     """
-    usage = "use middlebury, synthetic[:N], synthetic-hard[:N[@SEED]], suird:DIR, adelaide:DIR or pairs:FILE.json"
+    usage = "use middlebury, synthetic[:N], synthetic-hard[:N[@SEED]], suird:DIR, adelaide:DIR, oxford:DIR or pairs:FILE.json"
     if not isinstance(spec, str) or not spec:
         raise InvalidInputError(f"--dataset must be a non-empty string; {usage}; got {spec!r}")
     kind, sep, arg = spec.partition(":")
@@ -930,6 +934,10 @@ def _dataset_items(kind: str, arg, depth_dir: Optional[str], kwargs: dict) -> Li
         return _suird_items(arg, depth_dir=depth_dir, **kwargs)
     if kind == "adelaide":
         return _adelaide_items(arg, depth_dir=depth_dir, **kwargs)
+    if kind == "oxford":
+        from .oxford import oxford_items
+
+        return oxford_items(arg, **kwargs)
     return _pairs_items(arg, **kwargs)
 
 
@@ -939,8 +947,8 @@ def load_dataset(spec: str, *, depth_noise: Optional[float] = None, depth_dir: O
     """Load a dataset by its CLI spec (see :func:`parse_dataset_spec`).
 
     Args:
-        spec: ``middlebury``, ``synthetic[:N]``, ``synthetic-hard[:N[@SEED]]``, ``suird:DIR``, ``adelaide:DIR``
-            or ``pairs:FILE``.
+        spec: ``middlebury``, ``synthetic[:N]``, ``synthetic-hard[:N[@SEED]]``, ``suird:DIR``, ``adelaide:DIR``,
+            ``oxford:DIR`` or ``pairs:FILE``.
         depth_noise: strength of simulated monocular depth applied to the depth maps
             (:func:`with_monocular_depth`; seeds from the pair's ``meta["seed"]``, else its position
             in the dataset); None keeps the dataset's depth.

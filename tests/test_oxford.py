@@ -103,6 +103,8 @@ def test_load_dataset_reads_an_oxford_folder(sequence):
     assert parse_dataset_spec(f"oxford:{sequence}") == ("oxford", str(sequence))
     pairs = load_dataset(f"oxford:{sequence}", sift="opencv", num_features=800)
     assert [p.name for p in pairs] == ["img1-2", "img1-3"]
+    kornia_pairs = load_dataset(f"oxford:{sequence}", num_features=500)  # the command line's default SIFT
+    assert kornia_pairs[0].meta["sift"]["backend"] == "kornia" and kornia_pairs[0].truth.mean() > 0.9
     with pytest.raises(InvalidInputError, match="oxford:DIR"):
         parse_dataset_spec("nonsense:x")
     with pytest.raises(InvalidInputError, match="needs a path"):

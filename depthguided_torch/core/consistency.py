@@ -47,7 +47,6 @@ class LocalResiduals(NamedTuple):
     plain_err: Optional[torch.Tensor] = None
 
 
-
 def neighbour_consensus(kpts0: torch.Tensor, kpts1: torch.Tensor, mask: torch.Tensor, k: int = 20, *,
                         return_neighbours: bool = False, queries: Optional[torch.Tensor] = None):
     """Shared neighbours of every match: ``|kNN_0(i) & kNN_1(i)|``.

@@ -90,8 +90,6 @@ default_conf = {
 }
 
 
-
-
 def _check_conf(conf: dict) -> dict:
     unknown = set(conf) - set(default_conf)
     if unknown:
@@ -333,8 +331,6 @@ def _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1
         timings=_timings(device, t_start, t_cluster),
     )
     return _unbatch(result) if unbatched else result
-
-
 
 
 def _timings(device: torch.device, t_start: float, t_cluster: float) -> Dict[str, float]:

@@ -158,3 +158,43 @@ def test_the_rule_checker_sees_violations(tmp_path):
     assert any("core/filter.py:1" in b and "depthguided_torch.evaluation.metrics" in b for b in broken)
     assert any("core/filter.py:2" in b and "depthguided_torch.evaluation.peers" in b for b in broken)
     assert any("depth/sources.py:2" in b and "depthguided_torch.matching.features" in b for b in broken)
+
+
+def _private_imports(root: Path = PACKAGE):
+    """``path:line imports module.name`` for every import of another module's private name (one
+    with a leading underscore) in the package under ``root``, module level or inside a function."""
+    found = []
+    for path in _sources(root):
+        module = _module_name(path, root)
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target.split(".")[0] != "depthguided_torch":
+                continue
+            found += [f"{path.relative_to(root.parent)}:{node.lineno} imports {target}.{a.name}"
+                      for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+    return found
+
+
+def test_modules_use_each_others_public_names_only():
+    """What one module takes from another is that module's public (non-underscore) names: a shared
+    helper is named as such where it is defined, so its callers are visible and a private name can
+    change without looking elsewhere (``__all__`` still lists only the user-facing API)."""
+    assert _private_imports() == []
+
+
+def test_the_private_import_checker_sees_violations(tmp_path):
+    root = tmp_path / "depthguided_torch"
+    (root / "core").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "core" / "__init__.py").write_text("")
+    (root / "core" / "a.py").write_text("def _helper():\n    pass\n\n\ndef helper():\n    pass\n")
+    (root / "core" / "b.py").write_text("from .a import _helper, helper\n\n\ndef f():\n    from depthguided_torch.core.a import _helper\n")
+    assert _private_imports(root) == ["depthguided_torch/core/b.py:1 imports depthguided_torch.core.a._helper",
+                                      "depthguided_torch/core/b.py:5 imports depthguided_torch.core.a._helper"]

@@ -146,7 +146,7 @@ def test_sliced_fundamental_scoring_equals_one_pass(monkeypatch, N):
     assert epipolar._scored_per_problem(64, N, 64) == (64 * N if N <= 512 else 64 * 256 + 4 * N)
     k0, k1, _, mask = _scene(B=5, N=N, seed=1)
     whole = epipolar.fit_fundamentals(k0.float(), k1.float(), mask, threshold=1.5, seed=3)
-    monkeypatch.setattr(epipolar, "_SCORE_ELEMENTS", 1)  # one problem per slice
+    monkeypatch.setattr(epipolar, "SCORE_ELEMENTS", 1)  # one problem per slice
     sliced = epipolar.fit_fundamentals(k0.float(), k1.float(), mask, threshold=1.5, seed=3)
     assert bool(whole.success.any())
     for a, b in ((whole.F, sliced.F), (whole.inliers, sliced.inliers), (whole.success, sliced.success)):

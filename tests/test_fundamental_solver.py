@@ -4,10 +4,10 @@ import numpy as np
 import torch
 
 from depthguided_torch.core.epipolar import (
-    _design,
-    _eight_point,
     _rank2,
+    eight_point_system,
     sampson_distance_sq,
+    solve_eight_point,
 )
 
 
@@ -34,7 +34,7 @@ def _exact_samples(N, M=8, seed=0):
 
 def test_eight_point_recovers_a_known_fundamental_matrix_exactly():
     F, x0, x1 = _exact_samples(500)
-    got = _eight_point(_design(x0, x1))
+    got = solve_eight_point(eight_point_system(x0, x1))
     assert torch.allclose(_unit(got), _unit(F), atol=1e-7)
     h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
     h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
@@ -46,7 +46,7 @@ def test_eight_point_recovers_a_known_fundamental_matrix_exactly():
 def test_weighted_eight_point_on_many_rows_recovers_f():
     F, x0, x1 = _exact_samples(4, M=50, seed=1)
     w = torch.ones(4, 50, dtype=torch.float64)
-    assert torch.allclose(_unit(_eight_point(_design(x0, x1), w)), _unit(F), atol=1e-7)
+    assert torch.allclose(_unit(solve_eight_point(eight_point_system(x0, x1), w)), _unit(F), atol=1e-7)
 
 
 def test_closed_form_rank2_equals_the_svd_truncation():
@@ -62,7 +62,7 @@ def test_degenerate_samples_stay_finite():
     x = torch.zeros(3, 8, 2, dtype=torch.float64)
     x[1] = torch.tensor([1.0, 2.0], dtype=torch.float64)
     x[2, :, 0] = torch.arange(8, dtype=torch.float64)
-    F = _eight_point(_design(x, x.flip(1)))
+    F = solve_eight_point(eight_point_system(x, x.flip(1)))
     assert torch.isfinite(F).all()
     assert torch.isfinite(_rank2(torch.zeros(2, 3, 3))).all() and torch.isfinite(_rank2(torch.eye(3)[None])).all()
 

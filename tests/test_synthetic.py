@@ -29,7 +29,7 @@ def _surface_distance(scene, X):
     """Distance of world points to the scene surface (ground or a building face)."""
     best = np.abs(X[:, 2])
     for b in range(scene.num_buildings):
-        lx, ly = S._to_local(scene, X[:, 0], X[:, 1], b)
+        lx, ly = S.to_local(scene, X[:, 0], X[:, 1], b)
         hx, hy = scene.half_sizes[b]
         h = scene.heights[b]
         # signed distance to the box (negative inside): a surface point has |sd| ~ 0
@@ -255,8 +255,8 @@ def test_sizes_ranges_and_survey_geometry(pair):
         tilt = math.degrees(math.acos(-p.R0[2, 2]))
         assert abs(tilt - i["oblique"]) <= 2.0 + 1e-6
         # realised overlap on the ground plane is close to the requested one
-        g = S._ground_points(p.K0, p.R0, p.t0, 64, 48)
-        frac = S._in_image(p.K1, p.R1, p.t1, g, 64, 48).mean()
+        g = S.ground_points(p.K0, p.R0, p.t0, 64, 48)
+        frac = S.in_image(p.K1, p.R1, p.t1, g, 64, 48).mean()
         assert frac >= i["overlap"] - 0.1
 
 

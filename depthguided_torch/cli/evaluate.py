@@ -19,13 +19,13 @@ from ..evaluation.harness import (
     METHODS,
     SWEEP_RANGES,
     EvalBatch,
-    _assemble,
-    _evaluate_cells,
-    _stderr,
-    _sweep_cells,
-    _sweep_rows,
+    assemble_result,
+    evaluate_cells,
+    print_stderr,
     resolve_methods,
     save_figures,
+    sweep_cells,
+    sweep_rows,
     to_json,
     to_markdown,
 )
@@ -169,7 +169,7 @@ def _make_batch(args, kwargs: dict) -> EvalBatch:
                                 "--out / --table (their OUT.d folder is the default)")
     store = None
     if folder is not None:
-        store = PartStore(folder, _run_options(args, kwargs), warn=lambda msg: _stderr(f"depthguided: warning: {msg}"))
+        store = PartStore(folder, _run_options(args, kwargs), warn=lambda msg: print_stderr(f"depthguided: warning: {msg}"))
         if args.resume:
             store.check_manifest()
         try:
@@ -184,9 +184,9 @@ def _report(summary: BatchSummary, args, batch: EvalBatch) -> None:
     where = args.out or args.table or "stdout"
     if batch.store is not None:
         where += f" (results per pair in {batch.store.folder})"
-    _stderr(summary.line(where))
+    print_stderr(summary.line(where))
     for name, err in summary.errors.items():
-        _stderr(f"  failed {name}: {err}")
+        print_stderr(f"  failed {name}: {err}")
 
 
 def run(args) -> int:
@@ -210,7 +210,7 @@ def run(args) -> int:
         return _run_eval(args, kwargs, batch)
     except KeyboardInterrupt:
         if batch.store is not None:
-            _stderr(f"depthguided: interrupted; the finished results are in {batch.store.folder}: "
+            print_stderr(f"depthguided: interrupted; the finished results are in {batch.store.folder}: "
                     "rerun the same command with --resume to go on")
         raise
 
@@ -218,7 +218,7 @@ def run(args) -> int:
 def _run_eval(args, kwargs: dict, batch: EvalBatch) -> int:
     from ..evaluation.datasets import load_dataset
 
-    log = (lambda msg: None) if args.quiet else (lambda msg: _stderr(f"[eval] {msg}"))
+    log = (lambda msg: None) if args.quiet else (lambda msg: print_stderr(f"[eval] {msg}"))
     t0 = time.perf_counter()
     pairs = load_dataset(args.dataset, depth_noise=args.depth_noise, depth_error=args.depth_error, depth_dir=args.depth_dir,
                          on_error=lambda name, exc: batch.fail(None, name, "loading", exc), **kwargs)
@@ -226,19 +226,19 @@ def _run_eval(args, kwargs: dict, batch: EvalBatch) -> int:
     if not pairs and not batch.failures:
         raise InvalidInputError(f"--dataset {args.dataset!r} holds no pairs")
     if pairs:
-        chosen, cells = _evaluate_cells(pairs, args.methods, args.threshold, args.seed, log, batch)
-        sweep = _sweep_cells(pairs, args.methods, args.threshold, args.seed, SWEEP_RANGES, log, batch) \
+        chosen, cells = evaluate_cells(pairs, args.methods, args.threshold, args.seed, log, batch)
+        sweep = sweep_cells(pairs, args.methods, args.threshold, args.seed, SWEEP_RANGES, log, batch) \
             if args.sweep_depth_range else None
     keep = batch.kept_indices(pairs)
     summary = batch.summary(pairs)
     if not keep:
-        _stderr("depthguided: error: every pair failed; no tables written")
+        print_stderr("depthguided: error: every pair failed; no tables written")
         _report(summary, args, batch)
         return 1
     result = {"dataset": args.dataset, "command": _command_line(args), "config": _run_options(args, kwargs)}
-    result.update(_assemble(chosen, cells, pairs, args.threshold, args.seed, args.figures is not None, batch))
+    result.update(assemble_result(chosen, cells, pairs, args.threshold, args.seed, args.figures is not None, batch))
     if sweep is not None:
-        result["sweep"] = _sweep_rows(sweep, pairs, keep)
+        result["sweep"] = sweep_rows(sweep, pairs, keep)
     if args.figures:
         result["figures"] = save_figures(result, [pairs[i] for i in keep], args.figures)
         if not result["figures"]:

@@ -51,10 +51,10 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
     ``(P, K)`` or ``(P, C, K)``.
 
     Many models per problem (``C`` hypotheses) are scored by one matrix product (see
-    :func:`_sampson_many`); one model per problem element-wise.
+    :func:`sampson_distance_sq_many`); one model per problem element-wise.
     """
     if F.ndim == 4:
-        return _sampson_many(F, x0, x1)
+        return sampson_distance_sq_many(F, x0, x1)
     # F x0 and F^T x1 entry by entry: multiply-adds with F's entries broadcast over the rows
     # (a (P, K, 3) @ (P, 3, 3) product is one small GEMM per problem: 2-4x the time on the CPU)
     u0, v0 = x0.unbind(-1)
@@ -71,25 +71,25 @@ def sampson_distance_sq(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> 
     return num * num / den.clamp_min(1e-30)
 
 
-def _sampson_features(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+def sampson_features(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """The 15 features ``[h0, h1, h1 (x) h0]`` of every match, ``(P, K, 15)``, in which the
-    Sampson numerator and gradient terms are linear (see :func:`_sampson_many`)."""
+    Sampson numerator and gradient terms are linear (see :func:`sampson_distance_sq_many`)."""
     ones = torch.ones_like(x0[..., :1])
     h0, h1 = torch.cat([x0, ones], -1), torch.cat([x1, ones], -1)
     return torch.cat([h0, h1, (h1[..., :, None] * h0[..., None, :]).flatten(-2)], -1)
 
 
-def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, features: Optional[torch.Tensor] = None) -> torch.Tensor:
+def sampson_distance_sq_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, features: Optional[torch.Tensor] = None) -> torch.Tensor:
     """:func:`sampson_distance_sq` of ``F (P, C, 3, 3)``: the Sampson numerator and the four
     gradient terms are linear in the 15 features ``[h0, h1, h1 (x) h0]`` of a match, so all
     ``5 C`` forms come from three matrix products per problem (GEMMs, instead of ``C`` tiny
     ``(K, 3) @ (3, 3)`` products and a dozen passes over ``(C, K)`` temporaries): the rows of
     ``F`` on ``h0`` and its columns on ``h1`` (3 features each) and ``F`` itself on ``h1 (x) h0``
     (9); a third of the multiply-adds of one product of every form on all 15 features.
-    ``features``: :func:`_sampson_features` of ``x0``, ``x1`` where the caller scores many
+    ``features``: :func:`sampson_features` of ``x0``, ``x1`` where the caller scores many
     models on the same matches (then ``x0``, ``x1`` are not read)."""
     P, C = F.shape[:2]
-    X = _sampson_features(x0, x1) if features is None else features  # (P, K, 15)
+    X = sampson_features(x0, x1) if features is None else features  # (P, K, 15)
     K = X.shape[1]
     Xt = X.transpose(-1, -2)  # (P, 15, K)
     f = F.flatten(-2)  # (P, C, 9)
@@ -103,15 +103,15 @@ def _sampson_many(F: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor, features:
     return num * num / den.clamp_min_(1e-30)
 
 
-def _design(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+def eight_point_system(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     """The 8-point system ``A (..., M, 9)`` (float64) of normalised points ``(..., M, 2)``: ``A f = 0``."""
     u0, v0 = x0[..., 0], x0[..., 1]
     u1, v1 = x1[..., 0], x1[..., 1]
     return torch.stack([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0, torch.ones_like(u0)], -1).double()
 
 
-def _eight_point(A: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """(Weighted) 8-point solve of the system ``A (..., M, 9)`` (:func:`_design`) -> rank-2 ``F (..., 3, 3)``.
+def solve_eight_point(A: torch.Tensor, w: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(Weighted) 8-point solve of the system ``A (..., M, 9)`` (:func:`eight_point_system`) -> rank-2 ``F (..., 3, 3)``.
 
     Minimal samples (``M == 8``, no weights) take the null vector of the ``8 x 9`` system from a
     complete QR of its transpose (Householder on the system itself: better conditioned than the
@@ -226,9 +226,9 @@ def _plan_blocks(n_cpu: torch.Tensor):
 
 
 #: (problem, hypothesis, row) scores per slice of a chunk at most on the CPU (see :func:`_fit_block`)
-_SCORE_ELEMENTS = 2**18
+SCORE_ELEMENTS = 2**18
 #: the same on other devices (GPU memory of a round's scores)
-_SCORE_ELEMENTS_DEVICE = 2**26
+SCORE_ELEMENTS_DEVICE = 2**26
 
 #: preemptive scoring: where problems have more than twice ``_PRESCORE_ROWS`` rows, every
 #: hypothesis of a chunk is first scored on ``_PRESCORE_ROWS`` rows spread evenly over the
@@ -249,17 +249,17 @@ _ROUND1_REFITS = 3
 
 
 def _scoring_features(src, dst, rows):
-    """:func:`_sampson_features` ``(P, K, 15)`` of the pixel rows ``src``/``dst (P, K, 2)``, NaN
+    """:func:`sampson_features` ``(P, K, 15)`` of the pixel rows ``src``/``dst (P, K, 2)``, NaN
     where ``rows`` is False: a NaN row's Sampson distance is NaN and counts as no model's inlier,
     so that counting needs no row mask. Computed once per block; the search's scoring gathers them."""
-    X = _sampson_features(src, dst)
+    X = sampson_features(src, dst)
     return torch.where(rows[..., None], X, torch.full((), float("nan"), dtype=X.dtype, device=X.device))
 
 
 def _inlier_counts(Fp, features, thr2):
     """Inlier counts ``(A, C)`` of pixel-space ``Fp (A, C, 3, 3)`` on the rows of
     ``features (A, K, 15)`` (:func:`_scoring_features`: NaN rows never count)."""
-    err = _sampson_many(Fp, None, None, features)
+    err = sampson_distance_sq_many(Fp, None, None, features)
     return torch.count_nonzero(err <= thr2[:, None, None], dim=-1)
 
 
@@ -277,7 +277,7 @@ def _score_hypotheses(act, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, 
     def g(pts):
         return pts[act].gather(1, idx.reshape(A, -1, 1).expand(-1, -1, 2)).reshape(A, C, 8, 2)
 
-    Fc = _eight_point(_design(g(sc), g(dc))).to(dtype)
+    Fc = solve_eight_point(eight_point_system(g(sc), g(dc))).to(dtype)
     Fp = to_pixels(Fc, act)
     Fp = Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
     finite = torch.isfinite(Fc).all(-1).all(-1)
@@ -331,11 +331,11 @@ def _scored_per_problem(C: int, K: int, chunk: int, mixed: bool = False) -> int:
 
 
 def _score_in_slices(ids, seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed=False):
-    """:func:`_score_hypotheses` of the problems ``ids`` in slices of about ``_SCORE_ELEMENTS``
-    (problem, hypothesis, row) scores on the CPU (cache-sized temporaries), ``_SCORE_ELEMENTS_DEVICE``
+    """:func:`_score_hypotheses` of the problems ``ids`` in slices of about ``SCORE_ELEMENTS``
+    (problem, hypothesis, row) scores on the CPU (cache-sized temporaries), ``SCORE_ELEMENTS_DEVICE``
     elsewhere; every problem's numbers are its own either way."""
     K = feat_c.shape[1]
-    budget = _SCORE_ELEMENTS if ids.device.type == "cpu" else _SCORE_ELEMENTS_DEVICE
+    budget = SCORE_ELEMENTS if ids.device.type == "cpu" else SCORE_ELEMENTS_DEVICE
     step = max(1, budget // _scored_per_problem(C, K, chunk, mixed))
     parts = [_score_hypotheses(ids[a : a + step], seed, n, done, C, chunk, sc, dc, feat_c, rows, thr2, to_pixels, dtype, mixed)
              for a in range(0, ids.numel(), step)]
@@ -407,7 +407,7 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
         Fp = to_pixels(Fn[:, None], everyone)[:, 0]
         return Fp / Fp.flatten(-2).norm(dim=-1).clamp_min(1e-30)[:, None, None]
 
-    A = _design(s, d)  # the 8-point system of all rows (local optimisation, refit)
+    A = eight_point_system(s, d)  # the 8-point system of all rows (local optimisation, refit)
     with torch.no_grad():
         # round 1: the first chunk of every problem (a block's problems all have 8 rows or more)
         C = min(chunk, max_iters)
@@ -421,7 +421,7 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
         # of its 8 rows tilts it, the more so the noisier the keypoints)
         inl = (sampson_distance_sq(pix(best_F.to(dtype)), src, dst) <= thr2[:, None]) & mask
         for step in range(_ROUND1_REFITS):
-            F_lo = _eight_point(A, inl.to(dtype)).to(dtype)
+            F_lo = solve_eight_point(A, inl.to(dtype)).to(dtype)
             inl_lo = (sampson_distance_sq(pix(F_lo), src, dst) <= thr2[:, None]) & mask
             lo = inl_lo.sum(-1)
             better = (best >= 8) & (lo > best) & torch.isfinite(F_lo).flatten(-2).all(-1)
@@ -445,30 +445,30 @@ def _fit_block(src, dst, mask, *, threshold, confidence, max_iters, seed, chunk,
     # refine on the inliers (8-point), a few iterations; a refit replaces the model
     # when it lowers the truncated squared Sampson error (MSAC score) of all rows
     F = pix(best_F.to(dtype))
-    refit = lambda w: pix(_eight_point(A, w.to(dtype)).to(dtype))
-    F, err, _ = _refine_on_inliers(F, sampson_distance_sq(F, src, dst), refit, src, dst, mask, thr2[:, None], best >= 8)
+    refit = lambda w: pix(solve_eight_point(A, w.to(dtype)).to(dtype))
+    F, err, _ = refine_on_inliers(F, sampson_distance_sq(F, src, dst), refit, src, dst, mask, thr2[:, None], best >= 8)
     inl = (err <= thr2[:, None]) & mask
     success = (best >= 8) & (inl.sum(-1) >= 8)
     inl = inl & success[:, None]
     return FundamentalFit(torch.where(success[:, None, None], F, torch.zeros_like(F)), inl, inl.sum(-1), success)
 
 
-def _msac(err2: torch.Tensor, rows: torch.Tensor, thr2) -> torch.Tensor:
+def msac_cost(err2: torch.Tensor, rows: torch.Tensor, thr2) -> torch.Tensor:
     """The truncated squared error ``err2 (..., K)`` summed over ``rows`` -> ``(...)`` (``thr2`` a
     number or a tensor that broadcasts)."""
     return torch.where(rows, err2.clamp(max=thr2), torch.zeros_like(err2)).sum(-1)
 
 
-def _refine_on_inliers(F, err, refit, src, dst, mask, thr2, usable, iters: int = 3):
+def refine_on_inliers(F, err, refit, src, dst, mask, thr2, usable, iters: int = 3):
     """Pixel-space models ``F (P, 3, 3)`` with their squared Sampson distances ``err (P, K)`` on
     ``src, dst``, refined by ``iters`` refits on their inliers within ``thr2`` (``refit``: inlier
     mask -> pixel-space models), each kept where it lowers the MSAC cost of the real rows
     ``mask`` (and the problem is ``usable``). Returns ``(F, err, cost)``."""
-    cost = _msac(err, mask, thr2)
+    cost = msac_cost(err, mask, thr2)
     for _ in range(iters):
         F2 = refit((err <= thr2) & mask)
         err2 = sampson_distance_sq(F2, src, dst)
-        cost2 = _msac(err2, mask, thr2)
+        cost2 = msac_cost(err2, mask, thr2)
         ok = usable & (cost2 <= cost) & torch.isfinite(F2).flatten(-2).all(-1)
         F = torch.where(ok[:, None, None], F2, F)
         err, cost = torch.where(ok[:, None], err2, err), torch.where(ok, cost2, cost)

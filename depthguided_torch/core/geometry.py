@@ -58,7 +58,7 @@ def cross_matrix(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(*v.shape[:-1], 3, 3)
 
 
-def _hartley(points: torch.Tensor, weights: Optional[torch.Tensor]):
+def hartley_normalize(points: torch.Tensor, weights: Optional[torch.Tensor]):
     """Hartley-normalised points ``(P, K, 2)``, weighted centroids ``(P, 2)`` and scales ``(P,)``
     (see :func:`normalization_transform`); ``weights`` are in the points' dtype, None: all ones
     (the same numbers without the multiplications by one)."""
@@ -78,7 +78,7 @@ def _hartley(points: torch.Tensor, weights: Optional[torch.Tensor]):
     return diff * scale[:, None, None], centre, scale
 
 
-def _similarity(centre: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+def similarity_matrices(centre: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """``(P, 3, 3)`` matrices ``[[s, 0, -s cx], [0, s, -s cy], [0, 0, 1]]``."""
     zero, one = torch.zeros_like(scale), torch.ones_like(scale)
     shift = -scale[:, None] * centre
@@ -97,8 +97,8 @@ def normalization_transform(points: torch.Tensor, weights: torch.Tensor) -> torc
         the weighted mean distance to ``sqrt(2)``. Empty or single-point sets get a pure
         translation (scale 1), so ``T`` is always finite and invertible.
     """
-    _, centre, scale = _hartley(points, weights.to(points.dtype))
-    return _similarity(centre, scale)
+    _, centre, scale = hartley_normalize(points, weights.to(points.dtype))
+    return similarity_matrices(centre, scale)
 
 
 def apply_transform(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -322,8 +322,8 @@ def weighted_dlt(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor) ->
     """
     out_dtype = src.dtype
     src64, dst64, w64 = src.double(), dst.double(), weights.double()
-    s, cs, ss = _hartley(src64, w64)
-    d, cd, sd = _hartley(dst64, w64)
+    s, cs, ss = hartley_normalize(src64, w64)
+    d, cd, sd = hartley_normalize(dst64, w64)
     # DLT rows per correspondence with q = (x, y, 1): a = (-q, 0, u q), b = (0, -q, v q), so the
     # normal matrix M = sum_k w_k (a a^T + b b^T) has 3x3 blocks that are weighted sums of q q^T
     # with the weights w, w u, w v and w (u^2 + v^2): one batched product gives all four
@@ -344,7 +344,7 @@ def weighted_dlt(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor) ->
     M = torch.where(finite[:, None, None], M, torch.eye(9, dtype=M.dtype, device=M.device))
     _, vecs = torch.linalg.eigh(M)
     Hn = vecs[..., 0].reshape(-1, 3, 3)
-    H = _denormalize(Hn, _similarity(cs, ss), cd, sd)
+    H = denormalize_by_similarity(Hn, similarity_matrices(cs, ss), cd, sd)
     count = (weights > 0).sum(-1)
     ok = (count >= 4) & finite & torch.isfinite(H).all(dim=(-1, -2))
     return H.to(out_dtype), ok
@@ -355,10 +355,10 @@ def denormalize_homography(Hn: torch.Tensor, Ts: torch.Tensor, Td: torch.Tensor)
 
     ``Ts``, ``Td``: similarities of :func:`normalization_transform`."""
     scale = Td[:, 0, 0]
-    return _denormalize(Hn, Ts, -Td[:, :2, 2] / scale[:, None], scale)
+    return denormalize_by_similarity(Hn, Ts, -Td[:, :2, 2] / scale[:, None], scale)
 
 
-def _denormalize(Hn, Ts, centre_d, scale_d):
+def denormalize_by_similarity(Hn, Ts, centre_d, scale_d):
     """``Td^-1 @ Hn @ Ts`` with ``Td^-1 = [[1/s, 0, cx], [0, 1/s, cy], [0, 0, 1]]``, normalised."""
     inv = 1.0 / scale_d
     zero, one = torch.zeros_like(inv), torch.ones_like(inv)

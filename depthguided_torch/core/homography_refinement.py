@@ -9,7 +9,13 @@ from __future__ import annotations
 
 import torch
 
-from .geometry import _denormalize, _hartley, _similarity, homography_from_4, row_sum
+from .geometry import (
+    denormalize_by_similarity,
+    hartley_normalize,
+    homography_from_4,
+    row_sum,
+    similarity_matrices,
+)
 from .magsac import magsac_terms
 
 __all__ = ["DLTSystem", "constant", "refine", "refit_inliers"]
@@ -48,10 +54,10 @@ class DLTSystem:
         if normalise:
             # src and dst normalised as one batch (half the ops of two calls, the same arithmetic)
             weights = mask.to(f64) if padded else None
-            both, centre, scale = _hartley(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
+            both, centre, scale = hartley_normalize(torch.cat([src, dst]).to(f64), torch.cat([weights, weights]) if padded else None)
             self.s, self.d = both[:P], both[P:]
             self.cd, self.sd = centre[P:], scale[P:]
-            self.Ts = _similarity(centre[:P], scale[:P])
+            self.Ts = similarity_matrices(centre[:P], scale[:P])
             self.inv_sd = (1.0 / self.sd)[:, None]
         else:  # coordinates normalised already (the search's): errors in their units, no pixel()
             self.s, self.d = src.to(f64), dst.to(f64)
@@ -122,7 +128,7 @@ class DLTSystem:
 
     def pixel(self, Hn):
         """``Td^-1 @ Hn @ Ts`` in pixel units (``H[2, 2] = 1`` where possible)."""
-        return _denormalize(Hn, self.Ts, self.cd, self.sd)
+        return denormalize_by_similarity(Hn, self.Ts, self.cd, self.sd)
 
 
 #: inverse iterations of :func:`_smallest_eigenvector`

@@ -27,16 +27,16 @@ import torch
 from .check import check_positive
 from .consistency import kept_median
 from .epipolar import (
-    _SCORE_ELEMENTS,
-    _SCORE_ELEMENTS_DEVICE,
+    SCORE_ELEMENTS,
+    SCORE_ELEMENTS_DEVICE,
     FundamentalFit,
-    _design,
-    _eight_point,
-    _msac,
-    _refine_on_inliers,
-    _sampson_features,
-    _sampson_many,
+    eight_point_system,
+    msac_cost,
+    refine_on_inliers,
     sampson_distance_sq,
+    sampson_distance_sq_many,
+    sampson_features,
+    solve_eight_point,
 )
 from .geometry import (
     apply_transform,
@@ -108,13 +108,13 @@ def plane_parallax_fundamentals(
     Fc = Fc / Fc.flatten(-2).norm(dim=-1).clamp_min(1e-300)[..., None, None]
     F = _best_by_msac(Fc, src, dst, mask, thr2)
     T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
-    A = _design(apply_transform(T0, src), apply_transform(T1, dst))
+    A = eight_point_system(apply_transform(T0, src), apply_transform(T1, dst))
 
     def refit(inliers):  # an 8-point fit on the inliers, in pixels, unit norm
-        F2 = T1.transpose(-1, -2) @ _eight_point(A, inliers.double()) @ T0
+        F2 = T1.transpose(-1, -2) @ solve_eight_point(A, inliers.double()) @ T0
         return F2 / F2.flatten(-2).norm(dim=-1).clamp_min(1e-300)[:, None, None]
 
-    F, err, cost = _refine_on_inliers(F, sampson_distance_sq(F, src, dst), refit, src, dst, mask, thr2, usable)
+    F, err, cost = refine_on_inliers(F, sampson_distance_sq(F, src, dst), refit, src, dst, mask, thr2, usable)
     inl = (err <= thr2) & mask
     success = usable & (inl.sum(-1) >= 8) & torch.isfinite(F).flatten(-2).all(-1)
     inl = inl & success[:, None]
@@ -154,10 +154,10 @@ def _msac_scores(Fc, src, dst, rows, thr2: float) -> torch.Tensor:
     """MSAC costs ``(P, C)`` of the models ``Fc (P, C, 3, 3)`` on ``rows (P, K)``, in slices of
     problems (cache-sized on the CPU); NaN models cost ``inf``."""
     P, C, K = Fc.shape[0], Fc.shape[1], src.shape[1]
-    budget = _SCORE_ELEMENTS if src.device.type == "cpu" else _SCORE_ELEMENTS_DEVICE
+    budget = SCORE_ELEMENTS if src.device.type == "cpu" else SCORE_ELEMENTS_DEVICE
     step = max(1, budget // max(C * K, 1))
-    features = _sampson_features(src, dst)
-    cost = torch.cat([_msac(_sampson_many(Fc[a : a + step], src, dst, features[a : a + step]), rows[a : a + step, None], thr2)
+    features = sampson_features(src, dst)
+    cost = torch.cat([msac_cost(sampson_distance_sq_many(Fc[a : a + step], src, dst, features[a : a + step]), rows[a : a + step, None], thr2)
                       for a in range(0, P, step)])
     return torch.nan_to_num(cost, nan=float("inf"))
 
@@ -274,12 +274,12 @@ def depth_consistent_refit(F: torch.Tensor, src: torch.Tensor, dst: torch.Tensor
     if K == 0:
         return F, err, torch.zeros(P, dtype=torch.float64, device=src.device)
     T0, T1 = normalization_transform(src, mask), normalization_transform(dst, mask)
-    A = _design(apply_transform(T0, src), apply_transform(T1, dst))
+    A = eight_point_system(apply_transform(T0, src), apply_transform(T1, dst))
     for _ in range(iters):
         law = _depth_law(F, src, dst, (err <= thr2) & mask, depth)
         slot = torch.where(law.w, law.rows, torch.full_like(law.rows, K))  # unused slots to a spare column
         follows = torch.zeros(P, K + 1, dtype=torch.bool, device=src.device).scatter_(1, slot, law.fit & law.w)[:, :K]
-        F2 = T1.transpose(-1, -2) @ _eight_point(A, follows.double()) @ T0
+        F2 = T1.transpose(-1, -2) @ solve_eight_point(A, follows.double()) @ T0
         F2 = F2 / F2.flatten(-2).norm(dim=-1).clamp_min(1e-300)[:, None, None]
         ok = (follows.sum(-1) >= 8) & torch.isfinite(F2).flatten(-2).all(-1)
         F = torch.where(ok[:, None, None], F2, F)

@@ -26,7 +26,7 @@ import torch
 from ..core.check import InvalidInputError, check_positive
 from ..core.epipolar import sampson_distance_sq
 from ..core.geometry import cross_matrix
-from .pose import _need_cv2, _normalise, pair_pose, pose_error
+from .pose import need_cv2, pair_pose, pose_error, to_camera_coordinates
 
 __all__ = ["rigid_alternative"]
 
@@ -59,7 +59,7 @@ def rigid_alternative(pair, *, threshold: float = 1.5, runs: int = 3) -> dict:
     pose = pair_pose(pair)
     if pose is None:
         raise InvalidInputError(f"pair {getattr(pair, 'name', '?')!r} has no intrinsics and ground-truth pose in meta")
-    cv2 = _need_cv2()
+    cv2 = need_cv2()
     K0, K1, R, t = pose
     k0, k1 = np.asarray(pair.kpts0, np.float64), np.asarray(pair.kpts1, np.float64)
     truth = np.asarray(pair.truth, bool)
@@ -69,7 +69,7 @@ def rigid_alternative(pair, *, threshold: float = 1.5, runs: int = 3) -> dict:
     rest = ~on_true & ~truth  # false matches the true motion does not explain
     out = {"num_true": int(truth.sum()), "true_support": int(on_true.sum()), "alternative_support": 0, "alternative_error": None}
     if rest.sum() >= 5:
-        n0, n1 = _normalise(k0[rest], K0), _normalise(k1[rest], K1)
+        n0, n1 = to_camera_coordinates(k0[rest], K0), to_camera_coordinates(k1[rest], K1)
         thr = float(threshold) / float(np.mean([K0[0, 0], K1[0, 0], K0[1, 1], K1[1, 1]]))
         for seed in range(int(runs)):
             cv2.setRNGSeed(seed)

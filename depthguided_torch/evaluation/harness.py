@@ -301,7 +301,7 @@ class _Cell:
     seconds: float = 0.0
 
 
-def _stderr(msg: str) -> None:
+def print_stderr(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
@@ -352,7 +352,7 @@ class EvalBatch:
     store: Optional[PartStore] = None
     resume: bool = False
     keep_going: bool = False
-    warn: Callable[[str], None] = _stderr
+    warn: Callable[[str], None] = print_stderr
     failures: List[Tuple[str, str]] = field(default_factory=list)
     _failed: Set[str] = field(default_factory=set)
     _computed: Set[str] = field(default_factory=set)
@@ -529,13 +529,13 @@ def evaluate(pairs, methods: Optional[Sequence[str]] = None, threshold: float = 
             ``keep_going``; every pair failed.
     """
     batch = batch if batch is not None else EvalBatch()
-    chosen, cells = _evaluate_cells(pairs, methods, threshold, seed, progress, batch)
+    chosen, cells = evaluate_cells(pairs, methods, threshold, seed, progress, batch)
     if not batch.kept_indices(pairs):
         raise InvalidInputError(f"every pair failed: {dict(batch.failures)}")
-    return _assemble(chosen, cells, pairs, threshold, seed, keep_masks, batch)
+    return assemble_result(chosen, cells, pairs, threshold, seed, keep_masks, batch)
 
 
-def _evaluate_cells(pairs, methods, threshold, seed, progress, batch: EvalBatch):
+def evaluate_cells(pairs, methods, threshold, seed, progress, batch: EvalBatch):
     """The methods and their cells (``name -> [cell per pair]``)."""
     check_positive("threshold", threshold)
     if not pairs:
@@ -544,7 +544,7 @@ def _evaluate_cells(pairs, methods, threshold, seed, progress, batch: EvalBatch)
     return chosen, {m.name: _run_method(m, pairs, threshold, seed, progress, batch) for m in chosen}
 
 
-def _assemble(chosen: List[Method], cells: dict, pairs, threshold: float, seed: int, keep_masks: bool,
+def assemble_result(chosen: List[Method], cells: dict, pairs, threshold: float, seed: int, keep_masks: bool,
               batch: EvalBatch) -> dict:
     """The result dict of :func:`evaluate` from the cells, over the pairs that did not fail."""
     keep = batch.kept_indices(pairs)
@@ -614,11 +614,11 @@ def sweep_depth_range(pairs, methods: Optional[Sequence[str]] = None, threshold:
         pairs that did not fail.
     """
     batch = batch if batch is not None else EvalBatch()
-    runs = _sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch)
-    return _sweep_rows(runs, pairs, batch.kept_indices(pairs))
+    runs = sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch)
+    return sweep_rows(runs, pairs, batch.kept_indices(pairs))
 
 
-def _sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch: EvalBatch):
+def sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch: EvalBatch):
     """``[(range, method, cells)]`` of the sweep."""
     chosen = [m for m in resolve_methods(methods) if m.variant == "depth-guided"] if methods else []
     if not chosen:
@@ -634,7 +634,7 @@ def _sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch: EvalB
     return runs
 
 
-def _sweep_rows(runs, pairs, keep: List[int]) -> List[dict]:
+def sweep_rows(runs, pairs, keep: List[int]) -> List[dict]:
     rows = []
     for r, m, cells in runs:
         per = [None if cells[i].kept is None else pair_metrics(cells[i].kept, pairs[i].truth) for i in keep]

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from ..core.check import InvalidInputError, check_choice, check_positive
-from .pose import _normalise
+from .pose import to_camera_coordinates
 
 __all__ = [
     "MethodUnavailable",
@@ -150,7 +150,7 @@ def opencv_essential(pair, threshold: float = 3.0, seed: int = 0) -> np.ndarray:
         return np.zeros(len(k0), dtype=bool)
     focal = float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
     cv2.setRNGSeed(int(seed))
-    E, mask = cv2.findEssentialMat(_normalise(k0, K0), _normalise(k1, K1), np.eye(3), method=cv2.USAC_MAGSAC, prob=0.999,
+    E, mask = cv2.findEssentialMat(to_camera_coordinates(k0, K0), to_camera_coordinates(k1, K1), np.eye(3), method=cv2.USAC_MAGSAC, prob=0.999,
                                    threshold=float(threshold) / focal)
     return _mask_from_cv(mask, len(k0)) if E is not None else np.zeros(len(k0), dtype=bool)
 

@@ -76,7 +76,7 @@ def pair_pose(pair):
     return K0, K1, R, t
 
 
-def _need_cv2():
+def need_cv2():
     try:
         import cv2
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -84,7 +84,7 @@ def _need_cv2():
     return cv2
 
 
-def _normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+def to_camera_coordinates(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (pts - K[[0, 1], [2, 2]][None]) / K[[0, 1], [0, 1]][None]
 
 
@@ -101,7 +101,7 @@ def estimate_relative_pose(kpts0, kpts1, K0, K1, *, threshold: float = PIXEL_THR
         ``(R (3, 3), t (3,) unit, inliers (N,) bool)``, or None (fewer than :data:`MIN_MATCHES`
         matches, no essential matrix, no point in front of both cameras).
     """
-    cv2 = _need_cv2()
+    cv2 = need_cv2()
     k0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
     k1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
     if k0.shape != k1.shape:
@@ -109,7 +109,7 @@ def estimate_relative_pose(kpts0, kpts1, K0, K1, *, threshold: float = PIXEL_THR
     if len(k0) < MIN_MATCHES:
         return None
     K0, K1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
-    n0, n1 = _normalise(k0, K0), _normalise(k1, K1)
+    n0, n1 = to_camera_coordinates(k0, K0), to_camera_coordinates(k1, K1)
     thr = float(threshold) / float(np.mean([K0[0, 0], K1[0, 0], K0[1, 1], K1[1, 1]]))
     cv2.setRNGSeed(int(seed))
     E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=_CONFIDENCE, threshold=thr)

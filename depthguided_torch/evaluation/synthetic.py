@@ -60,8 +60,8 @@ _DEPTH_LOOKUPS = ("raycast", "map")
 _MONO_OUTPUTS = ("depth", "inverse_depth")
 
 # face codes of a building hit (building-local axes)
-_FACE_MINUS_X, _FACE_PLUS_X, _FACE_MINUS_Y, _FACE_PLUS_Y, _FACE_BOTTOM, _FACE_ROOF = range(6)
-_SKY_COLOR = np.array([0.72, 0.80, 0.92], dtype=np.float32)
+_FACE_MINUS_X, _FACE_PLUS_X, FACE_MINUS_Y, _FACE_PLUS_Y, FACE_BOTTOM, FACE_ROOF = range(6)
+SKY_COLOR = np.array([0.72, 0.80, 0.92], dtype=np.float32)
 
 
 # --------------------------------------------------------------------------------------
@@ -180,13 +180,13 @@ class SyntheticPair:
 # --------------------------------------------------------------------------------------
 # validation helpers
 # --------------------------------------------------------------------------------------
-def _check_seed(name: str, value: Any) -> int:
+def check_seed(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         raise InvalidInputError(f"{name} must be a non-negative integer, got {describe(value)}")
     return int(value)
 
 
-def _check_real(name: str, value: Any, lo: float = -math.inf, hi: float = math.inf,
+def check_real(name: str, value: Any, lo: float = -math.inf, hi: float = math.inf,
                 lo_open: bool = False, hi_open: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise InvalidInputError(f"{name} must be a number, got {describe(value)}")
@@ -199,7 +199,7 @@ def _check_real(name: str, value: Any, lo: float = -math.inf, hi: float = math.i
     return v
 
 
-def _check_size(value: Any) -> Tuple[int, int]:
+def check_size(value: Any) -> Tuple[int, int]:
     ok = isinstance(value, (tuple, list)) and len(value) == 2 and all(
         isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 8 for v in value)
     if not ok:
@@ -210,8 +210,8 @@ def _check_size(value: Any) -> Tuple[int, int]:
 def _check_range(name: str, value: Any, lo: float, hi: float) -> Tuple[float, float]:
     if not isinstance(value, (tuple, list)) or len(value) != 2:
         raise InvalidInputError(f"{name} must be a (min, max) pair, got {describe(value)}")
-    a = _check_real(f"{name}[0]", value[0], lo, hi)
-    b = _check_real(f"{name}[1]", value[1], lo, hi)
+    a = check_real(f"{name}[0]", value[0], lo, hi)
+    b = check_real(f"{name}[1]", value[1], lo, hi)
     if a > b:
         raise InvalidInputError(f"{name} must satisfy min <= max, got {tuple(value)!r}")
     return a, b
@@ -273,14 +273,14 @@ def _check_camera_outside(scene: UrbanScene, center: np.ndarray, name: str) -> N
     if center[2] <= 0:
         raise InvalidInputError(f"{name} must be above the ground (z > 0), got camera centre {center.tolist()!r}")
     if scene.num_buildings:
-        lx, ly = _to_local(scene, center[0], center[1])
+        lx, ly = to_local(scene, center[0], center[1])
         inside = (np.abs(lx) <= scene.half_sizes[:, 0]) & (np.abs(ly) <= scene.half_sizes[:, 1]) & (center[2] <= scene.heights)
         if inside.any():
             raise InvalidInputError(f"{name} must lie outside every building, got camera centre {center.tolist()!r} "
                                     f"inside building {int(np.flatnonzero(inside)[0])}")
 
 
-def _to_local(scene: UrbanScene, x: Any, y: Any, b: Any = None) -> Tuple[np.ndarray, np.ndarray]:
+def to_local(scene: UrbanScene, x: Any, y: Any, b: Any = None) -> Tuple[np.ndarray, np.ndarray]:
     """World (x, y) -> building-local coordinates (for building indices ``b`` or all)."""
     if b is None:
         cx, cy, yaw = scene.centers[:, 0], scene.centers[:, 1], scene.yaws
@@ -330,7 +330,7 @@ def _procedural_bricks(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=2)
-def _texture_bank(source: str) -> Dict[str, List[np.ndarray]]:
+def texture_bank(source: str) -> Dict[str, List[np.ndarray]]:
     """Mip pyramids (level 0 first) of the detail textures and the smooth noise texture.
 
     All textures are zero-mean, unit-std float32, square and periodic with a power-of-two
@@ -360,12 +360,12 @@ def _texture_bank(source: str) -> Dict[str, List[np.ndarray]]:
     return pyramids
 
 
-def _resolve_texture_source(source: str) -> str:
+def resolve_texture_source(source: str) -> str:
     check_choice("texture_source", source, _TEXTURE_SOURCES)
     if source == "procedural":
         return source
     try:
-        _texture_bank("skimage")
+        texture_bank("skimage")
         return "skimage"
     except (ImportError, OSError):
         if source == "skimage":
@@ -397,7 +397,7 @@ def _bilinear_wrap(level: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
     return top + fy * (bot - top)
 
 
-def _sample_mip(pyr: List[np.ndarray], u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+def sample_mip(pyr: List[np.ndarray], u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
     """Trilinear mip-mapped lookup of a periodic texture.
 
     ``u, v`` (M,) texel coordinates of level 0 (texel centres at integers), ``footprint``
@@ -435,10 +435,10 @@ def _layer(pyr: List[np.ndarray], x: np.ndarray, y: np.ndarray, fp_m: np.ndarray
     c, s = np.cos(angle), np.sin(angle)
     u = (c * x - s * y) / texel + off_u
     v = (s * x + c * y) / texel + off_v
-    return _sample_mip(pyr, u, v, fp_m / texel)
+    return sample_mip(pyr, u, v, fp_m / texel)
 
 
-def _filtered_pulse(x: np.ndarray, a: float, b: float, w: np.ndarray) -> np.ndarray:
+def filtered_pulse(x: np.ndarray, a: float, b: float, w: np.ndarray) -> np.ndarray:
     """Box-filtered periodic pulse (period 1, value 1 on [a, b) of each period) of width ``w``."""
     w = np.maximum(w, 1e-4)
 
@@ -454,7 +454,7 @@ def _smoothstep(e0: Any, e1: Any, x: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _hash01(*ints: np.ndarray) -> np.ndarray:
+def hash01(*ints: np.ndarray) -> np.ndarray:
     """Deterministic pseudo-random value in [0, 1) per integer tuple."""
     h = np.zeros(np.broadcast(*ints).shape, dtype=np.uint64)
     primes = (np.uint64(73856093), np.uint64(19349663), np.uint64(83492791), np.uint64(2654435761))
@@ -511,13 +511,13 @@ def make_urban_scene(seed: int = 0, *, num_buildings: Optional[int] = None,
     Returns:
         :class:`UrbanScene`.
     """
-    seed = _check_seed("seed", seed)
+    seed = check_seed("seed", seed)
     if num_buildings is not None:
         if isinstance(num_buildings, bool) or not isinstance(num_buildings, (int, np.integer)) or not 0 <= num_buildings <= 500:
             raise InvalidInputError(f"num_buildings must be None or an integer in [0, 500], got {describe(num_buildings)}")
     if not isinstance(region, (tuple, list)) or len(region) != 4:
         raise InvalidInputError(f"region must be (xmin, ymin, xmax, ymax), got {describe(region)}")
-    reg = tuple(_check_real(f"region[{i}]", r) for i, r in enumerate(region))
+    reg = tuple(check_real(f"region[{i}]", r) for i, r in enumerate(region))
     if not (reg[2] > reg[0] and reg[3] > reg[1]):
         raise InvalidInputError(f"region must have xmax > xmin and ymax > ymin, got {tuple(region)!r}")
     hmin, hmax = _check_range("height_range", height_range, 0.0, 1e4)
@@ -526,9 +526,9 @@ def make_urban_scene(seed: int = 0, *, num_buildings: Optional[int] = None,
     smin, smax = _check_range("size_range", size_range, 0.0, 1e4)
     if smin <= 0:
         raise InvalidInputError(f"size_range must be positive, got {tuple(size_range)!r}")
-    texel_size = _check_real("texel_size", texel_size, 0.0, 1e3, lo_open=True)
-    gap = _check_real("gap", gap, 0.0, 1e3)
-    source = _resolve_texture_source(texture_source)
+    texel_size = check_real("texel_size", texel_size, 0.0, 1e3, lo_open=True)
+    gap = check_real("gap", gap, 0.0, 1e3)
+    source = resolve_texture_source(texture_source)
 
     rng = np.random.default_rng(seed)
     n_target = int(rng.integers(5, 41)) if num_buildings is None else int(num_buildings)
@@ -601,8 +601,8 @@ def intrinsics(size: Sequence[int] = (800, 600), hfov: float = 65.0) -> np.ndarr
         ``(3, 3)`` float64 ``K`` with ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2`` (integer
         coordinates are pixel centres) and ``f = (W / 2) / tan(hfov / 2)``.
     """
-    w, h = _check_size(size)
-    hfov = _check_real("hfov", hfov, 1.0, 170.0)
+    w, h = check_size(size)
+    hfov = check_real("hfov", hfov, 1.0, 170.0)
     f = 0.5 * w / math.tan(math.radians(hfov) / 2.0)
     return np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
 
@@ -632,10 +632,10 @@ def uav_pose(position: Any, *, heading: float = 0.0, oblique: float = 0.0, roll:
         ``(R (3, 3), t (3,))`` with ``x_cam = R @ x_world + t``.
     """
     pos = _as_array("position", position, "(3,)", 1, 3, allow_sequence=True)
-    heading = _check_real("heading", heading)
-    oblique = _check_real("oblique", oblique, 0.0, 89.0)
-    roll = _check_real("roll", roll, -90.0, 90.0)
-    pitch = _check_real("pitch", pitch, -90.0, 90.0)
+    heading = check_real("heading", heading)
+    oblique = check_real("oblique", oblique, 0.0, 89.0)
+    roll = check_real("roll", roll, -90.0, 90.0)
+    pitch = check_real("pitch", pitch, -90.0, 90.0)
     psi, th = math.radians(heading), math.radians(oblique)
     h = np.array([math.cos(psi), math.sin(psi), 0.0])
     up = np.array([0.0, 0.0, 1.0])
@@ -676,8 +676,8 @@ def _box_intersect(scene: UrbanScene, b: int, C: np.ndarray, D: np.ndarray) -> T
     isx = (tminx >= tminy) & (tminx >= tminz)
     isy = ~isx & (tminy >= tminz)
     face = np.where(isx, np.where(dx > 0, _FACE_MINUS_X, _FACE_PLUS_X),
-                    np.where(isy, np.where(dy > 0, _FACE_MINUS_Y, _FACE_PLUS_Y),
-                             np.where(dz < 0, _FACE_ROOF, _FACE_BOTTOM))).astype(np.int8)
+                    np.where(isy, np.where(dy > 0, FACE_MINUS_Y, _FACE_PLUS_Y),
+                             np.where(dz < 0, FACE_ROOF, FACE_BOTTOM))).astype(np.int8)
     return np.where(hit, tnear, np.inf), face
 
 
@@ -697,7 +697,7 @@ def _screen_bbox(corners: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarra
     return (u.min() - 1.0, u.max() + 1.0, v.min() - 1.0, v.max() + 1.0)
 
 
-def _cast(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, u: np.ndarray, v: np.ndarray,
+def cast_rays(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, u: np.ndarray, v: np.ndarray,
           grid: bool, w: int, h: int) -> Dict[str, np.ndarray]:
     """Cast rays through pixel coordinates.
 
@@ -766,14 +766,14 @@ def raycast_depth(scene: UrbanScene, K: Any, R: Any, t: Any, points: Any) -> np.
     K, R, t = _check_camera(K, R, t)
     pts = _as_array("points", points, "(N, 2)", 2, 2)
     _check_camera_outside(scene, -R.T @ t, "camera")
-    out = _cast(scene, K, R, t, pts[:, 0], pts[:, 1], grid=False, w=0, h=0)["depth"]
+    out = cast_rays(scene, K, R, t, pts[:, 0], pts[:, 1], grid=False, w=0, h=0)["depth"]
     return np.where(np.isfinite(out), out, np.nan)
 
 
 # --------------------------------------------------------------------------------------
 # shading
 # --------------------------------------------------------------------------------------
-def _shade(scene: UrbanScene, n: np.ndarray) -> np.ndarray:
+def lambert_shade(scene: UrbanScene, n: np.ndarray) -> np.ndarray:
     """Lambertian factor (ambient 0.55) for unit normals ``n`` (..., 3)."""
     return 0.55 + 0.45 * np.clip(n @ scene.sun, 0.0, None)
 
@@ -799,8 +799,8 @@ def _roof_color(scene: UrbanScene, bank: Dict[str, List[np.ndarray]], b: np.ndar
     off = scene.tex_offsets[b]
     u = lx / texel + off[:, 0]
     v = ly / texel + off[:, 1]
-    detail = _sample_mip(bank["gravel"], u, v, fp / texel)
-    blot = _sample_mip(bank["noise"], lx / 0.08 + off[:, 1], ly / 0.08 + off[:, 0], fp / 0.08)
+    detail = sample_mip(bank["gravel"], u, v, fp / texel)
+    blot = sample_mip(bank["noise"], lx / 0.08 + off[:, 1], ly / 0.08 + off[:, 0], fp / 0.08)
     edge = np.minimum(scene.half_sizes[b, 0] - np.abs(lx), scene.half_sizes[b, 1] - np.abs(ly))
     band = 1.0 - _smoothstep(0.6, 0.6 + np.maximum(fp, 0.05), edge)
     val = (1.0 + 0.3 * detail) * (1.0 + 0.18 * np.clip(blot, -2.5, 2.5)) * (1.0 + 0.35 * band)
@@ -811,11 +811,11 @@ def _facade_color(scene: UrbanScene, bank: Dict[str, List[np.ndarray]], b: np.nd
                   along: np.ndarray, z: np.ndarray, fp: np.ndarray) -> np.ndarray:
     texel = scene.texel_size * scene.detail_scale[b, 0]
     off = scene.tex_offsets[b] + 911.0 * face[:, None]
-    detail = _sample_mip(bank["brick"], along / texel + off[:, 0], z / texel + off[:, 1], fp / texel)
+    detail = sample_mip(bank["brick"], along / texel + off[:, 0], z / texel + off[:, 1], fp / texel)
     sx, sz = scene.window_grid[b, 0], scene.window_grid[b, 1]
-    wmask = _filtered_pulse(along / sx, 0.22, 0.78, fp / sx) * _filtered_pulse(z / sz, 0.30, 0.78, fp / sz)
+    wmask = filtered_pulse(along / sx, 0.22, 0.78, fp / sx) * filtered_pulse(z / sz, 0.30, 0.78, fp / sz)
     wmask = wmask * (z < scene.heights[b] - 1.0) * (z > 1.0)
-    cell = _hash01(np.floor(along / sx), np.floor(z / sz), b, face)
+    cell = hash01(np.floor(along / sx), np.floor(z / sz), b, face)
     keep = np.clip(1.0 - fp / np.minimum(sx, sz), 0.0, 1.0)
     bright = 0.62 + (0.25 + 0.75 * cell - 0.62) * keep
     wall = scene.wall_colors[b] * (1.0 + 0.28 * detail)[:, None]
@@ -823,7 +823,7 @@ def _facade_color(scene: UrbanScene, bank: Dict[str, List[np.ndarray]], b: np.nd
     return wall * (1.0 - wmask)[:, None] + glass * wmask[:, None]
 
 
-def _gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
+def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Separable Gaussian blur (edge-replicating) of (H, W) or (H, W, C) arrays, float32 out."""
     img = np.asarray(img, dtype=np.float32)
     if sigma <= 0:
@@ -865,17 +865,17 @@ def render_view(scene: UrbanScene, K: Any, R: Any, t: Any, size: Sequence[int] =
     """
     scene = _check_scene(scene)
     K, R, t = _check_camera(K, R, t)
-    w, h = _check_size(size)
-    image_noise = _check_real("image_noise", image_noise, 0.0, 1.0)
-    seed = _check_seed("seed", seed)
+    w, h = check_size(size)
+    image_noise = check_real("image_noise", image_noise, 0.0, 1.0)
+    seed = check_seed("seed", seed)
     _check_camera_outside(scene, -R.T @ t, "camera")
     return _render(scene, K, R, t, w, h, image_noise, seed)
 
 
 def _render(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int,
             image_noise: float, seed: int) -> Tuple[np.ndarray, np.ndarray]:
-    bank = _texture_bank(scene.texture_source)
-    hit = _cast(scene, K, R, t, np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64), True, w, h)
+    bank = texture_bank(scene.texture_source)
+    hit = cast_rays(scene, K, R, t, np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64), True, w, h)
     depth = hit["depth"].reshape(-1)
     bid = hit["bid"].reshape(-1)
     face = hit["face"].reshape(-1)
@@ -883,7 +883,7 @@ def _render(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: i
     C = hit["C"]
     f = float(K[0, 0])
     color = np.empty((h * w, 3), dtype=np.float32)
-    color[:] = _SKY_COLOR
+    color[:] = SKY_COLOR
     dnorm = np.linalg.norm(D, axis=1)
 
     def footprint(idx: np.ndarray, normal_dot: np.ndarray) -> np.ndarray:
@@ -894,22 +894,22 @@ def _render(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: i
     if g.size:
         P = C + depth[g, None] * D[g]
         fp = footprint(g, D[g, 2])
-        shade = _shade(scene, np.array([0.0, 0.0, 1.0]))
+        shade = lambert_shade(scene, np.array([0.0, 0.0, 1.0]))
         color[g] = _ground_color(scene, bank, P[:, 0], P[:, 1], fp) * shade
-    r = np.flatnonzero((bid >= 0) & (face == _FACE_ROOF))
+    r = np.flatnonzero((bid >= 0) & (face == FACE_ROOF))
     if r.size:
         b = bid[r].astype(np.int64)
         P = C + depth[r, None] * D[r]
-        lx, ly = _to_local(scene, P[:, 0], P[:, 1], b)
+        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
         fp = footprint(r, D[r, 2])
-        color[r] = _roof_color(scene, bank, b, lx, ly, fp) * _shade(scene, np.array([0.0, 0.0, 1.0]))
-    s = np.flatnonzero((bid >= 0) & (face < _FACE_BOTTOM))
+        color[r] = _roof_color(scene, bank, b, lx, ly, fp) * lambert_shade(scene, np.array([0.0, 0.0, 1.0]))
+    s = np.flatnonzero((bid >= 0) & (face < FACE_BOTTOM))
     if s.size:
         b = bid[s].astype(np.int64)
         fc = face[s].astype(np.int64)
         P = C + depth[s, None] * D[s]
-        lx, ly = _to_local(scene, P[:, 0], P[:, 1], b)
-        on_x = fc < _FACE_MINUS_Y  # faces normal to local x run along local y
+        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
+        on_x = fc < FACE_MINUS_Y  # faces normal to local x run along local y
         along = np.where(on_x, ly + scene.half_sizes[b, 1], lx + scene.half_sizes[b, 0])
         yaw = scene.yaws[b]
         cy, sy = np.cos(yaw), np.sin(yaw)
@@ -918,8 +918,8 @@ def _render(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: i
         ny = np.where(on_x, sy, cy) * sign
         normal = np.stack([nx, ny, np.zeros_like(nx)], axis=1)
         fp = footprint(s, np.sum(normal * D[s], axis=1))
-        color[s] = _facade_color(scene, bank, b, fc, along, P[:, 2], fp) * _shade(scene, normal)[:, None]
-    image = _gaussian_blur(color.reshape(h, w, 3), 0.5)
+        color[s] = _facade_color(scene, bank, b, fc, along, P[:, 2], fp) * lambert_shade(scene, normal)[:, None]
+    image = gaussian_blur(color.reshape(h, w, 3), 0.5)
     if image_noise > 0:
         rng = np.random.default_rng(seed)
         image = image + rng.normal(0.0, image_noise, image.shape).astype(np.float32)
@@ -938,9 +938,9 @@ def make_pair(scene: UrbanScene, K0: Any, R0: Any, t0: Any, K1: Any, R1: Any, t1
     scene = _check_scene(scene)
     K0, R0, t0 = _check_camera(K0, R0, t0, "0")
     K1, R1, t1 = _check_camera(K1, R1, t1, "1")
-    w, h = _check_size(size)
-    seed = _check_seed("seed", seed)
-    image_noise = _check_real("image_noise", image_noise, 0.0, 1.0)
+    w, h = check_size(size)
+    seed = check_seed("seed", seed)
+    image_noise = check_real("image_noise", image_noise, 0.0, 1.0)
     _check_camera_outside(scene, -R0.T @ t0, "camera 0")
     _check_camera_outside(scene, -R1.T @ t1, "camera 1")
     ss = np.random.SeedSequence(seed).spawn(2)
@@ -950,7 +950,7 @@ def make_pair(scene: UrbanScene, K0: Any, R0: Any, t0: Any, K1: Any, R1: Any, t1
                          R1=R1, t1=t1, seed=seed, scene=scene, info=dict(info or {}))
 
 
-def _ground_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, n: int = 24) -> np.ndarray:
+def ground_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, n: int = 24) -> np.ndarray:
     """Ground-plane (z = 0) points seen through an n x n grid of pixels, (M, 3)."""
     u, v = np.meshgrid(np.linspace(0, w - 1, n), np.linspace(0, h - 1, n))
     M = R.T @ np.linalg.inv(K)
@@ -961,7 +961,7 @@ def _ground_points(K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, 
     return C + s[:, None] * D[ok]
 
 
-def _in_image(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray, w: int, h: int) -> np.ndarray:
+def in_image(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray, w: int, h: int) -> np.ndarray:
     cam = X @ R.T + t
     with np.errstate(divide="ignore", invalid="ignore"):
         p = cam @ K.T
@@ -1008,8 +1008,8 @@ def render_pair(seed: int = 0, *, size: Sequence[int] = (800, 600), altitude: Op
         22 % of the altitude (within 8..60 m) and heights of 5 m up to ``min(80, altitude / 2)`` m,
         and the texel size is half the nadir ground sampling distance.
     """
-    seed = _check_seed("seed", seed)
-    w, h = _check_size(size)
+    seed = check_seed("seed", seed)
+    w, h = check_size(size)
     rng = np.random.default_rng(seed)
     draws = {  # always drawn, so that fixing one parameter keeps the others
         "altitude": rng.uniform(60.0, 200.0), "oblique": rng.uniform(0.0, 45.0),
@@ -1018,18 +1018,18 @@ def render_pair(seed: int = 0, *, size: Sequence[int] = (800, 600), altitude: Op
         "heading": rng.uniform(0.0, 360.0), "jit": rng.uniform(-1.0, 1.0, 4),
         "scene_seed": int(rng.integers(0, 2 ** 31 - 1)),
     }
-    altitude = draws["altitude"] if altitude is None else _check_real("altitude", altitude, 0.0, 1e5, lo_open=True)
-    oblique = draws["oblique"] if oblique is None else _check_real("oblique", oblique, 0.0, 60.0)
-    yaw_difference = draws["yaw_difference"] if yaw_difference is None else _check_real("yaw_difference", yaw_difference, -90.0, 90.0)
-    overlap = draws["overlap"] if overlap is None else _check_real("overlap", overlap, 0.0, 1.0, lo_open=True, hi_open=True)
-    hfov = draws["hfov"] if hfov is None else _check_real("hfov", hfov, 10.0, 120.0)
-    baseline_direction = draws["baseline_direction"] if baseline_direction is None else _check_real("baseline_direction", baseline_direction)
-    jitter = _check_real("jitter", jitter, 0.0, 10.0)
-    image_noise = _check_real("image_noise", image_noise, 0.0, 1.0)
+    altitude = draws["altitude"] if altitude is None else check_real("altitude", altitude, 0.0, 1e5, lo_open=True)
+    oblique = draws["oblique"] if oblique is None else check_real("oblique", oblique, 0.0, 60.0)
+    yaw_difference = draws["yaw_difference"] if yaw_difference is None else check_real("yaw_difference", yaw_difference, -90.0, 90.0)
+    overlap = draws["overlap"] if overlap is None else check_real("overlap", overlap, 0.0, 1.0, lo_open=True, hi_open=True)
+    hfov = draws["hfov"] if hfov is None else check_real("hfov", hfov, 10.0, 120.0)
+    baseline_direction = draws["baseline_direction"] if baseline_direction is None else check_real("baseline_direction", baseline_direction)
+    jitter = check_real("jitter", jitter, 0.0, 10.0)
+    image_noise = check_real("image_noise", image_noise, 0.0, 1.0)
     if scene is not None:
         _check_scene(scene)
     else:
-        _resolve_texture_source(texture_source)
+        resolve_texture_source(texture_source)
         if num_buildings is not None and (isinstance(num_buildings, bool) or not isinstance(num_buildings, (int, np.integer))
                                           or not 0 <= num_buildings <= 500):
             raise InvalidInputError(f"num_buildings must be None or an integer in [0, 500], got {describe(num_buildings)}")
@@ -1049,14 +1049,14 @@ def render_pair(seed: int = 0, *, size: Sequence[int] = (800, 600), altitude: Op
     R0, t0 = pose(0, g0)
     phi = math.radians(heading0 + baseline_direction)
     d = np.array([math.cos(phi), math.sin(phi)])
-    grid0 = _ground_points(K, R0, t0, w, h)
+    grid0 = ground_points(K, R0, t0, w, h)
 
     def image_overlap(b: float) -> float:
         R1_, t1_ = pose(1, g0 + b * d)
-        grid1 = _ground_points(K, R1_, t1_, w, h)
+        grid1 = ground_points(K, R1_, t1_, w, h)
         if not len(grid0) or not len(grid1):
             return 0.0
-        return min(float(_in_image(K, R1_, t1_, grid0, w, h).mean()), float(_in_image(K, R0, t0, grid1, w, h).mean()))
+        return min(float(in_image(K, R1_, t1_, grid0, w, h).mean()), float(in_image(K, R0, t0, grid1, w, h).mean()))
 
     # bisection for the baseline giving the requested overlap (overlap decreases with it)
     lo_b, hi_b = 0.0, 2.0 * altitude * (1.0 + math.tan(math.radians(oblique)))
@@ -1074,8 +1074,8 @@ def render_pair(seed: int = 0, *, size: Sequence[int] = (800, 600), altitude: Op
     R1, t1 = pose(1, g0 + baseline * d)
 
     if scene is None:
-        pts = np.vstack([_ground_points(K, R0, t0, w, h), _ground_points(K, R1, t1, w, h)])
-        both = _in_image(K, R0, t0, pts, w, h) & _in_image(K, R1, t1, pts, w, h)
+        pts = np.vstack([ground_points(K, R0, t0, w, h), ground_points(K, R1, t1, w, h)])
+        both = in_image(K, R0, t0, pts, w, h) & in_image(K, R1, t1, pts, w, h)
         pts = pts[both] if both.sum() >= 4 else pts
         lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
         pad = 0.1 * (hi - lo) + 1.0
@@ -1187,7 +1187,7 @@ def keypoint_depth(pair: SyntheticPair, points: Any, *, view: int = 0, method: s
     pts = _as_array("points", points, "(N, 2)", 2, 2)
     pair.camera(view)  # validates view
     check_choice("method", method, _DEPTH_LOOKUPS)
-    edge_tolerance = _check_real("edge_tolerance", edge_tolerance, 0.0, 10.0)
+    edge_tolerance = check_real("edge_tolerance", edge_tolerance, 0.0, 10.0)
     return _keypoint_depth(pair, pts, view, method, edge_tolerance)
 
 
@@ -1199,7 +1199,7 @@ def _keypoint_depth(pair: SyntheticPair, pts: np.ndarray, view: int, method: str
     ok = _inside(pts, w, h)
     if ok.any():
         K, R, t = pair.camera(view)
-        d = _cast(pair.scene, K, R, t, pts[ok, 0], pts[ok, 1], grid=False, w=w, h=h)["depth"]
+        d = cast_rays(pair.scene, K, R, t, pts[ok, 0], pts[ok, 1], grid=False, w=w, h=h)["depth"]
         out[ok] = np.where(np.isfinite(d), d, np.nan)
     return out
 
@@ -1285,7 +1285,7 @@ def simulate_monocular_depth(depth: Any, strength: float = 0.5, seed: int = 0, *
     if (d[np.isfinite(d)] <= 0).any():
         raise InvalidInputError(f"depth must be positive or NaN, got {describe(depth)} with values <= 0")
     strength = float(check_positive("strength", strength, allow_zero=True))
-    seed = _check_seed("seed", seed)
+    seed = check_seed("seed", seed)
     check_choice("output", output, _MONO_OUTPUTS)
     hh, ww = d.shape
     valid = np.isfinite(d)
@@ -1299,14 +1299,14 @@ def simulate_monocular_depth(depth: Any, strength: float = 0.5, seed: int = 0, *
     inv = np.where(valid, 1.0 / np.where(valid, d, 1.0), 0.0)
     if strength > 0 and valid.any():
         sigma = 0.008 * strength * math.hypot(hh, ww)
-        num = _gaussian_blur(inv, sigma).astype(np.float64)
-        den = _gaussian_blur(valid.astype(np.float64), sigma).astype(np.float64)
+        num = gaussian_blur(inv, sigma).astype(np.float64)
+        den = gaussian_blur(valid.astype(np.float64), sigma).astype(np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = np.where(valid & (den > 1e-6), num / den, inv)
         field_t = torch.nn.functional.interpolate(torch.from_numpy(coarse)[None, None], size=(hh, ww),
                                                   mode="bicubic", align_corners=True)[0, 0].numpy()
         field_t = (field_t - field_t.mean()) / max(field_t.std(), 1e-9)
-        noise = _gaussian_blur(white, 0.7).astype(np.float64)
+        noise = gaussian_blur(white, 0.7).astype(np.float64)
         noise = noise / max(noise.std(), 1e-9)
         inv = inv * np.exp(0.3 * strength * field_t + 0.05 * strength * noise)
     med = float(np.median(inv[valid])) if valid.any() else 1.0

@@ -46,27 +46,27 @@ import numpy as np
 
 from ..core.check import InvalidInputError, describe
 from .synthetic import (
-    _FACE_BOTTOM,
-    _FACE_MINUS_Y,
-    _FACE_ROOF,
-    _SKY_COLOR,
+    FACE_BOTTOM,
+    FACE_MINUS_Y,
+    FACE_ROOF,
+    SKY_COLOR,
     SyntheticPair,
     UrbanScene,
-    _cast,
-    _check_real,
-    _check_seed,
-    _check_size,
-    _filtered_pulse,
-    _gaussian_blur,
-    _ground_points,
-    _hash01,
-    _in_image,
-    _resolve_texture_source,
-    _sample_mip,
-    _shade,
-    _texture_bank,
-    _to_local,
+    cast_rays,
+    check_real,
+    check_seed,
+    check_size,
+    filtered_pulse,
+    gaussian_blur,
+    ground_points,
+    hash01,
+    in_image,
     intrinsics,
+    lambert_shade,
+    resolve_texture_source,
+    sample_mip,
+    texture_bank,
+    to_local,
     uav_pose,
 )
 
@@ -139,23 +139,23 @@ def make_hard_scene(seed: int = 0, *, region: Sequence[float] = (-150.0, -150.0,
     Returns:
         :class:`HardUrbanScene`.
     """
-    seed = _check_seed("seed", seed)
+    seed = check_seed("seed", seed)
     if not isinstance(region, (tuple, list)) or len(region) != 4:
         raise InvalidInputError(f"region must be (xmin, ymin, xmax, ymax), got {describe(region)}")
-    reg = tuple(_check_real(f"region[{i}]", r) for i, r in enumerate(region))
+    reg = tuple(check_real(f"region[{i}]", r) for i, r in enumerate(region))
     if not (reg[2] > reg[0] and reg[3] > reg[1]):
         raise InvalidInputError(f"region must have xmax > xmin and ymax > ymin, got {tuple(region)!r}")
-    max_height = _check_real("max_height", max_height, 5.0, 1e4)
-    texel_size = _check_real("texel_size", texel_size, 0.0, 1e3, lo_open=True)
-    source = _resolve_texture_source(texture_source)
+    max_height = check_real("max_height", max_height, 5.0, 1e4)
+    texel_size = check_real("texel_size", texel_size, 0.0, 1e3, lo_open=True)
+    source = resolve_texture_source(texture_source)
     rng = np.random.default_rng(seed)
     draws = {"uniqueness": rng.uniform(0.1, 0.35), "ground_uniqueness": rng.uniform(0.0, 0.05),
              "variation": rng.uniform(0.0, 0.25), "own": rng.uniform(0.1, 0.4),
              "pitch": rng.uniform(45.0, 80.0), "street": rng.uniform(10.0, 18.0), "yaw": rng.uniform(0.0, 0.5 * math.pi),
              "origin": rng.uniform(0.0, 1.0, 2), "n_styles": int(rng.integers(2, 5)), "lots": rng.integers(1, 4, 2)}
-    uniq = draws["uniqueness"] if uniqueness is None else _check_real("uniqueness", uniqueness, 0.0, 2.0)
+    uniq = draws["uniqueness"] if uniqueness is None else check_real("uniqueness", uniqueness, 0.0, 2.0)
     if own_fraction is not None:
-        draws["own"] = _check_real("own_fraction", own_fraction, 0.0, 1.0)
+        draws["own"] = check_real("own_fraction", own_fraction, 0.0, 1.0)
     pitch, street, gyaw = draws["pitch"], draws["street"], draws["yaw"]
     origin = draws["origin"] * pitch
     S = draws["n_styles"]
@@ -201,7 +201,7 @@ def make_hard_scene(seed: int = 0, *, region: Sequence[float] = (-150.0, -150.0,
             cw = o_w + np.array([c * (bx0 + inner / 2) - s * (by0 + inner / 2), s * (bx0 + inner / 2) + c * (by0 + inner / 2)])
             if not (reg[0] <= cw[0] <= reg[2] and reg[1] <= cw[1] <= reg[3]):
                 continue
-            if _hash01(np.array(i), np.array(j), np.array(seed), np.array(7)) < 0.06:
+            if hash01(np.array(i), np.array(j), np.array(seed), np.array(7)) < 0.06:
                 continue  # an open block: courtyard only
             for a in range(nx):
                 for b in range(ny):
@@ -245,14 +245,14 @@ def _origin_world(origin: np.ndarray, yaw: float) -> np.ndarray:
 # textures (surface coordinates in metres, fp = pixel footprint in metres)
 # --------------------------------------------------------------------------------------
 def _pulse(x: np.ndarray, a: float, b: float, period, fp: np.ndarray) -> np.ndarray:
-    return _filtered_pulse(x / period, a, b, fp / period)
+    return filtered_pulse(x / period, a, b, fp / period)
 
 
 def _unique(scene: HardUrbanScene, bank, u: np.ndarray, v: np.ndarray, fp: np.ndarray, off: np.ndarray) -> np.ndarray:
     """Per-surface weathering texture (zero mean): fine gravel plus stains; off (M, 2) texel offsets."""
     ts = scene.texel_size
-    fine = _sample_mip(bank["gravel"], u / ts + off[:, 0], v / ts + off[:, 1], fp / ts)
-    stain = _sample_mip(bank["noise"], u / 0.15 + off[:, 1], v / 0.15 + off[:, 0], fp / 0.15)
+    fine = sample_mip(bank["gravel"], u / ts + off[:, 0], v / ts + off[:, 1], fp / ts)
+    stain = sample_mip(bank["noise"], u / 0.15 + off[:, 1], v / 0.15 + off[:, 0], fp / 0.15)
     return 0.6 * fine + 0.5 * np.clip(stain, -2.5, 2.5)
 
 
@@ -264,7 +264,7 @@ def _hard_facade(scene: HardUrbanScene, bank, b: np.ndarray, face: np.ndarray, a
     off = scene.style_offsets[st]
     ts = scene.texel_size
     # shared facade: brick detail and a tile grid (same on every building of the style)
-    brick = _sample_mip(bank["brick"], np.mod(along, sx) / ts + off[:, 0], np.mod(z, sz) / ts + off[:, 1], fp / ts)
+    brick = sample_mip(bank["brick"], np.mod(along, sx) / ts + off[:, 0], np.mod(z, sz) / ts + off[:, 1], fp / ts)
     joints = 1.0 - 0.5 * (1.0 - _pulse(along, 0.06, 1.0, tile, fp) * _pulse(z, 0.06, 1.0, tile, fp))
     band = _pulse(z, 0.0, 0.3 / sz, sz, fp)  # floor slab band
     wall = scene.wall_colors[b] * ((1.0 + 0.18 * brick) * joints * (1.0 + 0.25 * band))[:, None]
@@ -282,9 +282,9 @@ def _hard_facade(scene: HardUrbanScene, bank, b: np.ndarray, face: np.ndarray, a
     opening, glass_m = opening * inside, glass_m * inside
     frame = np.clip(opening - glass_m, 0.0, 1.0)
     tid = scene.texture_id[b]
-    cell = _hash01(np.floor(uu), np.floor(vv), tid, face)
+    cell = hash01(np.floor(uu), np.floor(vv), tid, face)
     own = cell < scene.window_variation
-    blind = np.where(own, 0.6 + 0.9 * _hash01(np.floor(uu), np.floor(vv), tid, face + 17), 1.0)
+    blind = np.where(own, 0.6 + 0.9 * hash01(np.floor(uu), np.floor(vv), tid, face + 17), 1.0)
     keep = np.clip(1.0 - fp / np.minimum(sx, sz), 0.0, 1.0)
     bright = 1.0 + (blind - 1.0) * keep
     gl = scene.glass_colors[b] * (bright * (1.0 + 0.35 * (vv % 1.0 - 0.5)))[:, None]
@@ -295,7 +295,7 @@ def _hard_facade(scene: HardUrbanScene, bank, b: np.ndarray, face: np.ndarray, a
 
 
 def _pulse_v(x: np.ndarray, a, b, w) -> np.ndarray:
-    """``_filtered_pulse`` with per-element bounds ``a, b`` (period 1)."""
+    """``filtered_pulse`` with per-element bounds ``a, b`` (period 1)."""
     w = np.maximum(w, 1e-4)
     a, b = np.broadcast_to(a, x.shape), np.broadcast_to(b, x.shape)
 
@@ -313,7 +313,7 @@ def _hard_roof(scene: HardUrbanScene, bank, b: np.ndarray, lx: np.ndarray, ly: n
     off = scene.style_offsets[st]
     ts = scene.texel_size
     ex, ey = lx + scene.half_sizes[b, 0], ly + scene.half_sizes[b, 1]  # from the roof corner
-    gravel = _sample_mip(bank["gravel"], np.mod(ex, rp) / ts + off[:, 1], np.mod(ey, rp) / ts + off[:, 0], fp / ts)
+    gravel = sample_mip(bank["gravel"], np.mod(ex, rp) / ts + off[:, 1], np.mod(ey, rp) / ts + off[:, 0], fp / ts)
     val = 1.0 + 0.2 * gravel
     units = _pulse_v(ex / rp, 0.3, 0.7, fp / rp) * _pulse_v(ey / rp, 0.3, 0.7, fp / rp)
     unit_edge = _pulse_v(ex / rp, 0.3, 0.36, fp / rp) * _pulse_v(ey / rp, 0.3, 0.7, fp / rp)
@@ -354,19 +354,19 @@ def _hard_ground(scene: HardUrbanScene, bank, x: np.ndarray, y: np.ndarray, fp: 
                     + zebra_x + zebra_y, 0.0, 1.0)
     ts = scene.texel_size
     L = scene.ground_layers
-    asphalt_tex = _sample_mip(bank["gravel"], np.mod(gx, 6.0) / ts + L[0, 1], np.mod(gy, 6.0) / ts + L[0, 2], fp / ts)
+    asphalt_tex = sample_mip(bank["gravel"], np.mod(gx, 6.0) / ts + L[0, 1], np.mod(gy, 6.0) / ts + L[0, 2], fp / ts)
     asphalt = 0.30 * (1.0 + 0.08 * asphalt_tex)
-    slab_tex = _sample_mip(bank["gravel"], np.mod(gx, 1.5) / ts + L[2, 1], np.mod(gy, 1.5) / ts + L[2, 2], fp / ts)
+    slab_tex = sample_mip(bank["gravel"], np.mod(gx, 1.5) / ts + L[2, 1], np.mod(gy, 1.5) / ts + L[2, 2], fp / ts)
     slab = (1.0 - 0.35 * (1.0 - _pulse(gx, 0.05, 1.0, 1.5, fp) * _pulse(gy, 0.05, 1.0, 1.5, fp))) * (1.0 + 0.1 * slab_tex)
     pave = 0.62 * slab
     # block interiors: kind per block from a hash (0 plaza tiles, 1 car park, 2 grass)
     bi, bj = np.floor(gx / P), np.floor(gy / P)
-    hb = _hash01(bi, bj, scene.seed, 3)
+    hb = hash01(bi, bj, scene.seed, 3)
     kind = np.where(hb < 0.47, 0, np.where(hb < 0.94, 1, 2))
     plaza = 0.66 * (1.0 - 0.4 * (1.0 - _pulse(gx, 0.04, 1.0, 2.0, fp) * _pulse(gy, 0.04, 1.0, 2.0, fp)))
     stalls = _pulse(mx, 0.0, 0.2 / 2.5, 2.5, fp) * (1.0 - _pulse(my, 0.45, 0.55, 11.0, fp))
     park = 0.32 + 0.5 * stalls
-    grass_tex = _sample_mip(bank["grass"], gx / (1.3 * ts) + L[3, 1], gy / (1.3 * ts) + L[3, 2], fp / (1.3 * ts))
+    grass_tex = sample_mip(bank["grass"], gx / (1.3 * ts) + L[3, 1], gy / (1.3 * ts) + L[3, 2], fp / (1.3 * ts))
     lum = np.where(kind == 0, plaza, np.where(kind == 1, park, 0.0))
     grey = asphalt * road * (1.0 - marks) + 0.9 * marks * road + pave * walk + lum * block
     col = np.repeat(grey[:, None], 3, axis=1)
@@ -381,13 +381,13 @@ def _hard_ground(scene: HardUrbanScene, bank, x: np.ndarray, y: np.ndarray, fp: 
 def _render_hard(scene: HardUrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int,
                  image_noise: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Image and exact depth of one view (as the base renderer, with the hard textures)."""
-    bank = _texture_bank(scene.texture_source)
-    hit = _cast(scene, K, R, t, np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64), True, w, h)
+    bank = texture_bank(scene.texture_source)
+    hit = cast_rays(scene, K, R, t, np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64), True, w, h)
     depth, bid, face = hit["depth"].reshape(-1), hit["bid"].reshape(-1), hit["face"].reshape(-1)
     D, C = hit["D"].reshape(-1, 3), hit["C"]
     f = float(K[0, 0])
     color = np.empty((h * w, 3), dtype=np.float32)
-    color[:] = _SKY_COLOR
+    color[:] = SKY_COLOR
     dnorm = np.linalg.norm(D, axis=1)
 
     def footprint(idx, normal_dot):
@@ -397,27 +397,27 @@ def _render_hard(scene: HardUrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndar
     g = np.flatnonzero(bid == -1)
     if g.size:
         P = C + depth[g, None] * D[g]
-        color[g] = _hard_ground(scene, bank, P[:, 0], P[:, 1], footprint(g, D[g, 2])) * _shade(scene, up)
-    r = np.flatnonzero((bid >= 0) & (face == _FACE_ROOF))
+        color[g] = _hard_ground(scene, bank, P[:, 0], P[:, 1], footprint(g, D[g, 2])) * lambert_shade(scene, up)
+    r = np.flatnonzero((bid >= 0) & (face == FACE_ROOF))
     if r.size:
         b = bid[r].astype(np.int64)
         P = C + depth[r, None] * D[r]
-        lx, ly = _to_local(scene, P[:, 0], P[:, 1], b)
-        color[r] = _hard_roof(scene, bank, b, lx, ly, footprint(r, D[r, 2])) * _shade(scene, up)
-    s = np.flatnonzero((bid >= 0) & (face < _FACE_BOTTOM))
+        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
+        color[r] = _hard_roof(scene, bank, b, lx, ly, footprint(r, D[r, 2])) * lambert_shade(scene, up)
+    s = np.flatnonzero((bid >= 0) & (face < FACE_BOTTOM))
     if s.size:
         b = bid[s].astype(np.int64)
         fc = face[s].astype(np.int64)
         P = C + depth[s, None] * D[s]
-        lx, ly = _to_local(scene, P[:, 0], P[:, 1], b)
-        on_x = fc < _FACE_MINUS_Y
+        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
+        on_x = fc < FACE_MINUS_Y
         along = np.where(on_x, ly + scene.half_sizes[b, 1], lx + scene.half_sizes[b, 0])
         cy, sy = np.cos(scene.yaws[b]), np.sin(scene.yaws[b])
         sign = np.where(fc % 2 == 0, -1.0, 1.0)
         normal = np.stack([np.where(on_x, cy, -sy) * sign, np.where(on_x, sy, cy) * sign, np.zeros(len(s))], axis=1)
         fp = footprint(s, np.sum(normal * D[s], axis=1))
-        color[s] = _hard_facade(scene, bank, b, fc, along, P[:, 2], fp) * _shade(scene, normal)[:, None]
-    image = _gaussian_blur(color.reshape(h, w, 3), 0.5)
+        color[s] = _hard_facade(scene, bank, b, fc, along, P[:, 2], fp) * lambert_shade(scene, normal)[:, None]
+    image = gaussian_blur(color.reshape(h, w, 3), 0.5)
     if image_noise > 0:
         image = image + np.random.default_rng(seed).normal(0.0, image_noise, image.shape).astype(np.float32)
     image = np.clip(image, 0.0, 1.0).astype(np.float32)
@@ -459,7 +459,7 @@ def _covisibility(scene: HardUrbanScene, K: np.ndarray, R0: np.ndarray, t0: np.n
     step = max(w, h) / 80.0
     xs, ys = np.meshgrid(np.arange(0.5 * step, w, step), np.arange(0.5 * step, h, step))
     u, v = xs.ravel(), ys.ravel()
-    z0 = _cast(scene, K, R0, t0, u, v, False, w, h)["depth"]
+    z0 = cast_rays(scene, K, R0, t0, u, v, False, w, h)["depth"]
     ok = np.isfinite(z0)
     rays = np.c_[u[ok], v[ok], np.ones(int(ok.sum()))] @ np.linalg.inv(K).T
     X = (rays * z0[ok, None] - t0) @ R0
@@ -469,7 +469,7 @@ def _covisibility(scene: HardUrbanScene, K: np.ndarray, R0: np.ndarray, t0: np.n
         sel = (cam1[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
     if not sel.any():
         return 0.0
-    z1 = _cast(scene, K, R1, t1, uv[sel, 0], uv[sel, 1], False, w, h)["depth"]
+    z1 = cast_rays(scene, K, R1, t1, uv[sel, 0], uv[sel, 1], False, w, h)["depth"]
     visible = np.abs(z1 - cam1[sel, 2]) <= 0.02 * cam1[sel, 2]
     return float(visible.sum()) / float(len(u))
 
@@ -495,14 +495,14 @@ def _survey(seed: int, attempt: int, w: int, h: int, mode, overlap, uniqueness, 
     R0, t0 = pose(0, np.zeros(2))
     phi = math.radians(d["heading"] + d["baseline_direction"])
     direction = np.array([math.cos(phi), math.sin(phi)])
-    grid0 = _ground_points(K, R0, t0, w, h)
+    grid0 = ground_points(K, R0, t0, w, h)
 
     def image_overlap(b: float) -> float:
         R1_, t1_ = pose(1, b * direction)
-        grid1 = _ground_points(K, R1_, t1_, w, h)
+        grid1 = ground_points(K, R1_, t1_, w, h)
         if not len(grid0) or not len(grid1):
             return 0.0
-        return min(float(_in_image(K, R1_, t1_, grid0, w, h).mean()), float(_in_image(K, R0, t0, grid1, w, h).mean()))
+        return min(float(in_image(K, R1_, t1_, grid0, w, h).mean()), float(in_image(K, R0, t0, grid1, w, h).mean()))
 
     lo_b, hi_b = 0.0, 4.0 * max(alts)
     if image_overlap(lo_b) <= d["overlap"]:
@@ -513,7 +513,7 @@ def _survey(seed: int, attempt: int, w: int, h: int, mode, overlap, uniqueness, 
     baseline = 0.5 * (lo_b + hi_b)
     R1, t1 = pose(1, baseline * direction)
     # the scene covers what both cameras see (within 1.8 altitudes of the baseline's middle)
-    pts = np.vstack([_ground_points(K, R0, t0, w, h), _ground_points(K, R1, t1, w, h)])[:, :2]
+    pts = np.vstack([ground_points(K, R0, t0, w, h), ground_points(K, R1, t1, w, h)])[:, :2]
     mid_pt = 0.5 * baseline * direction
     reach = 1.8 * max(alts)
     pts = np.clip(pts, mid_pt - reach, mid_pt + reach)
@@ -563,16 +563,16 @@ def render_hard_pair(seed: int = 0, *, size: Sequence[int] = (800, 600), mode: s
         difference, overlap, baseline, uniqueness, own_fraction, window variation, number of
         buildings, ``covisibility`` and the ``attempt`` it took).
     """
-    seed = _check_seed("seed", seed)
-    w, h = _check_size(size)
+    seed = check_seed("seed", seed)
+    w, h = check_size(size)
     if mode is not None and mode not in SURVEY_MODES:
         raise InvalidInputError(f"mode must be None or one of {', '.join(SURVEY_MODES)}, got {mode!r}")
     if overlap is not None:
-        overlap = _check_real("overlap", overlap, 0.0, 1.0, lo_open=True, hi_open=True)
-    jitter = _check_real("jitter", jitter, 0.0, 10.0)
-    image_noise = _check_real("image_noise", image_noise, 0.0, 1.0)
-    min_covisibility = _check_real("min_covisibility", min_covisibility, 0.0, 1.0)
-    _resolve_texture_source(texture_source)
+        overlap = check_real("overlap", overlap, 0.0, 1.0, lo_open=True, hi_open=True)
+    jitter = check_real("jitter", jitter, 0.0, 10.0)
+    image_noise = check_real("image_noise", image_noise, 0.0, 1.0)
+    min_covisibility = check_real("min_covisibility", min_covisibility, 0.0, 1.0)
+    resolve_texture_source(texture_source)
     best = None
     for attempt in range(MAX_ATTEMPTS):
         drawn = _survey(seed, attempt, w, h, mode, overlap, uniqueness, jitter, texture_source)

@@ -176,7 +176,7 @@ def _check_ratio(value: Any) -> float:
     return float(value)
 
 
-def _check_images(name: str, images: Any) -> torch.Tensor:
+def check_image_batch(name: str, images: Any) -> torch.Tensor:
     """Return ``(B, C, H, W)`` images, adding a batch dimension to a single ``(C, H, W)`` image."""
     expected = "(B, 3, H, W), (B, 1, H, W), (3, H, W) or (1, H, W)"
     if not isinstance(images, torch.Tensor):
@@ -301,7 +301,7 @@ def extract_features(
     """
     import kornia
 
-    images = _check_images("images", images)
+    images = check_image_batch("images", images)
     num_features = check_positive("num_features", num_features, integer=True)
     features = check_choice("features", features, FEATURE_TYPES)
     _check_bool("upright", upright)
@@ -766,8 +766,8 @@ def extract_and_match(
         InvalidInputError: for bad images (see :func:`extract_features`), mismatched batch sizes,
             different devices or bad options.
     """
-    image0 = _check_images("image0", image0)
-    image1 = _check_images("image1", image1)
+    image0 = check_image_batch("image0", image0)
+    image1 = check_image_batch("image1", image1)
     if image1.shape[0] != image0.shape[0]:
         raise InvalidInputError(
             f"image1 must have the batch size of image0 ({image0.shape[0]}), got {describe(image1)}"

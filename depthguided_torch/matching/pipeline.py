@@ -24,7 +24,7 @@ from torch import nn
 
 from ..core.check import InvalidInputError, check_choice, check_positive, describe
 from ..core.filter import DepthGuidedFilter, FilterResult
-from .features import FEATURE_TYPES, Features, _check_images, extract_features, match_descriptors, matched_coordinates
+from .features import FEATURE_TYPES, Features, check_image_batch, extract_features, match_descriptors, matched_coordinates
 
 __all__ = ["MatchResult", "DepthGuidedMatcher"]
 
@@ -148,8 +148,8 @@ class DepthGuidedMatcher(nn.Module):
         depth1: Optional[torch.Tensor] = None,
     ) -> MatchResult:
         """Match ``image0`` ``(B, C, H0, W0)`` to ``image1`` ``(B, C, H1, W1)`` (or single images)."""
-        image0 = _check_images("image0", image0)
-        image1 = _check_images("image1", image1)
+        image0 = check_image_batch("image0", image0)
+        image1 = check_image_batch("image1", image1)
         if image0.shape[0] != image1.shape[0]:
             raise InvalidInputError(f"image0 and image1 must hold the same number of images, got {image0.shape[0]} and {image1.shape[0]}")
         device = self.device or image0.device

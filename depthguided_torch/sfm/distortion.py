@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..core.epipolar import _design, _eight_point, sampson_distance_sq
+from ..core.epipolar import eight_point_system, sampson_distance_sq, solve_eight_point
 from ..core.geometry import (
     apply_transform,
     normalization_transform,
@@ -78,7 +78,7 @@ def raw_models(raw: tuple, undistorted: tuple, inlier_matches: np.ndarray, F, H,
         w = (sampson_distance_sq(model(F), u0, u1) <= thr2).double()
         if w.sum() >= 8:
             T0, T1 = normalization_transform(r0, w), normalization_transform(r1, w)
-            Fn = _eight_point(_design(apply_transform(T0, r0), apply_transform(T1, r1)), w)
+            Fn = solve_eight_point(eight_point_system(apply_transform(T0, r0), apply_transform(T1, r1)), w)
             F_raw = (T1.transpose(-1, -2) @ Fn @ T0)[0].numpy()
             F_raw = F_raw / np.abs(F_raw).max()
     if H is not None:

@@ -41,9 +41,9 @@ def _project_essential(E: torch.Tensor) -> torch.Tensor:
 def _linear_8pt(x0n: torch.Tensor, x1n: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted linear 8-point fit of ``x1n^T M x0n = 0`` on points ``(P, K, 2)`` -> ``M (P, 3, 3)``
     (unit norm, no rank constraint)."""
-    from ..core.epipolar import _design
+    from ..core.epipolar import eight_point_system
 
-    A = _design(x0n, x1n).to(x0n.dtype)
+    A = eight_point_system(x0n, x1n).to(x0n.dtype)
     M = (A * w[..., None]).transpose(-1, -2) @ A
     _, vecs = torch.linalg.eigh(M)
     return vecs[..., 0].reshape(-1, 3, 3)
@@ -97,17 +97,17 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
     ``iterations`` steps; a pair stops once its step is below ``_LM_STEP_TOL`` (it keeps that
     model while the others go on: its result does not depend on its batch-mates), the batch once
     every pair has (one host read per step, whatever the batch)."""
-    from ..core.epipolar import _sampson_features, _sampson_many
+    from ..core.epipolar import sampson_distance_sq_many, sampson_features
 
     K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
     R, t = _pose_from_essential(E)
-    features = _sampson_features(x0, x1)  # every model is scored on the same matches
+    features = sampson_features(x0, x1)  # every model is scored on the same matches
 
     def model(R, t):
         return cross_matrix(t) @ R
 
     def cost_terms(R, t):  # R (P, C, 3, 3), t (P, C, 3) -> (P, C, K)
-        return _sampson_many(K1i @ model(R, t) @ K0i, x0, x1, features) * weights[:, None]
+        return sampson_distance_sq_many(K1i @ model(R, t) @ K0i, x0, x1, features) * weights[:, None]
 
     e1 = torch.tensor([1.0, 0, 0], dtype=E.dtype, device=E.device)
     e2 = torch.tensor([0, 1.0, 0], dtype=E.dtype, device=E.device)
@@ -205,7 +205,11 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
     """
     from kornia.geometry.epipolar.essential import run_5point
 
-    from ..core.epipolar import _sampson_features, _sampson_many, sampson_distance_sq
+    from ..core.epipolar import (
+        sampson_distance_sq,
+        sampson_distance_sq_many,
+        sampson_features,
+    )
     from ..core.sampling import iteration_bound, sample_indices
 
     P, K = mask.shape
@@ -225,7 +229,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
     # and its refinement are in pixels
     focal = torch.stack([K0[:, 0, 0], K0[:, 1, 1], K1[:, 0, 0], K1[:, 1, 1]], -1).mean(-1)
     cam_thr2 = (float(threshold) / focal).square().float()
-    cam_features = _sampson_features(y0.float(), y1.float())
+    cam_features = sampson_features(y0.float(), y1.float())
     n_host = n.tolist()  # one host read: who takes part, and the widths of the slices
     live = sorted((p for p in range(P) if n_host[p] >= 5), key=lambda p: -n_host[p])
     done, size = 0, _FIRST_ROUND
@@ -247,7 +251,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
             first = torch.argsort((~good).to(torch.int8), dim=1, stable=True)[:, : max(int(good.sum(-1).max()), 1)]
             E, good = E.gather(1, first[..., None, None].expand(-1, -1, 3, 3)), good.gather(1, first)
             E = torch.where(good[..., None, None], E, torch.zeros_like(E))
-            d2 = _sampson_many(E.float(), None, None, cam_features[ids, :width])  # (Pa, models, width)
+            d2 = sampson_distance_sq_many(E.float(), None, None, cam_features[ids, :width])  # (Pa, models, width)
             count = ((d2 <= cam_thr2[ids, None, None]) & rows[ids, None, :width] & good[..., None]).sum(-1)
             c, j = count.max(1)
             better = c > best[ids]

@@ -258,7 +258,11 @@ def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
     points (rank 2 enforced); per pair the polished F replaces F where it has more inliers among
     the kept matches (Sampson distance <= threshold) and F had 8 inliers at least. Returns F
     and its inliers."""
-    from ..core.epipolar import _design, _eight_point, sampson_distance_sq
+    from ..core.epipolar import (
+        eight_point_system,
+        sampson_distance_sq,
+        solve_eight_point,
+    )
 
     w = inliers.to(x0.dtype)
     n = w.sum(-1).clamp_min(1)[:, None]
@@ -274,7 +278,7 @@ def _polish_fundamental(F, x0, x1, kept, inliers, thr2: float):
         return (x - c[:, None]) * s[:, None], T
 
     (y0, T0), (y1, T1) = normaliser(x0), normaliser(x1)
-    F2 = T1.transpose(-1, -2) @ _eight_point(_design(y0, y1), w).to(x0.dtype) @ T0  # the filter's 8-point solve
+    F2 = T1.transpose(-1, -2) @ solve_eight_point(eight_point_system(y0, y1), w).to(x0.dtype) @ T0  # the filter's 8-point solve
     in2 = (sampson_distance_sq(F2, x0, x1) <= thr2) & kept
     better = (in2.sum(-1) > inliers.sum(-1)) & (inliers.sum(-1) >= 8) & torch.isfinite(F2).flatten(1).all(-1)
     return torch.where(better[:, None, None], F2, F), torch.where(better[:, None], in2, inliers)

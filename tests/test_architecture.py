@@ -39,12 +39,13 @@ def _layer(module: str) -> str:
     return "api" if len(parts) == 1 else parts[1]
 
 
-def _imports(path: Path, root: Path = PACKAGE):
-    """(imported module, line, at module level) for every import of the package in ``path``."""
+def _from_imports(path: Path, root: Path = PACKAGE):
+    """``(node, module)`` for every ``from ... import`` of the package in ``path`` (relative ones
+    resolved), and the file's parsed tree."""
     module = _module_name(path, root)
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     tree = ast.parse(path.read_text(), str(path))
-    top_level = {id(node) for node in tree.body}
+    found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
             if node.level:
@@ -52,14 +53,23 @@ def _imports(path: Path, root: Path = PACKAGE):
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
-            if target.split(".")[0] != "depthguided_torch":
-                continue
-            for alias in node.names:  # `from .pkg import x`: x may be a module
-                candidate = f"{target}.{alias.name}"
-                found = (root.parent / candidate.replace(".", "/")).with_suffix(".py").exists() or \
-                    (root.parent / candidate.replace(".", "/") / "__init__.py").exists()
-                yield (candidate if found else target), node.lineno, id(node) in top_level
-        elif isinstance(node, ast.Import):
+            if target.split(".")[0] == "depthguided_torch":
+                found.append((node, target))
+    return found, tree
+
+
+def _imports(path: Path, root: Path = PACKAGE):
+    """(imported module, line, at module level) for every import of the package in ``path``."""
+    from_imports, tree = _from_imports(path, root)
+    top_level = {id(node) for node in tree.body}
+    for node, target in from_imports:
+        for alias in node.names:  # `from .pkg import x`: x may be a module
+            candidate = f"{target}.{alias.name}"
+            found = (root.parent / candidate.replace(".", "/")).with_suffix(".py").exists() or \
+                (root.parent / candidate.replace(".", "/") / "__init__.py").exists()
+            yield (candidate if found else target), node.lineno, id(node) in top_level
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name.split(".")[0] == "depthguided_torch":
                     yield alias.name, node.lineno, id(node) in top_level
@@ -165,18 +175,7 @@ def _private_imports(root: Path = PACKAGE):
     with a leading underscore) in the package under ``root``, module level or inside a function."""
     found = []
     for path in _sources(root):
-        module = _module_name(path, root)
-        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if not isinstance(node, ast.ImportFrom):
-                continue
-            if node.level:
-                base = package.split(".")[: len(package.split(".")) - node.level + 1]
-                target = ".".join(base + ([node.module] if node.module else []))
-            else:
-                target = node.module or ""
-            if target.split(".")[0] != "depthguided_torch":
-                continue
+        for node, target in _from_imports(path, root)[0]:
             found += [f"{path.relative_to(root.parent)}:{node.lineno} imports {target}.{a.name}"
                       for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
     return found

@@ -45,7 +45,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from depthguided_torch.depth.sources import OnnxDepth, TorchDepth, family_spec, prepare_depth_input  # noqa: E402
+from depthguided_torch.depth.families import family_spec  # noqa: E402
+from depthguided_torch.depth.processing import prepare_depth_input  # noqa: E402
+from depthguided_torch.depth.sources import OnnxDepth, TorchDepth  # noqa: E402
 
 # -- a Depth Anything v2 Small-sized network ------------------------------------------------
 

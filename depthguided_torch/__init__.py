@@ -8,16 +8,11 @@ from .core.check import InvalidInputError
 from .core.filter import STRATEGIES, DepthGuidedFilter, FilterResult, default_conf, depth_guided_filter
 from .core.lifting import normalize_depth, sample_depth
 from .core.robust import METHODS, HomographyFit, fit_homographies
+from .depth.errors import DepthModelError, DepthModelNotFoundError
+from .depth.families import DEPTH_FAMILIES
 from .depth.files import DepthFileError, DepthFileNotFoundError, load_depth, save_depth
-from .depth.sources import (
-    DEPTH_FAMILIES,
-    DepthModelError,
-    DepthModelNotFoundError,
-    OnnxDepth,
-    TorchDepth,
-    build_depth_estimator,
-    detect_depth_family,
-)
+from .depth.onnx_models import detect_depth_family
+from .depth.sources import OnnxDepth, TorchDepth, build_depth_estimator
 from .matching.features import (
     FEATURE_TYPES,
     ExtractMatchResult,

@@ -17,15 +17,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from depthguided_torch.core.check import InvalidInputError
-from depthguided_torch.depth import sources as ds
-from depthguided_torch.depth.sources import (
-    DepthModelError,
-    DepthModelNotFoundError,
-    OnnxDepth,
-    TorchDepth,
-    build_depth_estimator,
-    detect_depth_family,
-)
+from depthguided_torch.depth import onnx_models, processing
+from depthguided_torch.depth.errors import DepthModelError, DepthModelNotFoundError
+from depthguided_torch.depth.onnx_models import detect_depth_family
+from depthguided_torch.depth.sources import OnnxDepth, TorchDepth, build_depth_estimator
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -456,7 +451,7 @@ def test_bad_images(good_model, bad, words):
 
 
 def test_cuda_fallback_and_providers(good_model, monkeypatch):
-    monkeypatch.setattr(ds, "_WARNED", set())
+    monkeypatch.setattr(onnx_models, "_WARNED", set())
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
     with pytest.warns(RuntimeWarning, match="onnxruntime-gpu"):
         est = OnnxDepth(good_model, device="cuda")
@@ -468,7 +463,7 @@ def test_cuda_fallback_and_providers(good_model, monkeypatch):
         OnnxDepth(good_model, providers=["CUDAExecutionProvider"])
     # with onnxruntime-gpu, device='cuda:1' asks for the CUDA provider on device 1, then CPU
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
-    providers, _ = ds._resolve_providers("cuda:1", None)
+    providers, _ = onnx_models.resolve_providers("cuda:1", None)
     assert providers == [("CUDAExecutionProvider", {"device_id": 1}), "CPUExecutionProvider"]
 
 
@@ -481,13 +476,13 @@ def test_output_on_images_device(good_model):
 
 
 def test_depth_input_size_rules():
-    assert ds.depth_input_size(480, 640, size=518, multiple_of=14) == (518, 686)
-    assert ds.depth_input_size(640, 480, size=518, multiple_of=14) == (686, 518)
-    assert ds.depth_input_size(100, 100, size=256, resize="square", multiple_of=32) == (256, 256)
-    h, w = ds.depth_input_size(1000, 3000, size=518, multiple_of=14)
+    assert processing.depth_input_size(480, 640, size=518, multiple_of=14) == (518, 686)
+    assert processing.depth_input_size(640, 480, size=518, multiple_of=14) == (686, 518)
+    assert processing.depth_input_size(100, 100, size=256, resize="square", multiple_of=32) == (256, 256)
+    h, w = processing.depth_input_size(1000, 3000, size=518, multiple_of=14)
     assert h >= 518 and h % 14 == 0 and w % 14 == 0 and math.isclose(w / h, 3, rel_tol=0.02)
     with pytest.raises(InvalidInputError, match="resize"):
-        ds.depth_input_size(10, 10, size=14, resize="crop")
+        processing.depth_input_size(10, 10, size=14, resize="crop")
 
 
 def test_float16_graph_input(tmp_path):

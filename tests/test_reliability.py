@@ -830,7 +830,8 @@ def _tiny_onnx(path, shape=(1, 3, 28, 28)):
 
 
 def test_depth_model_foreign_and_truncated_files_name_the_file(tmp_path):
-    from depthguided_torch.depth.sources import DepthModelError, build_depth_estimator
+    from depthguided_torch.depth.errors import DepthModelError
+    from depthguided_torch.depth.sources import build_depth_estimator
 
     good = _tiny_onnx(tmp_path / "tiny.onnx")
     est = build_depth_estimator(good, family="midas")
@@ -850,7 +851,8 @@ def test_depth_model_foreign_and_truncated_files_name_the_file(tmp_path):
 
 
 def test_torch_depth_bad_module_outputs_are_typed():
-    from depthguided_torch.depth.sources import DepthModelError, TorchDepth
+    from depthguided_torch.depth.errors import DepthModelError
+    from depthguided_torch.depth.sources import TorchDepth
 
     class Net(torch.nn.Module):
         def __init__(self, fn):
@@ -879,7 +881,8 @@ def test_torch_depth_bad_module_outputs_are_typed():
 def test_bug_torch_depth_empty_prediction_is_typed():
     """BUG depth_sources.py:_as_b1hw accepts a (B, 1, 0, w) prediction; F.interpolate then raises
     RuntimeError('Input and output sizes should be greater than 0')."""
-    from depthguided_torch.depth.sources import DepthModelError, TorchDepth
+    from depthguided_torch.depth.errors import DepthModelError
+    from depthguided_torch.depth.sources import TorchDepth
 
     class Empty(torch.nn.Module):
         def forward(self, x):

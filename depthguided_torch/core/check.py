@@ -18,6 +18,7 @@ __all__ = [
     "check_points",
     "check_mask",
     "check_same_device",
+    "check_unit_images",
     "describe",
 ]
 
@@ -80,6 +81,22 @@ def check_mask(name: str, mask: Optional[Any], shape: Sequence[int], device: tor
     if mask.device != device:
         raise InvalidInputError(f"{name} must be on {device}, got {describe(mask)}")
     return mask
+
+
+def check_unit_images(name: str, images: torch.Tensor) -> None:
+    """``images`` (a tensor) is floating-point, finite and within ``[0, 1]`` (float RGB or grey
+    images; an empty tensor passes): else an :class:`InvalidInputError` naming ``name``."""
+    if not images.is_floating_point():
+        raise InvalidInputError(f"{name} must be a floating-point tensor with values in [0, 1] (divide uint8 images by "
+                                f"255), got {describe(images)}")
+    if images.numel() == 0:
+        return
+    if not bool(torch.isfinite(images).all()):
+        raise InvalidInputError(f"{name} must be finite, got NaN or inf in {describe(images)}")
+    lo, hi = float(images.min()), float(images.max())
+    if lo < 0.0 or hi > 1.0:
+        raise InvalidInputError(f"{name} must have values in [0, 1] (float images; divide uint8 images by 255), got "
+                                f"values in [{lo:g}, {hi:g}] in {describe(images)}")
 
 
 def check_same_device(**tensors: Optional[torch.Tensor]) -> torch.device:

@@ -55,6 +55,7 @@ from ..core.check import (
     check_points,
     check_positive,
     check_same_device,
+    check_unit_images,
     describe,
 )
 
@@ -189,19 +190,7 @@ def check_image_batch(name: str, images: Any) -> torch.Tensor:
         raise InvalidInputError(
             f"{name} must have 1 (grayscale) or 3 (RGB) channels in dimension -3, got {describe(images)}"
         )
-    if not images.is_floating_point():
-        raise InvalidInputError(
-            f"{name} must be a floating-point tensor with values in [0, 1] (divide uint8 images by 255), "
-            f"got {describe(images)}"
-        )
-    if images.numel() > 0:
-        if not bool(torch.isfinite(images).all()):
-            raise InvalidInputError(f"{name} must be finite, got {describe(images)} with NaN or inf values")
-        lo, hi = float(images.min()), float(images.max())
-        if lo < 0.0 or hi > 1.0:
-            raise InvalidInputError(
-                f"{name} must have values in [0, 1], got {describe(images)} with values in [{lo:g}, {hi:g}]"
-            )
+    check_unit_images(name, images)
     return images
 
 

@@ -283,7 +283,7 @@ def _without_seconds(doc):
 
 def _mask_seconds(md):
     """Table 2 without its last column (s / pair, a timing)."""
-    return re.sub(r"\| [0-9.]+ \|$", "| s |", md, flags=re.M)
+    return re.sub(r"\| [0-9.]+ \|$", "| s |", md, flags=re.MULTILINE)
 
 
 def test_atomic_write_interrupted_keeps_the_old_file(tmp_path):

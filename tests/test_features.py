@@ -441,6 +441,10 @@ def test_bad_descriptors_and_matches():
         match_descriptors(d[0], d[0])
     with pytest.raises(InvalidInputError, match="desc0 must be a floating-point"):
         match_descriptors(d.long(), d.long())
+    # a Features passed for its descriptors: named by its type, not by a repr of every tensor in it
+    features = extract_features(torch.rand(1, 1, 64, 64), num_features=32)
+    with pytest.raises(InvalidInputError, match=r"desc0 must be a torch.Tensor of shape \(B, M, D\), got a Features object$"):
+        match_descriptors(features, features)
     with pytest.raises(InvalidInputError, match="mask0"):
         match_descriptors(d, d, mask0=torch.ones(2, 4, dtype=torch.bool))
     with pytest.raises(InvalidInputError, match="finite"):

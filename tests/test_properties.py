@@ -127,14 +127,17 @@ def check_fit(fit, P, K, mask, dtype, max_iters):
     assert bool((fit.num_iterations >= 0).all()) and bool((fit.num_iterations <= max_iters).all())
 
 
-def check_filter(out, lead, mask):
+def check_filter(out, lead, mask, recipe_kept=True):
+    """The structural contract of a FilterResult with the recipe's clusters; ``recipe_kept``:
+    the kept matches are the recipe's (``inliers0 & inliers1``; not so for
+    ``epipolar_local(return_clusters=True)``, which reports the recipe's clusters beside its own verdicts)."""
     N = lead[-1]
     B = 1 if len(lead) == 1 else lead[0]
     m = (torch.ones(lead, dtype=torch.bool) if mask is None else mask).reshape(B, N)
     for t in (out.inliers, out.inliers0, out.inliers1):
         assert t.shape == lead and t.dtype == torch.bool
         assert not bool((t.reshape(B, N) & ~m).any())
-    assert torch.equal(out.inliers, out.inliers0 & out.inliers1)
+    assert torch.equal(out.inliers, out.inliers0 & out.inliers1) or not recipe_kept
     w = out.weights.detach().reshape(B, N)
     assert bool(torch.isfinite(w).all()) and bool(((w >= 0) & (w <= 1)).all()) and not bool((w[~m] != 0).any())
     nc = out.num_clusters.reshape(B, 2)
@@ -344,3 +347,80 @@ def test_depth_guided_filter_pair_independent_of_its_batch(c, other):
     check_filter(both, (2, N), mask)
     assert torch.equal(both.inliers[1, :n], single.inliers[0])
     assert torch.equal(both.labels0[1, :n], single.labels0[0]) and torch.equal(both.labels1[1, :n], single.labels1[0])
+
+
+# ----------------------------------------------------------------------------- strategy="epipolar_local"
+def epipolar_local_options(c, return_clusters=False):
+    return {"strategy": "epipolar_local", "return_clusters": return_clusters,
+            **{k: c[k] for k in ("method", "threshold", "max_iters", "depth_range")}}
+
+
+def check_epipolar_local(out, lead, mask, return_clusters):
+    """:func:`check_filter`'s contract where the recipe ran (``return_clusters``); else no
+    clusters: labels -1, no homographies, ``inliers0 == inliers1 == inliers``. The global models
+    ``(B, 3, 3)`` (``(3, 3)`` unbatched) either way."""
+    if return_clusters:
+        check_filter(out, lead, mask, recipe_kept=False)
+    else:
+        B = 1 if len(lead) == 1 else lead[0]
+        N = lead[-1]
+        m = (torch.ones(lead, dtype=torch.bool) if mask is None else mask).reshape(B, N)
+        assert out.inliers.shape == lead and out.inliers.dtype == torch.bool and not bool((out.inliers.reshape(B, N) & ~m).any())
+        assert torch.equal(out.inliers0, out.inliers) and torch.equal(out.inliers1, out.inliers)
+        w = out.weights.detach().reshape(B, N)
+        assert bool(torch.isfinite(w).all()) and bool(((w >= 0) & (w <= 1)).all()) and not bool((w[~m] != 0).any())
+        assert bool((out.labels0 == -1).all()) and bool((out.labels1 == -1).all()) and out.homographies.shape == (0, 3, 3)
+    models = lead[:-1] + (3, 3)
+    assert out.fundamental.shape == models and out.homography.shape == models
+
+
+@settings(max_examples=EXAMPLES, **PROFILE)
+@given(filter_case, st.booleans())
+def test_epipolar_local_contract(c, return_clusters):
+    k0, k1, mask, extra = make_filter_inputs(c)
+    if k0.dtype == torch.float16 and c["depth_range"] >= 65504:
+        c = {**c, "depth_range": 100.0}  # known bug, test_reliability.py::test_bug_filter_float16_keypoints_*
+    flt = dg.DepthGuidedFilter(seed=c["seed"], **epipolar_local_options(c, return_clusters))
+    if not real_rows_finite(k0, k1, mask):
+        with pytest.raises(dg.InvalidInputError, match="finite"):
+            flt(k0, k1, mask=mask, **extra)
+        return
+    out = flt(k0, k1, mask=mask, **extra)
+    check_epipolar_local(out, tuple(k0.shape[:-1]), mask, return_clusters)
+    assert out.depth_used == (c["depth"] != "none")
+    if return_clusters:  # the recipe's fields beside the same verdicts, and its own inliers0 / inliers1
+        plain = dg.DepthGuidedFilter(seed=c["seed"], **epipolar_local_options(c))(k0, k1, mask=mask, **extra)
+        assert torch.equal(out.inliers, plain.inliers) and torch.equal(out.weights, plain.weights)
+        recipe = dg.DepthGuidedFilter(seed=c["seed"], **{k: c[k] for k in ("method", "threshold", "max_iters", "depth_range")})(
+            k0, k1, mask=mask, **extra)
+        assert torch.equal(out.inliers0, recipe.inliers0) and torch.equal(out.labels0, recipe.labels0)
+
+
+@settings(max_examples=max(EXAMPLES // 3, 10), **PROFILE)
+@given(filter_case, filter_case)
+def test_epipolar_local_pair_independent_of_its_batch(c, other):
+    """A pair filtered alone and next to another pair (different N, so different padding) agrees."""
+    c = {**c, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32}
+    other = {**other, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32,
+             "depth": c["depth"], "map_hw": c["map_hw"]}
+    k0, k1, _, extra = make_filter_inputs(c)
+    q0, q1, _, qextra = make_filter_inputs(other)
+    n, m = k0.shape[1], q0.shape[1]
+    N = max(n, m) + 3
+    K0, K1 = torch.zeros(2, N, 2), torch.zeros(2, N, 2)
+    mask = torch.zeros(2, N, dtype=torch.bool)
+    K0[0, :m], K1[0, :m], mask[0, :m] = q0[0], q1[0], True  # the other pair first
+    K0[1, :n], K1[1, :n], mask[1, :n] = k0[0], k1[0], True
+    batch_extra = {}
+    for key in extra:
+        if key.startswith("depth"):
+            batch_extra[key] = torch.cat([qextra[key].float(), extra[key].float()])
+        else:
+            z = torch.zeros(2, N)
+            z[0, :m], z[1, :n] = qextra[key][0].float(), extra[key][0].float()
+            batch_extra[key] = z
+    flt = dg.DepthGuidedFilter(seed=5, **epipolar_local_options(c))
+    single = flt(k0, k1, **{k: v.float() for k, v in extra.items()})
+    both = flt(K0, K1, mask=mask, **batch_extra)
+    check_epipolar_local(both, (2, N), mask, False)
+    assert torch.equal(both.inliers[1, :n], single.inliers[0])

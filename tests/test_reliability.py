@@ -423,6 +423,29 @@ def test_filter_nonfinite_keypoints_real_rows_vs_padding(value):
         dg.depth_guided_filter(k0, k1, mask=mask, seed=0)
 
 
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 1e6])
+def test_epipolar_local_ignores_padding_values(value):
+    """Padding values never enter ``epipolar_local``: NaN / inf / a far point on padding give the
+    result of zero padding (before session 29 a NaN there, with depth, reached the plane
+    completion's 8-point normal matrix: ``0 * NaN`` and a ``LinAlgError`` from ``eigh``)."""
+    scene = two_plane_scene(n_inliers=150, seed=2)
+    n = len(scene["kpts0"])
+    k0, k1 = torch.zeros(2, n + 20, 2), torch.zeros(2, n + 20, 2)
+    k0[:, :n], k1[:, :n] = scene["kpts0"], scene["kpts1"]
+    mask = torch.zeros(2, n + 20, dtype=torch.bool)
+    mask[:, :n] = True
+    mask[1, n - 30:] = False  # pair 1 has fewer matches
+    depth = torch.rand(2, n + 20, generator=torch.Generator().manual_seed(0)) * 10 + 1
+    for kw in ({}, {"point_depth0": depth, "point_depth1": depth + 0.5}):
+        ref = dg.depth_guided_filter(k0, k1, mask=mask, strategy="epipolar_local", seed=0, **kw)
+        b0, b1 = k0.clone(), k1.clone()
+        b0[~mask] = value
+        b1[1, n - 5] = value
+        out = dg.depth_guided_filter(b0, b1, mask=mask, strategy="epipolar_local", seed=0, **kw)
+        assert torch.equal(out.inliers, ref.inliers) and torch.equal(out.weights, ref.weights)
+        assert (out.inliers[0, :n] & scene["truth"]).sum() >= 0.9 * scene["truth"].sum() and not (out.inliers & ~mask).any()
+
 def test_filter_nonfinite_depth_values_are_invalid_depth_not_errors():
     d = MAP.clone()
     d[:, :30] = float("nan")
@@ -532,6 +555,100 @@ def test_filter_fewer_than_4_in_every_cluster():
         out = dg.depth_guided_filter(three, three + 1, seed=0, **kw)
         check_filter(out, 1, 3, unbatched=True)
         assert not out.inliers.any()
+
+
+
+def check_epipolar_local(out, lead, mask=None):
+    """The structural contract of an ``epipolar_local`` FilterResult (no clusters)."""
+    mask = torch.ones(lead, dtype=torch.bool) if mask is None else mask
+    assert out.inliers.shape == lead and out.inliers.dtype == torch.bool and not bool((out.inliers & ~mask).any())
+    w = out.weights.detach()
+    assert w.shape == lead and bool(torch.isfinite(w).all()) and bool(((w >= 0) & (w <= 1)).all())
+    assert not bool((w[~mask] != 0).any())
+    B = 1 if len(lead) == 1 else lead[0]
+    assert out.fundamental.shape[-2:] == (3, 3) and out.fundamental.reshape(-1, 3, 3).shape[0] == B
+    assert out.homography.shape == out.fundamental.shape and out.homographies.shape == (0, 3, 3)
+
+
+def test_epipolar_local_empty_results():
+    """B = 0 and N = 0, in 2D and with depth (B = 0 in 2D once failed in the kNN read-back:
+    ``reshape(B, -1)`` of an empty tensor)."""
+    for B, N in ((0, 10), (0, 0), (2, 0)):
+        k = torch.zeros(B, N, 2)
+        for kw in ({}, {"point_depth0": torch.ones(B, N), "point_depth1": torch.ones(B, N)}):
+            out = dg.depth_guided_filter(k, k, strategy="epipolar_local", seed=0, **kw)
+            check_epipolar_local(out, (B, N))
+            assert not out.inliers.any()
+
+
+def _degenerate_pairs(n=200, seed=0):
+    """Matches that every fundamental matrix with a suitable epipole or epipolar line explains:
+    ``{name: (kpts0, kpts1)}`` with keypoints spread over 600x600 px in the other image."""
+    g = torch.Generator().manual_seed(seed)
+    spread = torch.rand(n, 2, generator=g) * 600
+    jitter = lambda: torch.randn(n, 2, generator=g) * 0.3
+    line = torch.stack([torch.rand(n, generator=g) * 600, torch.full((n,), 250.0)], -1)
+    return {
+        "collapsed onto one point in image 1": (spread, torch.full((n, 2), 300.0) + jitter()),
+        "collapsed onto one point in image 0": (torch.full((n, 2), 120.0) + jitter(), spread),
+        "along one line in image 1": (spread, line + jitter()),
+        "along one line in image 0": (line + jitter(), spread),
+        "every match the same": (torch.full((n, 2), 7.0), torch.full((n, 2), 8.0)),
+        "a line in both images": (line, line * 0.9 + 20.0),
+    }
+
+
+@pytest.mark.parametrize("with_depth", [False, True])
+@pytest.mark.parametrize("name", list(_degenerate_pairs()))
+def test_epipolar_local_keeps_nothing_of_a_degenerate_pair(name, with_depth):
+    """A kept set within a line or on one point of either image determines no model (an F whose
+    epipole or epipolar line it is explains every match: the gate and the local check keep them
+    all; OpenCV's F-MAGSAC++ keeps 198-200 of these 200): nothing is kept, weights are 0, the
+    models NaN."""
+    k0, k1 = _degenerate_pairs()[name]
+    g = torch.Generator().manual_seed(1)
+    kw = {"point_depth0": torch.rand(len(k0), generator=g) * 10 + 1, "point_depth1": torch.rand(len(k0), generator=g) * 10 + 1} if with_depth else {}
+    for method in ("magsac++", "ransac"):
+        out = dg.depth_guided_filter(k0, k1, strategy="epipolar_local", method=method, seed=0, **kw)
+        check_epipolar_local(out, (len(k0),))
+        assert not out.inliers.any() and not (out.weights > 0).any()
+        assert torch.isnan(out.fundamental).all() and torch.isnan(out.homography).all()
+
+
+def test_epipolar_local_degenerate_pair_beside_a_good_one():
+    """The degenerate pair's verdict is its own: the good pair of the batch keeps what it keeps alone."""
+    scene = two_plane_scene(n_inliers=200, seed=3)
+    good0, good1 = scene["kpts0"], scene["kpts1"]
+    bad0, bad1 = _degenerate_pairs(n=len(good0))["collapsed onto one point in image 1"]
+    alone = dg.depth_guided_filter(good0, good1, strategy="epipolar_local", seed=0)
+    both = dg.depth_guided_filter(torch.stack([good0, bad0]), torch.stack([good1, bad1]), strategy="epipolar_local", seed=0)
+    assert torch.equal(both.inliers[0], alone.inliers) and torch.equal(both.weights[0], alone.weights)
+    assert (alone.inliers & scene["truth"]).sum() >= 0.9 * scene["truth"].sum() and not both.inliers[1].any()
+    assert torch.isfinite(both.fundamental[0]).all() and torch.isnan(both.fundamental[1]).all()
+
+
+def test_narrowest_spread():
+    from depthguided_torch.core.degeneracy import narrowest_spread, within_a_line
+
+    g = torch.Generator().manual_seed(0)
+    t = torch.rand(4000, generator=g) * 500
+    across = torch.randn(4000, generator=g, dtype=torch.float64) * 2.0
+    direction, normal = torch.tensor([0.6, 0.8]), torch.tensor([-0.8, 0.6])
+    band = (t[:, None] * direction + across[:, None].float() * normal + 1e4)[None]  # 1e4 px from the origin
+    rows = torch.ones(1, 4000, dtype=torch.bool)
+    assert abs(float(narrowest_spread(band, rows)) - float(across.std(unbiased=False))) < 1e-3
+    # padding rows are ignored, whatever their values; fewer than two rows spread 0
+    padded = torch.cat([band, torch.full((1, 50, 2), 1e6)], 1)
+    assert torch.allclose(narrowest_spread(padded, torch.cat([rows, torch.zeros(1, 50, dtype=torch.bool)], 1)), narrowest_spread(band, rows))
+    one = torch.zeros(1, 4000, dtype=torch.bool)
+    one[0, 7] = True
+    assert float(narrowest_spread(band, one)) == 0.0
+    square = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]]])
+    assert abs(float(narrowest_spread(square, torch.ones(1, 4, dtype=torch.bool))) - 5.0) < 1e-9
+    # either image decides: the band in image 0 against a width just below and just above its spread
+    width = float(narrowest_spread(band, rows)) + torch.tensor([-0.05, 0.05], dtype=torch.float64)
+    assert within_a_line(band.repeat(2, 1, 1), square.repeat(2, 1000, 1), rows.repeat(2, 1), width).tolist() == [False, True]
+    assert within_a_line(square.repeat(2, 1000, 1), band.repeat(2, 1, 1), rows.repeat(2, 1), width).tolist() == [False, True]
 
 
 def _grid_with_outliers(seed=4):

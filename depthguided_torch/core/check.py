@@ -33,7 +33,9 @@ def describe(value: Any) -> str:
         return f"tensor of shape {tuple(value.shape)}, dtype {value.dtype}, device {value.device}"
     if hasattr(value, "shape") and hasattr(value, "dtype"):
         return f"array of shape {tuple(value.shape)}, dtype {value.dtype}"
-    return f"{type(value).__name__} {value!r}"
+    text = repr(value)
+    # a long repr (a dataclass of tensors, a big list) would bury the message: its type is enough
+    return f"{type(value).__name__} {text}" if len(text) <= 80 else f"a {type(value).__name__} object"
 
 
 def check_choice(name: str, value: Any, choices: Iterable[str]) -> str:

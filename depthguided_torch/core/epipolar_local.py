@@ -10,6 +10,7 @@ import time
 
 import torch
 
+from .degeneracy import within_a_line
 from .filter_result import FilterResult
 from .noise import median_over, noise_adaptive_gate
 from .robust import fit_homographies
@@ -405,6 +406,11 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
        1.6-4.5 on pycolmap's scenes without depth. The median is read on the sample of step 4
        (at most ``_GAIN_SAMPLE`` candidates, evenly spaced; all of a smaller pair), whose local
        fits run first: a pair that abstains fits no other candidate's local model.
+    6. Degenerate pairs: where the kept matches lie, in either image, within a line or on one
+       point (their spread across the narrowest direction at most the pair's gate:
+       :mod:`~depthguided_torch.core.degeneracy`), no model is determined (any F whose epipole or
+       epipolar line that is explains them all, and they agree locally as well): the pair keeps
+       nothing, and its ``fundamental`` and ``homography`` are NaN.
 
     ``paper``: the recipe's result for the same input (:func:`~.filter.depth_guided_filter` runs it
     only with ``return_clusters=True``), whose ``labels0``/``labels1``, ``homographies``,
@@ -418,6 +424,10 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
 
     t_cluster = time.perf_counter()
     B = kpts0.shape[0]
+    # padding values never enter the computation (NaN there would poison the fits' normal
+    # matrices, 0 * NaN): the steps below mask their sums, not their inputs
+    zero = torch.zeros((), dtype=kpts0.dtype, device=kpts0.device)
+    kpts0, kpts1 = torch.where(mask[..., None], kpts0, zero), torch.where(mask[..., None], kpts1, zero)
     thr = conf["threshold"]
     with_depth = d0 is not None
     # with depth the parallax-aware local check is sharp: a tight gate and tolerance; without
@@ -521,6 +531,11 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
     else:
         keep, local_r2 = _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B)
 
+    # 6. a kept set within a line, or on one point, of either image determines no model: an F whose
+    # epipole or epipolar line it is explains every match, and the matches agree locally too
+    degenerate = within_a_line(kpts0, kpts1, keep, gate[:, 0])
+    keep = keep & ~degenerate[:, None]
+
     # soft scores: the gate (Sampson distance / f_threshold, or the homography's transfer error /
     # threshold) times the local check (error to the neighbours' prediction / its limit)
     f_r2 = f_err / gate.square()
@@ -534,13 +549,15 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
     scored = mask & torch.isfinite(gate_r2) & torch.isfinite(local_r2)
     safe = lambda t: torch.where(scored, t, torch.zeros_like(t))  # no inf in the graph
     soft = lambda r2: 1.0 / (1.0 + r2.square().square())  # 1 / (1 + r^8): 0.5 at the tolerance
+    scored = scored & ~degenerate[:, None]
     weights = torch.where(scored, soft(safe(gate_r2)) * soft(safe(local_r2)), torch.zeros_like(gate_r2)).to(glob2.weights.dtype)
 
-    # the global models, for callers that report them (NaN where a fit failed)
+    # the global models, for callers that report them (NaN where a fit failed or the pair is degenerate)
     nan = lambda t: torch.full_like(t, float("nan"))
     pick = lambda two, seeded: torch.where(seeded[:, :, None], two[B:], two[:B])
-    models = {"fundamental": torch.where(pick(epi2.success[:, None, None], seeded_f), chosen_F.to(epi2.F.dtype), nan(epi2.F[:B])).detach(),
-              "homography": torch.where(pick(glob2.success[:, None, None], seeded_h), pick(glob2.H, seeded_h), nan(glob2.H[:B])).detach()}
+    usable = lambda ok: ok & ~degenerate[:, None, None]
+    models = {"fundamental": torch.where(usable(pick(epi2.success[:, None, None], seeded_f)), chosen_F.to(epi2.F.dtype), nan(epi2.F[:B])).detach(),
+              "homography": torch.where(usable(pick(glob2.success[:, None, None], seeded_h)), pick(glob2.H, seeded_h), nan(glob2.H[:B])).detach()}
 
     if mask.device.type == "cuda":
         torch.cuda.synchronize(mask.device)

@@ -538,7 +538,7 @@ def knn_within(points: torch.Tensor, subset: torch.Tensor, k: int, neighbours: t
     kk = min(k, max(N - 1, 1))
     if N < 2 or kk > K:
         return knn_indices(points, subset, k, queries=subset, **knn_options)
-    inside = torch.gather(subset, 1, neighbours.reshape(B, -1)).view(B, N, K)
+    inside = torch.gather(subset, 1, neighbours.reshape(B, N * K)).view(B, N, K)
     inside &= neighbours != torch.arange(N, device=neighbours.device)[None, :, None]  # a short list's filler may be the point itself
     read = subset & (inside.sum(-1) >= kk)
     # the subset's, in order (a stable sort of ~inside, without the sort): the j-th inside entry

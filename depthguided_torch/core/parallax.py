@@ -101,7 +101,7 @@ def plane_parallax_fundamentals(
     ones = torch.ones_like(src[..., :1])
     lines = torch.linalg.cross(torch.cat([src, ones], -1) @ Hs.transpose(-1, -2), torch.cat([dst, ones], -1))  # through H x and x'
     pick = sample_indices(seed, n_off.clamp_min(2), 0, samples, m=2, salt=_PARALLAX_SALT)  # (P, C, 2)
-    rows = order.gather(1, pick.reshape(P, -1).clamp(max=K - 1)).view(P, samples, 2)  # (fewer than 2 off the plane: fails below)
+    rows = order.gather(1, pick.reshape(P, samples * 2).clamp(max=K - 1)).view(P, samples, 2)  # (fewer than 2 off the plane: fails below)
     take = lambda j: lines.gather(1, rows[..., j, None].expand(-1, -1, 3))
     e = torch.linalg.cross(take(0), take(1))  # (P, C, 3): the epipoles in image 1
     Fc = cross_matrix(e / e.norm(dim=-1, keepdim=True).clamp_min(1e-300)) @ Hs[:, None]

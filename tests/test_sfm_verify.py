@@ -100,6 +100,15 @@ def test_depth_per_keypoint_and_maps_reach_the_filter():
     dmap = PairInput(pair.kpts0[:5] * 0 + 2, pair.kpts1[:5] * 0 + 2, np.zeros((0, 2), np.int64), depth0=np.ones((4, 4)), depth1=np.ones((4, 4)))
     empty = verify_pairs([dmap], device="cpu")[0]
     assert empty.config == "DEGENERATE" and empty.num_matches == 0
+    # a map must cover its matched keypoints (a model's 64x48 output for a larger image is refused,
+    # not read as "no depth" for every keypoint beyond it); one covering them is sampled
+    k0, k1 = pair.kpts0 - pair.kpts0.min(0) + 1, pair.kpts1 - pair.kpts1.min(0) + 1  # the generator's points spill out of the image
+    W, H = (np.ceil(np.maximum(k0.max(0), k1.max(0))) + 1).astype(int)
+    small = PairInput(k0, k1, pair.matches, depth0=np.ones((48, 64)), depth1=np.ones((H, W)))
+    with pytest.raises(SfmInputError, match=r"the depth map of image 0 \(64x48\) does not cover its matched keypoints"):
+        verify_pairs([small], device="cpu")
+    covering = verify_pairs([PairInput(k0, k1, pair.matches, depth0=np.ones((H, W)), depth1=np.ones((H, W)))], device="cpu")[0]
+    assert covering.depth_used
 
 
 def test_bad_pairs_are_refused():

@@ -143,7 +143,9 @@ class PairInput:
             undistorts the keypoints of cameras with lens distortion, :mod:`.distortion`).
         matches: ``(M, 2)`` integer indices ``(i0, i1)`` into ``kpts0`` / ``kpts1``.
         depth0, depth1: optional depth of each image: per keypoint ``(N0,)`` / ``(N1,)`` (NaN
-            invalid), or a map ``(H, W)`` covering the image, sampled bilinearly at the keypoints.
+            invalid), or a map ``(H, W)`` covering the image, sampled bilinearly at the keypoints
+            (a map that does not cover the matched keypoints, e.g. a model's output at another
+            size, is refused: stretch it to the image, as the database drivers do).
             Depth is used for a pair only when both images have it.
         K0, K1: optional ``(3, 3)`` intrinsics in the pixel-centre convention (principal point
             as a pixel-centre coordinate); with both, E is estimated and the pair may be ``CALIBRATED``.
@@ -239,7 +241,15 @@ def _match_depth(depth, kpts: np.ndarray, idx: np.ndarray, which: str, pair: str
     if d.ndim == 2:
         from ..core.lifting import sample_depth
 
-        values, valid = sample_depth(d[None], torch.from_numpy(kpts[idx]).float()[None])
+        H, W = d.shape
+        k = kpts[idx]
+        if len(k) and ((k < -0.5 - 1e-3).any() or (k[:, 0] > W - 0.5 + 1e-3).any() or (k[:, 1] > H - 0.5 + 1e-3).any()):
+            # a map of another size than its image (a model's output size) would leave the
+            # keypoints beyond it without depth, silently: the drivers stretch such maps, a caller must
+            raise SfmInputError(f"pair {pair!r}: the depth map of {which} ({W}x{H}) does not cover its matched keypoints "
+                                f"(x in [{k[:, 0].min():.1f}, {k[:, 0].max():.1f}], y in [{k[:, 1].min():.1f}, {k[:, 1].max():.1f}]): "
+                                f"give a map of the image's size, or depth per keypoint")
+        values, valid = sample_depth(d[None], torch.from_numpy(k).float()[None])
         return torch.where(valid[0], values[0], torch.full_like(values[0], float("nan"))).numpy()
     raise SfmInputError(f"pair {pair!r}: depth of {which} must be per keypoint (N,) or a map (H, W), got {describe(depth)}")
 

@@ -24,7 +24,9 @@ from torch import nn
 
 from ..core.check import InvalidInputError, check_choice, check_positive, describe
 from ..core.filter import DepthGuidedFilter, FilterResult
-from .features import FEATURE_TYPES, Features, check_image_batch, extract_features, match_descriptors, matched_coordinates
+from .converters import matched_coordinates
+from .descriptor_matching import match_descriptors
+from .extraction import FEATURE_TYPES, Features, check_image_batch, extract_features
 
 __all__ = ["MatchResult", "DepthGuidedMatcher"]
 

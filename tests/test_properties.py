@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import os
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import HealthCheck, assume, given, settings
@@ -424,3 +425,96 @@ def test_epipolar_local_pair_independent_of_its_batch(c, other):
     both = flt(K0, K1, mask=mask, **batch_extra)
     check_epipolar_local(both, (2, N), mask, False)
     assert torch.equal(both.inliers[1, :n], single.inliers[0])
+
+
+# ----------------------------------------------------------------------------- verify_pairs
+verify_case = st.fixed_dictionaries(
+    {
+        "seed": st.integers(0, 2**31 - 1),
+        "pairs": st.integers(1, 3),
+        "M": st.integers(0, 60),
+        "kind": st.sampled_from(KINDS),
+        "how": st.sampled_from(["homography", "random", "same"]),
+        "outliers": st.sampled_from([0.0, 0.3, 0.7]),
+        "log_scale": st.floats(0, 4),
+        "extra_keypoints": st.integers(0, 5),
+        "depth": st.sampled_from(["none", "point", "point_nan"]),
+        "intrinsics": st.booleans(),
+        "strategy": st.sampled_from(["epipolar_local", "epipolar_local", "paper"]),
+        "method": st.sampled_from(list(dg.METHODS)),
+        "threshold": st.sampled_from([0.5, 3.0, 20.0]),
+        "min_num_inliers": st.sampled_from([0, 4, 15]),
+    }
+)
+
+
+def make_verify_pairs(c):
+    """``pairs`` PairInputs of ``M`` matches (each pair its own size) among keypoints with
+    ``extra_keypoints`` unmatched ones, point depth or none, intrinsics or none."""
+    from depthguided_torch.sfm.verify import PairInput
+
+    g = torch.Generator().manual_seed(c["seed"])
+    out = []
+    for i in range(c["pairs"]):
+        M = max(c["M"] - 7 * i, 0)
+        k0 = points(c["kind"], 1, M, g)
+        k1 = correspondences(k0, c["how"], c["outliers"], 1e-3, g)[0].clamp(0, 1) * 10.0 ** c["log_scale"]
+        k0 = k0[0] * 10.0 ** c["log_scale"]
+        e = c["extra_keypoints"]
+        k0 = torch.cat([torch.rand(e, 2, generator=g, dtype=torch.float64) * 10.0 ** c["log_scale"], k0]).numpy()
+        k1 = torch.cat([k1, torch.rand(e, 2, generator=g, dtype=torch.float64) * 10.0 ** c["log_scale"]]).numpy()
+        order = torch.randperm(M, generator=g).numpy()
+        matches = torch.stack([torch.arange(M) + e, torch.arange(M)], -1).numpy()[order]
+        depth = {}
+        if c["depth"] != "none":
+            d0, d1 = (torch.rand(len(k), generator=g, dtype=torch.float64).numpy() * 10 + 1 for k in (k0, k1))
+            if c["depth"] == "point_nan":
+                d0[::3] = float("nan")
+            depth = {"depth0": d0, "depth1": d1}
+        K = {}
+        if c["intrinsics"]:
+            f = 10.0 ** c["log_scale"]
+            K = {"K0": [[f, 0, f / 2], [0, f, f / 2], [0, 0, 1]], "K1": [[1.1 * f, 0, f / 2], [0, 1.1 * f, f / 2], [0, 0, 1]]}
+        out.append(PairInput(k0, k1, matches, name=f"p{i}", **depth, **K))
+    return out
+
+
+def check_verification(r, pair, min_num_inliers):
+    from depthguided_torch.sfm.verify import CONFIGS
+
+    M = len(pair.matches)
+    assert r.config in CONFIGS and r.num_matches == M
+    assert r.inlier_mask.shape == (M,) and r.inlier_mask.dtype == bool
+    assert r.num_inliers == int(r.inlier_mask.sum()) and np.array_equal(r.inlier_matches, np.asarray(pair.matches)[r.inlier_mask])
+    if r.config == "DEGENERATE":
+        assert r.num_inliers == 0 and r.F is None and r.E is None and r.H is None
+        return
+    assert r.num_inliers >= max(min_num_inliers, 1)
+    assert (r.F is not None) or (r.H is not None)
+    for model in (r.F, r.E, r.H):
+        assert model is None or (model.shape == (3, 3) and np.isfinite(model).all())
+    # E wherever the intrinsics' test passed: CALIBRATED, or a planar pair that passed it (COLMAP keeps
+    # E there too)
+    assert r.E is None or (pair.K0 is not None and r.config in ("CALIBRATED", "PLANAR_OR_PANORAMIC"))
+    assert r.config != "CALIBRATED" or r.E is not None
+    if r.config == "UNCALIBRATED" or r.config == "CALIBRATED":
+        assert r.F is not None
+
+
+@settings(max_examples=max(EXAMPLES * 2 // 3, 10), **PROFILE)
+@given(verify_case)
+def test_verify_pairs_contract(c):
+    """Any batch of pairs (random sizes, structures, scales, unmatched keypoints, point depth with
+    holes, intrinsics, both strategies, every estimator): one well-formed verification per pair,
+    each the pair's own (alone = in the batch)."""
+    from depthguided_torch.sfm.verify import verify_pairs
+
+    pairs = make_verify_pairs(c)
+    kw = {"strategy": c["strategy"], "method": c["method"], "threshold": c["threshold"], "min_num_inliers": c["min_num_inliers"],
+          "seed": c["seed"] % 1000}
+    results = verify_pairs(pairs, device="cpu", **kw)
+    assert [r.name for r in results] == [p.name for p in pairs]
+    for r, p in zip(results, pairs):
+        check_verification(r, p, c["min_num_inliers"])
+    alone = verify_pairs(pairs[-1:], device="cpu", **kw)[0]
+    assert np.array_equal(alone.inlier_mask, results[-1].inlier_mask) and alone.config == results[-1].config

@@ -158,3 +158,38 @@ def volume_scene(n_points=1500, outlier_fraction=0.3, noise=0.7, seed=0):
     k1 = uv1 + noise * rng.standard_normal(uv.shape)
     t = lambda a: torch.as_tensor(a, dtype=torch.float32)
     return {"kpts0": t(k0), "kpts1": t(k1), "depth": t(z), "depth1": t(z1), "truth": torch.as_tensor(truth)}
+
+
+def deep_volume_scene(n=2000, outlier_fraction=0.3, noise=0.5, seed=0, size=(4000, 3000)):
+    """Points scattered through a deep volume (depth 10 to 40: a neighbourhood spans depths in a
+    ratio of up to 4, as trees, poles and clutter under a UAV do), a sideways baseline of 2 with 3
+    degrees of yaw, uniform outliers in image 1, ``noise`` px per axis. The plane-plus-parallax
+    local model is exact in inverse depth there and clearly wrong in depth.
+
+    Returns a dict of float32 tensors: kpts0, kpts1 ``(N, 2)``, depth0, depth1 (exact ``Z`` per
+    match; the outliers get a random depth in image 1), truth ``(N,)`` bool.
+    """
+    rng = np.random.default_rng(seed)
+    Wd, Hd = size
+    f = 0.9 * Wd
+    K = np.array([[f, 0, Wd / 2], [0, f, Hd / 2], [0, 0, 1.0]])
+    a = np.deg2rad(3.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([-2.0, 0.0, 0.2])
+    m = 4 * n
+    u, v = rng.uniform(0, Wd, m), rng.uniform(0, Hd, m)
+    z = rng.uniform(10.0, 40.0, m)
+    X = (np.linalg.inv(K) @ np.stack([u, v, np.ones(m)])) * z
+    X1 = R @ X + t[:, None]
+    p1 = K @ X1
+    u1, v1 = p1[0] / p1[2], p1[1] / p1[2]
+    ok = np.flatnonzero((X1[2] > 0.1) & (u1 >= 0) & (u1 < Wd) & (v1 >= 0) & (v1 < Hd))[:n]
+    n = len(ok)
+    n_true = int(round(n * (1 - outlier_fraction)))
+    k0 = np.stack([u[ok], v[ok]], 1) + rng.normal(0, noise, (n, 2))
+    k1 = np.stack([u1[ok], v1[ok]], 1) + rng.normal(0, noise, (n, 2))
+    k1[n_true:] = np.stack([rng.uniform(0, Wd, n - n_true), rng.uniform(0, Hd, n - n_true)], 1)
+    d0, d1 = z[ok].copy(), X1[2, ok].copy()
+    d1[n_true:] = rng.uniform(10.0, 40.0, n - n_true)
+    t_ = lambda arr: torch.as_tensor(arr, dtype=torch.float32)
+    return {"kpts0": t_(k0), "kpts1": t_(k1), "depth0": t_(d0), "depth1": t_(d1), "truth": torch.as_tensor(np.arange(n) < n_true)}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from scenes import scattered_depth_scene, two_plane_scene
+from scenes import deep_volume_scene, scattered_depth_scene, two_plane_scene
 
 import depthguided_torch as dg
 from depthguided_torch.core.consistency import local_affine_consistency, local_affine_residuals, neighbour_consensus
@@ -83,6 +83,8 @@ def test_epipolar_local_options_are_checked():
     with pytest.raises(dg.InvalidInputError, match="planar_ratio"):
         dg.DepthGuidedFilter(strategy="epipolar_local", planar_ratio=1.5)
     assert dg.DepthGuidedFilter(strategy="epipolar_local", planar_ratio=None, extrapolation_ratio=0.0).conf["planar_ratio"] is None
+    with pytest.raises(dg.InvalidInputError, match="parallax_depth must be one of"):
+        dg.DepthGuidedFilter(strategy="epipolar_local", parallax_depth="disparity")
 
 
 def test_neighbour_consensus_separates_true_from_random_matches():
@@ -334,3 +336,45 @@ def test_without_the_2d_local_check_the_gate_decides_alone():
         dg.DepthGuidedFilter(strategy="epipolar_local", local_without_depth=0)
     with pytest.raises(dg.InvalidInputError, match="plane_support must be a number in"):
         dg.DepthGuidedFilter(strategy="epipolar_local", plane_support=1.5)
+
+
+def _recall_precision(out, truth):
+    tp = int((out.inliers & truth).sum())
+    return tp / int(truth.sum()), tp / max(int(out.inliers.sum()), 1)
+
+
+def test_parallax_term_in_inverse_depth_keeps_a_deep_volume():
+    """The plane-plus-parallax local model is exact in inverse depth (``x' ~ H x + e' / Z``). With
+    depth ``Z`` as given, a neighbourhood spanning depths in a ratio of 4 misses its own true
+    matches (11 % of them lost on this scene); ``parallax_depth="auto"`` (the default) fits the
+    pair's sample both ways and takes the reciprocal there, and keeps the depth as given where
+    it is inverse depth already: both inputs then keep every true match."""
+    s = deep_volume_scene(n=5000, seed=0)
+    truth = s["truth"]
+    run = lambda a, b, form: dg.depth_guided_filter(s["kpts0"], s["kpts1"], point_depth0=a, point_depth1=b, strategy="epipolar_local",
+                                                    seed=0, parallax_depth=form)
+    z, inv = (s["depth0"], s["depth1"]), (1 / s["depth0"], 1 / s["depth1"])
+    given_z = _recall_precision(run(*z, "given"), truth)
+    assert given_z[0] < 0.95  # the misfit this option is for
+    for depth in (z, inv):
+        recall, precision = _recall_precision(run(*depth, "auto"), truth)
+        assert recall >= 0.995 and precision >= 0.995
+    assert _recall_precision(run(*z, "inverse"), truth)[0] >= 0.995
+    # inverse depth given: "auto" keeps it as given, where "inverse" would take its reciprocal
+    auto_inv, given_inv = run(*inv, "auto"), run(*inv, "given")
+    assert torch.equal(auto_inv.inliers, given_inv.inliers)
+
+
+def test_parallax_depth_of_signed_depth_is_the_depth_as_given():
+    """A reciprocal of signed values means nothing: a pair with a valid depth <= 0 keeps the
+    depth as given in its parallax term, whatever ``parallax_depth`` says; its batch-mate is
+    unaffected."""
+    s = two_plane_scene(n_inliers=300, seed=5)
+    d0 = torch.rand(len(s["kpts0"]), generator=torch.Generator().manual_seed(0)) * 20 - 5  # some negative
+    d1 = d0 + 1
+    given = dg.depth_guided_filter(s["kpts0"], s["kpts1"], point_depth0=d0, point_depth1=d1, strategy="epipolar_local", seed=0,
+                                   parallax_depth="given")
+    for form in ("auto", "inverse"):
+        out = dg.depth_guided_filter(s["kpts0"], s["kpts1"], point_depth0=d0, point_depth1=d1, strategy="epipolar_local", seed=0,
+                                     parallax_depth=form)
+        assert torch.equal(out.inliers, given.inliers) and torch.equal(out.weights, given.weights)

@@ -163,6 +163,13 @@ def _plane_parallax(epi2, f_err2, own_in, own_share, glob2, h_err2, k0x2, k1x2, 
 _GAIN_SAMPLE = 256
 
 
+def _where_pairs(pairs: torch.Tensor, a, b):
+    """The :class:`~depthguided_torch.core.consistency.LocalResiduals` ``a`` on the pairs ``pairs
+    (B,)``, ``b`` elsewhere, field by field (``b``'s where ``a`` has none)."""
+    pick = lambda x, y: y if x is None or y is None else torch.where(pairs.view(-1, *([1] * (x.ndim - 1))), x, y)
+    return type(a)(*(pick(x, y) for x, y in zip(a, b)))
+
+
 def _evenly_spaced(where: torch.Tensor, most: int) -> torch.Tensor:
     """``(B, N)`` bool: every ``ceil(n / most)``-th True of each row of ``where`` (``n`` its
     count), so at most ``most`` a row, spread over the row; all of them where ``n <= most``."""
@@ -191,10 +198,12 @@ def epipolar_threshold(conf: dict, with_depth: bool) -> float:
     return (0.5 if with_depth else 2.0 / 3.0) * conf["threshold"]
 
 
-def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B):
+def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B, reciprocal=None):
     """Steps 3-5 of :func:`run_epipolar_local`: which candidates agree with their neighbours'
     local motion (``keep``, ``(B, N)``) and each one's squared ratio of error to limit (0 where
-    the check abstains, inf where it could not judge)."""
+    the check abstains, inf where it could not judge). ``reciprocal``: ``(r0, r1, usable)``,
+    the normalised reciprocals of the two images' depth and the pairs that have them, for the
+    parallax term (``parallax_depth``); None: the depth as given."""
     from .consistency import local_affine_residuals
     from .neighbours import knn_indices, knn_within
 
@@ -229,11 +238,26 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
     else:
         local_nn = knn_within(cat(2), cand2, k, consensus_nn)
 
-    def fit_local(queries, compare_plain):
-        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=cat(3), queries=queries,
-                                             neighbours=local_nn, compare_plain=compare_plain))
+    regressors = [cat(3)]  # the local model's regressors (x, y, d) of both views (2B problems)
+
+    def fit_local(queries, compare_plain, regress_on=None):
+        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=regressors[0] if regress_on is None else regress_on,
+                                             queries=queries, neighbours=local_nn, compare_plain=compare_plain))
 
     first = fit_local(sample2, sample2 if with_depth else False)
+    if with_depth and reciprocal is not None:
+        # the parallax term is exact in inverse depth (x' ~ H x + e' / Z): the reciprocal of the
+        # depth replaces it where asked, or (auto) where its local fits predict the pair's sample better
+        r0, r1, usable = reciprocal
+        inverse_regressors = torch.cat([torch.cat([x0, r0[..., None].double()], -1), torch.cat([x1, r1[..., None].double()], -1)], 0)
+        second = fit_local(sample2, False, inverse_regressors)  # the plain model's errors are first's
+        if conf["parallax_depth"] == "inverse":
+            use = usable
+        else:
+            typical = lambda fits: torch.stack([median_over(r.err, sample) for r in fits]).mean(0)
+            use = usable & (typical(second) < typical(first))
+        first = [_where_pairs(use, b, a) for a, b in zip(first, second)]
+        regressors[0] = torch.where(use.repeat(2)[:, None, None], inverse_regressors, regressors[0])
     # 5. is the pair's motion locally coherent? Where the typical candidate of the sample misses
     # its neighbours' prediction by more than coherence_ratio times the tolerance (a scene in
     # depth without sharp depth to guide it, foliage, wires), a miss is no evidence against a
@@ -332,7 +356,7 @@ def _seeds_where_needed(conf, kpts0, kpts1, mask, explained) -> torch.Tensor:
     return torch.where(settled[:, None], mask, seeds)  # settled: no seeded fits (seeds == mask)
 
 
-def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterResult | None = None) -> FilterResult:
+def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterResult | None = None, reciprocal=None) -> FilterResult:
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
     1. Seeds: matches that share at least ``seed_shared`` of their ``consensus_k`` nearest
@@ -390,6 +414,13 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
        depth the local model is a plain affine map; ``local_without_depth=False`` skips steps
        3-5 for pairs without depth (the gate decides alone, as in SfM verification, where a
        neighbour-motion veto without depth cannot tell a true match's parallax from an error).
+       The parallax term is exact in inverse depth (``x' ~ H x + e' / Z``) and only
+       approximately linear in depth: a neighbourhood spanning depths in a ratio of 4 (trees,
+       poles, clutter) then misses its own true matches. ``parallax_depth="auto"`` fits the
+       pair's sample of step 4 with the depth as given and with its reciprocal and keeps the
+       form whose median prediction error is lower (the reciprocal only where every valid depth
+       is positive): depth ``Z`` and inverse depth or disparity both get the exact form.
+       ``"given"`` / ``"inverse"`` force one; the neighbour search keeps the depth as given.
     4. Sharp or blunt depth, per pair: depth is sharp where the depth term cuts the median
        local prediction error of the candidates by ``parallax_gain`` (compared with a plain
        affine map on the same neighbours). Where it is blunt (monocular depth, or a scene
@@ -529,7 +560,7 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
         keep = candidates & mask
         local_r2 = torch.zeros(mask.shape, dtype=torch.float64, device=mask.device)
     else:
-        keep, local_r2 = _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B)
+        keep, local_r2 = _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B, reciprocal)
 
     # 6. a kept set within a line, or on one point, of either image determines no model: an F whose
     # epipole or epipolar line it is explains every match, and the matches agree locally too

@@ -87,7 +87,11 @@ default_conf = {
     "plane_support": 0.0,  # the global homography's inliers join the epipolar gate's candidates only where it explains at least this share of the fundamental matrix's inliers (0: always; sfm.verify sets 0.1: a minimal sample's homography in a scene without a dominant plane admits its own four matches)
     "local_without_depth": True,  # the local check runs on pairs without depth too; False: there the epipolar gate decides alone (a neighbour-motion veto cannot tell parallax from error without depth; sfm.verify sets it, see VERIFY_FILTER_DEFAULTS)
     "return_clusters": False,  # also run the paper recipe's clustering to fill labels0/1, homographies, cluster_ids, ... (unused by the kept matches)
+    "parallax_depth": "auto",  # with depth: the form of depth in the local model's parallax term, exact in inverse depth: "given" (the values as passed: right for inverse depth or disparity), "inverse" (their reciprocal: right for depth), "auto" (per pair, the form whose local fits predict the pair's sample better; the reciprocal only where every valid value is positive)
 }
+
+#: choices of ``parallax_depth``
+PARALLAX_DEPTH_FORMS: Tuple[str, ...] = ("auto", "given", "inverse")
 
 
 def _check_conf(conf: dict) -> dict:
@@ -97,6 +101,7 @@ def _check_conf(conf: dict) -> dict:
     conf = {**default_conf, **conf}
     check_choice("method", conf["method"], METHODS)
     check_choice("strategy", conf["strategy"], STRATEGIES)
+    check_choice("parallax_depth", conf["parallax_depth"], PARALLAX_DEPTH_FORMS)
     check_positive("threshold", conf["threshold"])
     check_positive("depth_range", conf["depth_range"])
     if conf["depth_range"] > 1e30:
@@ -178,7 +183,8 @@ def _check_kpts(kpts0, kpts1, mask):
 
 
 def _point_depth(name, map_name, kpts, mask, depth, point_depth, depth_range):
-    """Normalised depth ``(B, N)`` and validity of one image's matches (None if no depth)."""
+    """Normalised depth ``(B, N)``, validity and the sampled values of one image's matches
+    (None if no depth)."""
     B, N, _ = kpts.shape
     if depth is not None and point_depth is not None:
         raise InvalidInputError(f"give either {map_name} or {name}, not both")
@@ -200,7 +206,7 @@ def _point_depth(name, map_name, kpts, mask, depth, point_depth, depth_range):
         values, valid = sample_depth(maps, kpts)
         lo, hi = depth_range_of_maps(maps)
         valid = valid & mask
-        return normalize_depth(values, valid, depth_range, lo, hi), valid
+        return normalize_depth(values, valid, depth_range, lo, hi), valid, values
     if point_depth is not None:
         if not isinstance(point_depth, torch.Tensor):
             raise InvalidInputError(f"{name} must be a tensor of shape (B, N) or (N,), got {describe(point_depth)}")
@@ -214,8 +220,18 @@ def _point_depth(name, map_name, kpts, mask, depth, point_depth, depth_range):
         pd = pd.to(kpts.dtype if kpts.dtype == torch.float64 else torch.float32)
         valid = torch.isfinite(pd) & mask
         values = torch.where(valid, pd, torch.zeros_like(pd))
-        return normalize_depth(values, valid, depth_range), valid
-    return None, None
+        return normalize_depth(values, valid, depth_range), valid, values
+    return None, None, None
+
+
+def _reciprocal_depth(values, valid, depth_range):
+    """The reciprocal of one image's sampled depth ``values (B, N)``, normalised to ``[0,
+    depth_range]`` over each pair's valid matches (0 elsewhere), and ``(B,)`` whether a pair
+    has it: every valid value positive (a reciprocal of signed values means nothing)."""
+    positive = valid & (values > 0)
+    usable = ~(valid & ~positive).any(-1)
+    inverse = torch.where(positive, 1.0 / torch.where(positive, values, torch.ones_like(values)), torch.zeros_like(values))
+    return normalize_depth(inverse, positive, depth_range), usable
 
 
 def _scatter(pack: ClusterPack, values: torch.Tensor, groups: int, n: int, fill) -> torch.Tensor:
@@ -242,7 +258,9 @@ def depth_guided_filter(
             one match.
         depth0, depth1: dense depth maps ``(B, 1, H, W)``, ``(B, H, W)`` or ``(H, W)``, sampled
             bilinearly at the keypoints (pixel centres at integer coordinates). Depth, inverse
-            depth or disparity all work: only the ordering and spread within an image matter.
+            depth or disparity all work: the recipe's clustering reads only the ordering and
+            spread within an image, and ``"epipolar_local"``'s local parallax term, exact in
+            inverse depth, takes per pair the form that fits (``parallax_depth="auto"``).
         mask: ``(B, N)`` bool for padded batches (True = real match).
         point_depth0, point_depth1: per-match depth ``(B, N)`` or ``(N,)`` instead of maps.
         **conf: options of :data:`default_conf` (unknown options are errors).
@@ -273,8 +291,8 @@ def _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1
     kpts0, kpts1, mask, unbatched = _check_kpts(kpts0, kpts1, mask)
     B, N, _ = kpts0.shape
     device = kpts0.device
-    d0, v0 = _point_depth("point_depth0", "depth0", kpts0, mask, depth0, point_depth0, conf["depth_range"])
-    d1, v1 = _point_depth("point_depth1", "depth1", kpts1, mask, depth1, point_depth1, conf["depth_range"])
+    d0, v0, raw0 = _point_depth("point_depth0", "depth0", kpts0, mask, depth0, point_depth0, conf["depth_range"])
+    d1, v1, raw1 = _point_depth("point_depth1", "depth1", kpts1, mask, depth1, point_depth1, conf["depth_range"])
     if (d0 is None) != (d1 is None):
         raise InvalidInputError("give depth for both images (depth0 and depth1, or point_depth0 and point_depth1) or for neither")
     depth_used = d0 is not None and conf["local"]
@@ -282,7 +300,11 @@ def _filter(conf, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1
         paper = None
         if conf["return_clusters"]:
             paper = _run({**conf, "strategy": "paper"}, kpts0, kpts1, depth0, depth1, mask, point_depth0, point_depth1)
-        result = run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper)
+        reciprocal = None
+        if d0 is not None and conf["parallax_depth"] != "given":  # the local model's parallax term in inverse depth
+            (r0, ok0), (r1, ok1) = _reciprocal_depth(raw0, v0, conf["depth_range"]), _reciprocal_depth(raw1, v1, conf["depth_range"])
+            reciprocal = (r0, r1, ok0 & ok1)
+        result = run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper, reciprocal)
         return _unbatch(result) if unbatched else result
     fit_kw = dict(
         method=conf["method"], threshold=conf["threshold"], confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"],

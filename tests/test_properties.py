@@ -297,6 +297,28 @@ def make_filter_inputs(c):
     return k0, k1, mask, extra
 
 
+def pair_beside_another(c, other):
+    """The pair of case ``c`` alone ``(k0, k1, extra)`` and second in a batch of two after the pair
+    of ``other`` (different N, so different padding): ``(K0, K1, mask, extra)``, its ``n`` and ``N``."""
+    k0, k1, _, extra = make_filter_inputs(c)
+    q0, q1, _, qextra = make_filter_inputs(other)
+    n, m = k0.shape[1], q0.shape[1]
+    N = max(n, m) + 3
+    K0, K1 = torch.zeros(2, N, 2), torch.zeros(2, N, 2)
+    mask = torch.zeros(2, N, dtype=torch.bool)
+    K0[0, :m], K1[0, :m], mask[0, :m] = q0[0], q1[0], True  # the other pair first
+    K0[1, :n], K1[1, :n], mask[1, :n] = k0[0], k1[0], True
+    batch_extra = {}
+    for key in extra:
+        if key.startswith("depth"):
+            batch_extra[key] = torch.cat([qextra[key].float(), extra[key].float()])
+        else:
+            z = torch.zeros(2, N)
+            z[0, :m], z[1, :n] = qextra[key][0].float(), extra[key][0].float()
+            batch_extra[key] = z
+    return (k0, k1, extra), (K0, K1, mask, batch_extra), n, N
+
+
 def filter_options(c):
     return {k: c[k] for k in ("method", "threshold", "min_samples", "eps", "local", "min_cluster_size", "max_iters", "depth_range")}
 
@@ -326,22 +348,7 @@ def test_depth_guided_filter_pair_independent_of_its_batch(c, other):
              "depth": c["depth"], "map_hw": c["map_hw"]}
     if c["method"] == "lmeds":
         c = {**c, "min_cluster_size": max(c["min_cluster_size"], 8)}  # known bug, see test_bug_lmeds_small_*
-    k0, k1, _, extra = make_filter_inputs(c)
-    q0, q1, _, qextra = make_filter_inputs(other)
-    n, m = k0.shape[1], q0.shape[1]
-    N = max(n, m) + 3
-    K0, K1 = torch.zeros(2, N, 2), torch.zeros(2, N, 2)
-    mask = torch.zeros(2, N, dtype=torch.bool)
-    K0[0, :m], K1[0, :m], mask[0, :m] = q0[0], q1[0], True  # the other pair first
-    K0[1, :n], K1[1, :n], mask[1, :n] = k0[0], k1[0], True
-    batch_extra = {}
-    for key in extra:
-        if key.startswith("depth"):
-            batch_extra[key] = torch.cat([qextra[key].float(), extra[key].float()])
-        else:
-            z = torch.zeros(2, N)
-            z[0, :m], z[1, :n] = qextra[key][0].float(), extra[key][0].float()
-            batch_extra[key] = z
+    (k0, k1, extra), (K0, K1, mask, batch_extra), n, N = pair_beside_another(c, other)
     flt = dg.DepthGuidedFilter(seed=5, **filter_options(c))
     single = flt(k0, k1, **{k: v.float() for k, v in extra.items()})
     both = flt(K0, K1, mask=mask, **batch_extra)
@@ -404,22 +411,7 @@ def test_epipolar_local_pair_independent_of_its_batch(c, other):
     c = {**c, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32}
     other = {**other, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32,
              "depth": c["depth"], "map_hw": c["map_hw"]}
-    k0, k1, _, extra = make_filter_inputs(c)
-    q0, q1, _, qextra = make_filter_inputs(other)
-    n, m = k0.shape[1], q0.shape[1]
-    N = max(n, m) + 3
-    K0, K1 = torch.zeros(2, N, 2), torch.zeros(2, N, 2)
-    mask = torch.zeros(2, N, dtype=torch.bool)
-    K0[0, :m], K1[0, :m], mask[0, :m] = q0[0], q1[0], True  # the other pair first
-    K0[1, :n], K1[1, :n], mask[1, :n] = k0[0], k1[0], True
-    batch_extra = {}
-    for key in extra:
-        if key.startswith("depth"):
-            batch_extra[key] = torch.cat([qextra[key].float(), extra[key].float()])
-        else:
-            z = torch.zeros(2, N)
-            z[0, :m], z[1, :n] = qextra[key][0].float(), extra[key][0].float()
-            batch_extra[key] = z
+    (k0, k1, extra), (K0, K1, mask, batch_extra), n, N = pair_beside_another(c, other)
     flt = dg.DepthGuidedFilter(seed=5, **epipolar_local_options(c))
     single = flt(k0, k1, **{k: v.float() for k, v in extra.items()})
     both = flt(K0, K1, mask=mask, **batch_extra)

@@ -537,16 +537,18 @@ def test_depth_gain_compares_the_models_on_a_bounded_sample(monkeypatch):
 
     monkeypatch.setattr(consistency, "local_affine_residuals", spy)
     bounded = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
-    (sampled, compared), (sampled_inverse, none_inverse), (others0, none0), (others1, none1) = seen
+    (sampled_both, compared_both), (others0, none0), (others1, none1) = seen
+    # parallax_depth="auto": the sample in both views with the depth as given, then again with its
+    # reciprocal, in one call (4 problems); the plain model on the first form's only
+    sampled, compared = sampled_both[:2], compared_both[:2]
+    assert torch.equal(sampled_both[2:], sampled) and (compared_both[2:] == 0).all()
     assert none0 is None and none1 is None and torch.equal(sampled, compared)  # the sample's fits compare the two models, the others' do not
-    # parallax_depth="auto": the sample again with the reciprocal of the depth (no plain model: it does not depend on the form)
-    assert none_inverse is None and torch.equal(sampled_inverse, sampled)
     assert (others0[1] == 0) and (others1[0] == 0)  # the second call fits image 0's view only, the third image 1's
     assert (sampled[0] + others0[0] > epipolar_local._GAIN_SAMPLE) and 0 < others1[1] < others0[0] / 4  # image 1 where image 0 disagrees
     assert (compared <= epipolar_local._GAIN_SAMPLE).all() and (2 * compared > epipolar_local._GAIN_SAMPLE).all()  # every ceil(n / 256)-th
     monkeypatch.setattr(epipolar_local, "_GAIN_SAMPLE", 10**9)
     every = dg.depth_guided_filter(pair["kpts0"], pair["kpts1"], **kw)
-    assert torch.equal(seen[4][1], seen[4][0]) and (seen[6][0] == 0).all() and (seen[7][0] == 0).all()  # no bound: all in the first call
+    assert torch.equal(seen[3][1][:2], seen[3][0][:2]) and (seen[4][0] == 0).all() and (seen[5][0] == 0).all()  # no bound: all in the first call
     assert torch.equal(bounded.inliers, every.inliers)
     same = bounded.weights == every.weights
     assert same.float().mean() > 0.3 and (bounded.weights <= every.weights + 1e-12).all()

@@ -244,13 +244,19 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
         return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=regressors[0] if regress_on is None else regress_on,
                                              queries=queries, neighbours=local_nn, compare_plain=compare_plain))
 
-    first = fit_local(sample2, sample2 if with_depth else False)
     if with_depth and reciprocal is not None:
         # the parallax term is exact in inverse depth (x' ~ H x + e' / Z): the reciprocal of the
-        # depth replaces it where asked, or (auto) where its local fits predict the pair's sample better
+        # depth replaces it where asked, or (auto) where its local fits predict the pair's sample
+        # better. The sample is fitted both ways in one call (4B problems: each query's numbers
+        # are its own), the plain model on the first form's half only (it does not depend on it)
         r0, r1, usable = reciprocal
         inverse_regressors = torch.cat([torch.cat([x0, r0[..., None].double()], -1), torch.cat([x1, r1[..., None].double()], -1)], 0)
-        second = fit_local(sample2, False, inverse_regressors)  # the plain model's errors are first's
+        twice = lambda t: torch.cat([t, t], 0)
+        both = local_affine_residuals(twice(cat(0)), twice(cat(1)), twice(cand2), twice(cat(2)), k=k,
+                                      regress_on=torch.cat([regressors[0], inverse_regressors], 0), queries=twice(sample2),
+                                      neighbours=twice(local_nn), compare_plain=torch.cat([sample2, torch.zeros_like(sample2)], 0))
+        quarters = [type(both)(*(None if f is None else f[j * B:(j + 1) * B] for f in both)) for j in range(4)]
+        first, second = quarters[:2], [q._replace(plain_err=None) for q in quarters[2:]]  # the plain model's errors are first's
         if conf["parallax_depth"] == "inverse":
             use = usable
         else:
@@ -258,6 +264,8 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
             use = usable & (typical(second) < typical(first))
         first = [_where_pairs(use, b, a) for a, b in zip(first, second)]
         regressors[0] = torch.where(use.repeat(2)[:, None, None], inverse_regressors, regressors[0])
+    else:
+        first = fit_local(sample2, sample2 if with_depth else False)
     # 5. is the pair's motion locally coherent? Where the typical candidate of the sample misses
     # its neighbours' prediction by more than coherence_ratio times the tolerance (a scene in
     # depth without sharp depth to guide it, foliage, wires), a miss is no evidence against a

@@ -40,10 +40,12 @@ class FilterResult:
         fundamental: ``"epipolar_local"`` only (None with ``"paper"``): ``(B, 3, 3)`` (``(3, 3)``
             unbatched) each pair's global fundamental matrix of its step 1 (``x1^T F x0 = 0`` in the
             keypoints' pixel coordinates; the seeded or the all-matches fit, whichever won), NaN
-            where the fit failed (fewer than 8 matches). Not differentiable. The SfM verification
+            where the fit failed (fewer than 8 matches) or the kept matches determine no model
+            (within a line or on one point of an image: nothing is kept there, see
+            :mod:`~depthguided_torch.core.degeneracy`). Not differentiable. The SfM verification
             (:mod:`depthguided_torch.sfm.verify`) reports it instead of fitting F again.
         homography: likewise each pair's global homography of step 1 (``x1 ~ H x0``), NaN where
-            the fit failed.
+            the fit failed or the pair is degenerate.
 
     With ``strategy="epipolar_local"`` and ``return_clusters=False`` (the default) the recipe's
     clustering does not run: ``labels0``/``labels1`` are -1 everywhere, ``homographies`` is

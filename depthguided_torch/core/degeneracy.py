@@ -27,7 +27,8 @@ def narrowest_spread(points: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     a, c = d[..., 0].square().sum(-1), d[..., 1].square().sum(-1)
     b = (d[..., 0] * d[..., 1]).sum(-1)
     larger = (a + c) / 2 + torch.sqrt(((a - c) / 2).square() + b.square())
-    # the determinant over the larger eigenvalue: no cancellation for a thin set
+    # the determinant over the larger eigenvalue (float64: a thin set's value is exact to far below
+    # a pixel for any image size)
     smaller = ((a * c - b * b).clamp_min(0) / larger.clamp_min(1e-300)) / count[:, 0].clamp_min(1)
     return torch.where(count[:, 0] >= 2, smaller.sqrt(), torch.zeros_like(smaller))
 

@@ -297,6 +297,14 @@ def make_filter_inputs(c):
     return k0, k1, mask, extra
 
 
+def single_pair_cases(c, other):
+    """Two filter cases as single clean float32 pairs, ``other`` with ``c``'s kind of depth."""
+    c = {**c, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32}
+    other = {**other, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32,
+             "depth": c["depth"], "map_hw": c["map_hw"]}
+    return c, other
+
+
 def pair_beside_another(c, other):
     """The pair of case ``c`` alone ``(k0, k1, extra)`` and second in a batch of two after the pair
     of ``other`` (different N, so different padding): ``(K0, K1, mask, extra)``, its ``n`` and ``N``."""
@@ -343,9 +351,7 @@ def test_depth_guided_filter_contract(c):
 @given(filter_case, filter_case)
 def test_depth_guided_filter_pair_independent_of_its_batch(c, other):
     """A pair filtered alone and next to another pair (different N, so different padding) agrees."""
-    c = {**c, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32}
-    other = {**other, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32,
-             "depth": c["depth"], "map_hw": c["map_hw"]}
+    c, other = single_pair_cases(c, other)
     if c["method"] == "lmeds":
         c = {**c, "min_cluster_size": max(c["min_cluster_size"], 8)}  # known bug, see test_bug_lmeds_small_*
     (k0, k1, extra), (K0, K1, mask, batch_extra), n, N = pair_beside_another(c, other)
@@ -408,9 +414,7 @@ def test_epipolar_local_contract(c, return_clusters):
 @given(filter_case, filter_case)
 def test_epipolar_local_pair_independent_of_its_batch(c, other):
     """A pair filtered alone and next to another pair (different N, so different padding) agrees."""
-    c = {**c, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32}
-    other = {**other, "B": 1, "n_bad": 0, "density": None, "dtype": torch.float32, "map_dtype": torch.float32,
-             "depth": c["depth"], "map_hw": c["map_hw"]}
+    c, other = single_pair_cases(c, other)
     (k0, k1, extra), (K0, K1, mask, batch_extra), n, N = pair_beside_another(c, other)
     flt = dg.DepthGuidedFilter(seed=5, **epipolar_local_options(c))
     single = flt(k0, k1, **{k: v.float() for k, v in extra.items()})

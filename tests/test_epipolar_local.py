@@ -6,9 +6,13 @@ import torch
 from scenes import deep_volume_scene, scattered_depth_scene, two_plane_scene
 
 import depthguided_torch as dg
-from depthguided_torch.core.consistency import local_affine_consistency, local_affine_residuals, neighbour_consensus
-from depthguided_torch.core.neighbours import knn_indices
+from depthguided_torch.core.consistency import (
+    local_affine_consistency,
+    local_affine_residuals,
+    neighbour_consensus,
+)
 from depthguided_torch.core.epipolar import fit_fundamentals, sampson_distance_sq
+from depthguided_torch.core.neighbours import knn_indices
 from depthguided_torch.evaluation.metrics import pair_metrics
 
 

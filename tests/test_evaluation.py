@@ -17,7 +17,13 @@ from depthguided_torch.cli import main as cli_main
 from depthguided_torch.core.check import InvalidInputError
 from depthguided_torch.evaluation import harness as E
 from depthguided_torch.evaluation.datasets import LabelledPair, load_synthetic
-from depthguided_torch.evaluation.metrics import format_value, macro_average, metrics_table, pair_metrics, paired_ttest
+from depthguided_torch.evaluation.metrics import (
+    format_value,
+    macro_average,
+    metrics_table,
+    pair_metrics,
+    paired_ttest,
+)
 
 
 # ----------------------------------------------------------------------------- metrics

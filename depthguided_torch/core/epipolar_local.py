@@ -240,9 +240,9 @@ def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol
 
     regressors = [cat(3)]  # the local model's regressors (x, y, d) of both views (2B problems)
 
-    def fit_local(queries, compare_plain, regress_on=None):
-        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=regressors[0] if regress_on is None else regress_on,
-                                             queries=queries, neighbours=local_nn, compare_plain=compare_plain))
+    def fit_local(queries, compare_plain):
+        return halves(local_affine_residuals(cat(0), cat(1), cand2, cat(2), k=k, regress_on=regressors[0], queries=queries,
+                                             neighbours=local_nn, compare_plain=compare_plain))
 
     if with_depth and reciprocal is not None:
         # the parallax term is exact in inverse depth (x' ~ H x + e' / Z): the reciprocal of the

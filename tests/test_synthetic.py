@@ -11,6 +11,7 @@ import torch
 
 from depthguided_torch.core.check import InvalidInputError
 from depthguided_torch.evaluation import synthetic as S
+from depthguided_torch.evaluation.synthetic_scene import to_local
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -29,7 +30,7 @@ def _surface_distance(scene, X):
     """Distance of world points to the scene surface (ground or a building face)."""
     best = np.abs(X[:, 2])
     for b in range(scene.num_buildings):
-        lx, ly = S.to_local(scene, X[:, 0], X[:, 1], b)
+        lx, ly = to_local(scene, X[:, 0], X[:, 1], b)
         hx, hy = scene.half_sizes[b]
         h = scene.heights[b]
         # signed distance to the box (negative inside): a surface point has |sd| ~ 0

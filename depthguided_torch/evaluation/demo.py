@@ -25,8 +25,8 @@ import torch
 
 from ..core.filter import depth_guided_filter
 from ..core.robust import METHODS
-from .datasets import motorcycle_pair
 from .metrics import metrics_table, pair_metrics
+from .middlebury import motorcycle_pair
 
 __all__ = ["run_demo", "VARIANTS", "RECOMMENDED", "recommendation"]
 

@@ -1,13 +1,14 @@
 """The evaluation harness: every method on every pair of a labelled dataset, the paper's tables.
 
-- a registry :data:`METHODS` of named methods, each a callable ``(pair, threshold, seed) -> kept``
-  (``(N,)`` bool numpy): the project's global baselines, their depth-guided and no-depth 2D-local
-  variants, and the peers of :mod:`depthguided_torch.evaluation.peers`;
+- the registry :data:`METHODS` of named methods (:mod:`~depthguided_torch.evaluation.methods`),
+  each a callable ``(pair, threshold, seed) -> kept`` (``(N,)`` bool numpy): the project's global
+  baselines, their depth-guided and no-depth 2D-local variants, and the peers of
+  :mod:`depthguided_torch.evaluation.peers`;
 - :func:`evaluate` runs them on a list of :class:`~depthguided_torch.evaluation.datasets.LabelledPair` and
   returns per-pair metrics, macro averages (Table 2) and paired t-tests on F1;
 - :func:`sweep_depth_range` is the paper's Table 1 (depth range 0-R with DBSCAN eps = R / 3);
 - :func:`to_markdown` / :func:`to_json` write the tables; :func:`save_figures` the Figure 8
-  comparison per pair;
+  comparison per pair (:mod:`~depthguided_torch.evaluation.reports`);
 - on datasets with intrinsics and ground-truth poses (the synthetic renderers, pairs files), the
   pose accuracy of every method's kept matches (:mod:`depthguided_torch.evaluation.pose`: one
   essential-matrix estimator for all, AUC at 5 / 10 / 20 degrees) beside P / R / F1;
@@ -27,9 +28,7 @@ or, with ``keep_going``, is reported and left out of every table.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -37,11 +36,24 @@ from typing import Callable, Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 
-from ..batch import BatchSummary, PartStore, atomic_write
+from ..batch import BatchSummary, PartStore
 from ..core.check import InvalidInputError, check_positive
-from .metrics import format_value, macro_average, pair_metrics, paired_ttest
-from .peers import MethodUnavailable
+from .methods import (
+    ESTIMATORS,
+    METHODS,
+    PEER_THRESHOLDS,
+    UNSEEDED_RUNS,
+    Method,
+    MethodUnavailable,
+    project_filter,
+    project_filter_fn,
+    project_verify,
+    register_method,
+    resolve_methods,
+)
+from .metrics import macro_average, pair_metrics, paired_ttest
 from .pose import POSE_THRESHOLDS, kept_pose_error, pair_pose, pose_auc
+from .reports import json_safe, save_figures, to_json, to_markdown
 
 __all__ = [
     "Method",
@@ -64,225 +76,6 @@ __all__ = [
 
 #: Table 1's depth ranges ``0-R``; DBSCAN eps is ``R / 3`` for each, as in the paper.
 SWEEP_RANGES = (10.0, 50.0, 100.0, 200.0, 1000.0)
-
-_ESTIMATORS = ("ransac", "lmeds", "magsac++")
-_EST_LABEL = {"ransac": "RANSAC", "lmeds": "LMedS", "magsac++": "MAGSAC++"}
-_VARIANT_PREFIX = {"global": "", "depth-guided": "dg-", "2D-local": "2d-"}
-
-
-# ----------------------------------------------------------------------------- the registry
-@dataclass(frozen=True)
-class Method:
-    """A named method: ``method(pair, threshold, seed)`` returns the kept matches ``(N,)`` bool.
-
-    Attributes:
-        name: registry key (``--methods`` name).
-        fn: ``(pair, threshold, seed) -> (N,) bool``; may raise :class:`MethodUnavailable`.
-        label: name in the tables.
-        group: ``"project"`` or ``"peer"``.
-        estimator, variant: for project methods, ``ransac``/``lmeds``/``magsac++`` and
-            ``global``/``depth-guided``/``2D-local``.
-        baseline: the registry name of the global baseline a variant is t-tested against.
-        note: a remark printed under the tables.
-        threshold: a fixed inlier threshold in pixels the method always runs at (peers registered
-            at 1.0, 1.5 and 3.0 px); None: the run's common ``--threshold``.
-        runs: how many times the harness runs it per pair (seeds ``seed .. seed + runs - 1``);
-            its per-pair metrics are the means over the runs (for peers that take no seed).
-        family: the peer a thresholded registration belongs to (``benchmarks/goal.py`` picks each
-            family's best threshold); default: the label.
-    """
-
-    name: str
-    fn: Callable
-    label: str
-    group: str
-    estimator: Optional[str] = None
-    variant: Optional[str] = None
-    baseline: Optional[str] = None
-    note: str = ""
-    threshold: float | None = None
-    runs: int = 1
-    family: str = ""
-
-    def __call__(self, pair, threshold: float, seed: int) -> np.ndarray:
-        if len(pair.kpts0) == 0:
-            return np.zeros(0, dtype=bool)
-        threshold = self.threshold if self.threshold is not None else threshold
-        kept = np.asarray(self.fn(pair, threshold, seed)).reshape(-1).astype(bool)
-        if kept.shape != (len(pair.kpts0),):
-            raise RuntimeError(f"method {self.name!r} returned {kept.shape[0]} flags for {len(pair.kpts0)} matches")
-        return kept
-
-
-#: name -> :class:`Method`; see :func:`register_method`.
-METHODS: Dict[str, Method] = {}
-
-
-def register_method(method: Method) -> Method:
-    """Add (or replace) a method in :data:`METHODS`; returns it."""
-    METHODS[method.name] = method
-    return method
-
-
-def project_filter(pair, threshold: float, seed: int, *, estimator: str, variant: str,
-                   depth_range: float = 100.0, eps: Optional[float] = None, strategy: str = "paper") -> np.ndarray:
-    """The project's filter (:func:`~depthguided_torch.core.filter.depth_guided_filter`) on one pair.
-
-    ``variant``: ``"global"`` (``local=False``), ``"depth-guided"`` (the pair's depth maps; the
-    2D-local mode where the pair has none) or ``"2D-local"`` (no depth). Returns ``(N,)`` bool.
-    """
-    import torch
-
-    from ..core.filter import depth_guided_filter
-
-    k0 = torch.from_numpy(np.ascontiguousarray(pair.kpts0, dtype=np.float32))
-    k1 = torch.from_numpy(np.ascontiguousarray(pair.kpts1, dtype=np.float32))
-    kw = dict(method=estimator, threshold=float(threshold), seed=int(seed), depth_range=depth_range, eps=eps, strategy=strategy)
-    if variant == "global":
-        kw["local"] = False
-    elif variant == "depth-guided" and pair.depth0 is not None and pair.depth1 is not None:
-        kw["depth0"] = torch.from_numpy(np.ascontiguousarray(pair.depth0, dtype=np.float32))
-        kw["depth1"] = torch.from_numpy(np.ascontiguousarray(pair.depth1, dtype=np.float32))
-    return depth_guided_filter(k0, k1, **kw).inliers.numpy()
-
-
-def project_verify(pair, threshold: float, seed: int, *, with_depth: bool = True) -> np.ndarray:
-    """The project's verification (:func:`~depthguided_torch.sfm.verify.verify_pairs`) on one
-    pair, as ``depthguided verify`` verifies a database pair: the filter (``epipolar_local``,
-    MAGSAC++, verification's defaults), then, where the pair has intrinsics (``meta["K0"]``,
-    ``meta["K1"]``), COLMAP's configuration rules and the calibrated search of E; the pair's
-    depth maps where ``with_depth`` and it has them. Returns the inlier mask ``(N,)`` bool
-    (all False for a DEGENERATE pair)."""
-    from ..sfm.verify import PairInput, verify_pairs
-
-    n = len(pair.kpts0)
-    depth = ({"depth0": pair.depth0, "depth1": pair.depth1}
-             if with_depth and pair.depth0 is not None and pair.depth1 is not None else {})
-    K = {"K0": pair.meta["K0"], "K1": pair.meta["K1"]} if "K0" in pair.meta and "K1" in pair.meta else {}
-    inputs = PairInput(np.asarray(pair.kpts0, np.float64), np.asarray(pair.kpts1, np.float64), np.stack([np.arange(n)] * 2, -1),
-                       name=pair.name, **depth, **K)
-    return verify_pairs([inputs], threshold=float(threshold), seed=int(seed), device="cpu")[0].inlier_mask
-
-
-def _project_fn(estimator: str, variant: str, **conf) -> Callable:
-    def fn(pair, threshold, seed):
-        return project_filter(pair, threshold, seed, estimator=estimator, variant=variant, **conf)
-
-    return fn
-
-
-def _register_defaults() -> None:
-    from . import peers
-
-    for est in _ESTIMATORS:
-        for variant, prefix in _VARIANT_PREFIX.items():
-            label = _EST_LABEL[est] if variant == "global" else f"{variant} {_EST_LABEL[est]}"
-            register_method(Method(
-                prefix + est, _project_fn(est, variant), label, "project", est, variant,
-                baseline=None if variant == "global" else est,
-                note="the project's LMedS ignores the threshold (inliers by the LMedS sigma rule, as OpenCV 4 documents it)" if est == "lmeds" and variant == "global" else "",
-            ))
-    for est in ("ransac", "magsac++"):
-        register_method(Method(
-            "el-" + est, _project_fn(est, "depth-guided", strategy="epipolar_local"), f"epipolar-local {_EST_LABEL[est]}",
-            "project", est, "depth-guided", baseline=est,
-            note="strategy='epipolar_local': consensus-seeded fundamental-matrix gate + depth-guided local plane-plus-parallax consistency",
-        ))
-    register_method(Method(
-        "el-2d-magsac++", _project_fn("magsac++", "2D-local", strategy="epipolar_local"), "epipolar-local 2D MAGSAC++",
-        "project", "magsac++", "2D-local", baseline="magsac++",
-        note="strategy='epipolar_local' without depth (its 2D mode), the same pairs",
-    ))
-    for name, with_depth, label, variant in (("verify", True, "depthguided verify", "depth-guided"),
-                                             ("verify-2d", False, "depthguided verify 2D", "2D-local")):
-        register_method(Method(
-            name, lambda p, t, s, d=with_depth: project_verify(p, t, s, with_depth=d), label, "project", "magsac++", variant,
-            baseline="magsac++",
-            note=("sfm.verify_pairs as depthguided verify runs it: epipolar_local with verification's defaults, then with the "
-                  "pair's intrinsics COLMAP's rules and the calibrated search of E" + ("" if with_depth else "; no depth")),
-        ))
-    cv_h = {"cv2-ransac": ("ransac", "OpenCV RANSAC (H)", "cv2.findHomography, confidence 0.999, maxIters 2000"),
-            "cv2-lmeds": ("lmeds", "OpenCV LMedS (H)", "the mask OpenCV returns counts the matches within the threshold "
-                          "of its refined model (checked on the Motorcycle pair), not the LMedS sigma rule"),
-            "cv2-magsac": ("usac_magsac", "OpenCV MAGSAC++ (H)", "USAC_MAGSAC flag (OpenCV's own fixed random state)")}
-    for name, (flag, label, note) in cv_h.items():
-        register_method(Method(name, lambda p, t, s, f=flag: peers.opencv_homography(p, t, s, method=f), label, "peer",
-                               note=note, family=label))
-    register_method(Method("seq-ransac", peers.sequential_homographies, "Sequential RANSAC (multi-H)", "peer",
-                           note="fit, remove inliers, repeat while a model has >= 15 inliers (at most 10 models); project engine"))
-    register_method(Method("cv2-f-magsac", peers.opencv_fundamental, "OpenCV MAGSAC++ (F)", "peer",
-                           note="cv2.findFundamentalMat USAC_MAGSAC at the common threshold", family="OpenCV MAGSAC++ (F)"))
-    register_method(Method("cv2-f-magsac@1.5", lambda p, t, s: peers.opencv_fundamental(p, 1.5, s),
-                           "OpenCV MAGSAC++ (F, 1.5 px)", "peer",
-                           note="the same at 1.5 px, the issue 8 reference table's threshold", threshold=1.5,
-                           family="OpenCV MAGSAC++ (F)"))
-    register_method(Method("adalam", peers.adalam, "AdaLAM (kornia)", "peer",
-                           note="kornia AdaLAM on the same putative matches; its own thresholds (the pixel threshold is unused)"))
-    _register_thresholded_peers(peers)
-
-
-#: the fixed thresholds (pixels) every thresholded peer is registered at, as ``<name>@<t>``.
-PEER_THRESHOLDS = (1.0, 1.5, 3.0)
-
-#: how many runs a peer without a seed (SupeRANSAC) is averaged over, per pair.
-UNSEEDED_RUNS = 5
-
-
-def _register_thresholded_peers(peers) -> None:
-    """OpenCV F / H / E MAGSAC++, PoseLib, DEGENSAC and SupeRANSAC F / H at each of :data:`PEER_THRESHOLDS`
-    (``cv2-f-magsac@1.5`` is registered above; the others keep their common-threshold names too)."""
-    table = [
-        ("cv2-f-magsac", peers.opencv_fundamental, "OpenCV MAGSAC++ (F)", 1, "cv2.findFundamentalMat USAC_MAGSAC"),
-        ("cv2-magsac", lambda p, t, s: peers.opencv_homography(p, t, s, method="usac_magsac"), "OpenCV MAGSAC++ (H)", 1,
-         "cv2.findHomography USAC_MAGSAC"),
-        ("cv2-e-magsac", peers.opencv_essential, "OpenCV MAGSAC++ (E)", 1,
-         ("cv2.findEssentialMat USAC_MAGSAC on camera coordinates (the pair's intrinsics), threshold / mean focal; "
-          "unavailable without intrinsics")),
-        ("poselib-f", peers.poselib_fundamental, "PoseLib LO-RANSAC (F)", 1,
-         "poselib.estimate_fundamental: LO-RANSAC + bundle refinement, Sampson threshold, seeded"),
-        ("degensac-f", peers.degensac_fundamental, "DEGENSAC (F)", 1,
-         "pydegensac.findFundamentalMatrix, Sampson threshold, confidence 0.9999, seeded"),
-        ("superansac-f", peers.superansac_fundamental, "SupeRANSAC (F)", UNSEEDED_RUNS,
-         f"pysuperansac.estimateFundamentalMatrix, default pipeline; no seed: mean of {UNSEEDED_RUNS} runs per pair"),
-        ("superansac-h", peers.superansac_homography, "SupeRANSAC (H)", UNSEEDED_RUNS,
-         f"pysuperansac.estimateHomography, default pipeline; no seed: mean of {UNSEEDED_RUNS} runs per pair"),
-    ]
-    for base, fn, label, runs, note in table:
-        for t in PEER_THRESHOLDS:
-            name = f"{base}@{t:g}"
-            if name in METHODS:
-                continue
-            register_method(Method(name, fn, f"{label[:-1]}, {t:g} px)", "peer", note=note, threshold=float(t),
-                                   runs=runs, family=label))
-
-
-_register_defaults()
-
-
-def resolve_methods(names: Optional[Sequence[str]] = None) -> List[Method]:
-    """Methods by name, in the order given; ``None`` or ``["all"]`` = all; ``"project"`` / ``"peers"``
-    select a group. Commas split names (``"ransac,dg-ransac"``).
-
-    Raises:
-        InvalidInputError: an unknown name (the message lists the valid ones).
-    """
-    if names is None:
-        names = ["all"]
-    flat = [n.strip() for item in names for n in str(item).split(",") if n.strip()]
-    if not flat:
-        raise InvalidInputError("--methods must name at least one method")
-    out: List[Method] = []
-    for n in flat:
-        if n == "all":
-            picked = list(METHODS.values())
-        elif n in ("project", "peers"):
-            picked = [m for m in METHODS.values() if m.group == ("project" if n == "project" else "peer")]
-        elif n in METHODS:
-            picked = [METHODS[n]]
-        else:
-            raise InvalidInputError(f"--methods: unknown method {n!r}; valid: all, project, peers, {', '.join(METHODS)}")
-        out.extend(m for m in picked if m not in out)
-    return out
 
 
 # ----------------------------------------------------------------------------- running
@@ -398,7 +191,7 @@ class EvalBatch:
         if self.store is None:
             return
         info = {"pair": pair.name, "method": group, "unavailable": cell.reason, "seconds": cell.seconds,
-                "metrics": None if cell.kept is None else _json_safe(_cell_metrics(cell.kept, pair.truth).as_dict())}
+                "metrics": None if cell.kept is None else json_safe(_cell_metrics(cell.kept, pair.truth).as_dict())}
         arrays = {} if cell.kept is None else {"kept": np.asarray(cell.kept, bool)}
         self.store.save(group, key, self.fingerprint(pair), arrays, info)
 
@@ -622,11 +415,11 @@ def sweep_cells(pairs, methods, threshold, seed, ranges, progress, batch: EvalBa
     """``[(range, method, cells)]`` of the sweep."""
     chosen = [m for m in resolve_methods(methods) if m.variant == "depth-guided"] if methods else []
     if not chosen:
-        chosen = [METHODS["dg-" + e] for e in _ESTIMATORS]
+        chosen = [METHODS["dg-" + e] for e in ESTIMATORS]
     runs = []
     for r in ranges:
         for m in chosen:
-            tmp = Method(m.name, _project_fn(m.estimator, "depth-guided", depth_range=float(r), eps=float(r) / 3.0),
+            tmp = Method(m.name, project_filter_fn(m.estimator, "depth-guided", depth_range=float(r), eps=float(r) / 3.0),
                          m.label, "project", m.estimator, "depth-guided")
             runs.append((float(r), m, _run_method(tmp, pairs, threshold, seed, None, batch, group=f"sweep-0-{r:g}-{m.name}")))
         if progress:
@@ -642,218 +435,3 @@ def sweep_rows(runs, pairs, keep: List[int]) -> List[dict]:
         rows.append({"depth_range": r, "eps": r / 3.0, "method": m.name, "label": m.label,
                      "summary": _summary(per), "f1": _f1s(per), "seconds": seconds})
     return rows
-
-
-# ----------------------------------------------------------------------------- output
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return None if not math.isfinite(float(obj)) else float(obj)
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    return obj
-
-
-def to_json(result: dict) -> str:
-    """The result as JSON (NaN as ``null``, kept masks left out)."""
-    return json.dumps(_json_safe({k: v for k, v in result.items() if k != "masks"}), indent=1)
-
-
-def _fmt_p(p) -> str:
-    return "-" if p is None or (isinstance(p, float) and math.isnan(p)) else f"{p:.2g}"
-
-
-def _metric_cells(s: Optional[dict]) -> List[str]:
-    if s is None:
-        return ["n/a"] * 4
-    return [format_value(s["precision"]), format_value(s["recall"]), format_value(s["f1"], "f1"),
-            format_value(s["num_matches"], "count")]
-
-
-def _dataset_line(result: dict) -> str:
-    pairs = result["pairs"]
-    n_put = sum(p["num_putative"] for p in pairs)
-    n_true = sum(p["num_true"] for p in pairs)
-    depth = "none (depth-guided variants ran the 2D-local mode)"
-    if all(p["has_depth"] for p in pairs):
-        noise = {p["depth_noise"] for p in pairs}
-        errors = {p.get("depth_error") for p in pairs} - {None}
-        depth = "given" if noise == {None} else f"simulated monocular depth, strength {', '.join(f'{v:g}' for v in noise if v is not None)}"
-        if errors:
-            depth = f"simulated {', '.join(sorted(errors))} depth errors (evaluation.depth_errors)"
-    elif any(p["has_depth"] for p in pairs):
-        depth = f"on {sum(p['has_depth'] for p in pairs)} of {len(pairs)} pairs"
-    ratio = f"{100 * n_true / n_put:.1f} %" if n_put else "-"
-    return (f"{len(pairs)} pair(s), {n_put} putative matches, {n_true} true ({ratio}); threshold "
-            f"{result['threshold']:g} px for every method; seed {result['seed']}; depth: {depth}.")
-
-
-def _table2(result: dict) -> List[str]:
-    methods = result["methods"]
-    pvals = {}
-    for t in result["tests"]:
-        if t["kind"] == "variant-vs-global":
-            pvals[t["a"]] = (t["p"], f"vs {methods[t['b']]['label']}")
-        else:
-            pvals[t["b"]] = (t["p"], f"vs {methods[t['a']]['label']} (best)")
-    posed = "pose_reference" in result
-    auc_head = "".join(f" AUC@{t:g} (%) |" for t in POSE_THRESHOLDS) if posed else ""
-    lines = ["| Method | Precision (%) | Recall (%) | F1 | Matches |" + auc_head + " p (F1, paired t) | test | pairs | s / pair |",
-             "|---|---:|---:|---:|---:|" + "---:|" * (len(POSE_THRESHOLDS) if posed else 0) + "---:|---|---:|---:|"]
-    for name, m in methods.items():
-        s = m["summary"]
-        label = m["label"] + (" **(best project)**" if name == result.get("best_project_method") else "")
-        if not s["pairs"]:
-            lines.append(f"| {label} | n/a | n/a | n/a | n/a |" + " n/a |" * (len(POSE_THRESHOLDS) if posed else 0)
-                         + " - | not run: see notes | 0 | - |")
-            continue
-        p, what = pvals.get(name, (None, ""))
-        aucs = "".join(f" {c} |" for c in _auc_cells(m.get("pose"))) if posed else ""
-        lines.append(f"| {label} | " + " | ".join(_metric_cells(s)) + " |" + aucs +
-                     f" {_fmt_p(p)} | {what} | {s['pairs']} | {m['seconds'] / max(s['pairs'], 1):.2f} |")
-    return lines
-
-
-def _auc_cells(pose: dict | None) -> list[str]:
-    if pose is None:
-        return ["n/a"] * len(POSE_THRESHOLDS)
-    return [format_value(pose["auc"][f"{t:g}"]) for t in POSE_THRESHOLDS]
-
-
-def _pose_line(result: dict) -> str:
-    ref = result["pose_reference"]
-    what = lambda k: "/".join(_auc_cells(ref[k]))
-    return (f"Pose: one estimator for every method (evaluation.pose: cv2.findEssentialMat on normalised coordinates, "
-            f"RANSAC 1 px / mean focal, confidence 0.99999, cv2.setRNGSeed(seed), recoverPose; < 5 kept matches or no "
-            f"pose = infinite error); error = max(rotation, translation angle); AUC@5/10/20 (%) of all putative "
-            f"matches {what('all putative')}, of the true matches only {what('true matches')}.")
-
-
-def _family_table(result: dict, est: str) -> List[str]:
-    methods = result["methods"]
-    names = [p + est for p in _VARIANT_PREFIX.values() if p + est in methods]
-    if not names:
-        return []
-    head = "| Pair | " + " | ".join(f"{methods[n]['label']} {c}" for n in names for c in ("P", "R", "F1", "#")) + " |"
-    lines = [head, "|---|" + "---:|" * (4 * len(names))]
-    for i, p in enumerate(result["pairs"]):
-        cells = [c for n in names for c in _metric_cells(methods[n]["per_pair"][i])]
-        lines.append(f"| {p['name']} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def _peer_table(result: dict) -> List[str]:
-    methods = result["methods"]
-    names = [n for n, m in methods.items() if m["group"] == "peer"]
-    if not names:
-        return []
-    lines = ["| Pair | Method | Precision (%) | Recall (%) | F1 | Matches |", "|---|---|---:|---:|---:|---:|"]
-    for i, p in enumerate(result["pairs"]):
-        for n in names:
-            lines.append(f"| {p['name']} | {methods[n]['label']} | " + " | ".join(_metric_cells(methods[n]["per_pair"][i])) + " |")
-    return lines
-
-
-def _sweep_table(rows: List[dict]) -> List[str]:
-    lines = ["| Depth range | eps | Method | Precision (%) | Recall (%) | F1 | Matches |", "|---|---:|---|---:|---:|---:|---:|"]
-    for r in rows:
-        lines.append(f"| 0-{r['depth_range']:g} | {r['eps']:.3g} | {r['label']} | " + " | ".join(_metric_cells(r["summary"])) + " |")
-    return lines
-
-
-def _notes(result: dict) -> List[str]:
-    notes = []
-    failed = result.get("failed_pairs") or {}
-    if failed:
-        notes.append(f"- {len(failed)} pair(s) failed and are left out of every table (--keep-going): "
-                     + "; ".join(f"{name} ({msg})" for name, msg in failed.items()) + ".")
-    for name, m in result["methods"].items():
-        if m["unavailable"]:
-            reason = next(iter(m["unavailable"].values()))
-            notes.append(f"- {m['label']}: not run on {len(m['unavailable'])} pair(s): {reason}.")
-    ran = [m for m in result["methods"].values() if m["note"] and m["summary"]["pairs"]]
-    shared = {}
-    for m in ran:  # one note per family for the peers registered at several thresholds
-        shared.setdefault((m.get("family"), m["note"]), []).append(m)
-    for m in ran:
-        group = shared[(m.get("family"), m["note"])]
-        if len(group) == 1:
-            notes.append(f"- {m['label']}: {m['note']}.")
-        elif m is group[0]:
-            at = ", ".join(f"{g['threshold']:g} px" if g.get("threshold") is not None else "common threshold" for g in group)
-            notes.append(f"- {m['family']} ({at}): {m['note']}.")
-    if not all(p["has_depth"] for p in result["pairs"]) and any(m["variant"] == "depth-guided" for m in result["methods"].values()):
-        notes.append("- depth-guided rows on pairs without depth maps are the 2D-local mode (identical to the 2D-local rows there).")
-    notes.append("- p: paired t-test (scipy.stats.ttest_rel) on per-pair F1; '-' where undefined (fewer than 2 pairs or identical F1).")
-    return notes
-
-
-def to_markdown(result: dict) -> str:
-    """Markdown: Table 2 (macro averages with p-values), Tables 3-5 (per pair, one per estimator),
-    Table 6 (peers per pair), Table 1 (the depth-range sweep, if run) and notes."""
-    out = [f"# Evaluation: `{result.get('dataset', '?')}`", ""]
-    if result.get("command"):
-        out += [f"Command: `{result['command']}`", ""]
-    out += [_dataset_line(result), ""]
-    if "pose_reference" in result:
-        out += [_pose_line(result), ""]
-    out += ["## Table 2: macro averages over pairs", ""] + _table2(result)
-    for i, est in enumerate(_ESTIMATORS):
-        t = _family_table(result, est)
-        if t:
-            out += ["", f"## Table {3 + i}: {_EST_LABEL[est]} per pair (P, R in %, # = matches kept)", ""] + t
-    t = _peer_table(result)
-    if t:
-        out += ["", "## Table 6: peers per pair", ""] + t
-    if result.get("sweep"):
-        out += ["", "## Table 1: depth range sweep (depth normalised to 0-R, DBSCAN eps = R / 3)", ""] + _sweep_table(result["sweep"])
-    out += ["", "Notes:", ""] + _notes(result)
-    if result.get("figures"):
-        out += ["", "Figures: " + ", ".join(f"`{f}`" for f in result["figures"])]
-    return "\n".join(out) + "\n"
-
-
-def _figure_methods(result: dict):
-    for est in _ESTIMATORS:
-        if est in result["methods"] and "dg-" + est in result["methods"]:
-            return est, "dg-" + est
-    return None
-
-
-def save_figures(result: dict, pairs, folder: str) -> List[str]:
-    """Figure 8 per pair with images: TP / FN / FP / TN of a global baseline and its depth-guided
-    variant (the first estimator with both in the result; needs ``evaluate(..., keep_masks=True)``).
-
-    Returns:
-        the PNG paths written.
-    """
-    pick = _figure_methods(result)
-    if pick is None or "masks" not in result:
-        return []
-    import matplotlib.pyplot as plt
-
-    from ..viz import plot_match_comparison
-
-    os.makedirs(folder, exist_ok=True)
-    a, b = pick
-    paths = []
-    for i, p in enumerate(pairs):
-        ka, kb = result["masks"][a][i], result["masks"][b][i]
-        if p.image0 is None or p.image1 is None or ka is None or kb is None:
-            continue
-        path = os.path.join(folder, f"{p.name}_fig8.png")
-        fig = plot_match_comparison(p.image0, p.image1, p.kpts0, p.kpts1, p.truth, ka, kb,
-                                    names=(result["methods"][a]["label"], result["methods"][b]["label"]))
-        try:
-            atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-        finally:
-            plt.close(fig)
-        paths.append(path)
-    return paths

@@ -29,7 +29,9 @@ from collections.abc import Iterator
 import numpy as np
 
 from ..core.check import InvalidInputError, check_positive
-from .datasets import LabelledPair, PairItem, read_pair_image, sift_matches
+from .labelled_pair import LabelledPair, PairItem
+from .pair_files import read_pair_image
+from .sift import sift_matches
 
 __all__ = ["homography_labels", "load_oxford", "oxford_items", "read_homography"]
 

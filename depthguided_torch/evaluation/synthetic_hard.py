@@ -45,29 +45,27 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.check import InvalidInputError, describe
-from .synthetic import (
+from .synthetic import ground_points, in_image
+from .synthetic_render import SKY_COLOR, cast_rays, gaussian_blur, lambert_shade
+from .synthetic_scene import (
     FACE_BOTTOM,
     FACE_MINUS_Y,
     FACE_ROOF,
-    SKY_COLOR,
     SyntheticPair,
     UrbanScene,
-    cast_rays,
     check_real,
     check_seed,
     check_size,
-    filtered_pulse,
-    gaussian_blur,
-    ground_points,
-    hash01,
-    in_image,
     intrinsics,
-    lambert_shade,
+    to_local,
+    uav_pose,
+)
+from .synthetic_textures import (
+    filtered_pulse,
+    hash01,
     resolve_texture_source,
     sample_mip,
     texture_bank,
-    to_local,
-    uav_pose,
 )
 
 __all__ = ["MAX_ATTEMPTS", "SURVEY_MODES", "HardUrbanScene", "make_hard_scene", "render_hard_pair"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import NamedTuple
 
 import torch
 
@@ -364,6 +365,177 @@ def _seeds_where_needed(conf, kpts0, kpts1, mask, explained) -> torch.Tensor:
     return torch.where(settled[:, None], mask, seeds)  # settled: no seeded fits (seeds == mask)
 
 
+
+class _GlobalModels(NamedTuple):
+    """Step 1 of :func:`run_epipolar_local`, per pair (``B`` pairs; ``2B`` rows: the fits on all
+    matches first, then those on the seeds)."""
+
+    epi2: object  # FundamentalFit (2B): both halves' fundamental matrices (completed from the plane where depth preferred it)
+    glob2: object  # HomographyFit (2B): both halves' global homographies
+    h_err2: torch.Tensor  # (2B, N) the homographies' squared transfer errors
+    seeded_f: torch.Tensor  # (B, 1) whether the seeded fundamental matrix was chosen
+    chosen_F: torch.Tensor  # (B, 3, 3) float64, the chosen one (refitted on the matches that follow depth where asked)
+    f_err: torch.Tensor  # (B, N) its squared Sampson distances
+    f_ok: torch.Tensor  # (B, N) real rows of pairs whose chosen fit succeeded
+    consensus_nn: torch.Tensor | None  # the consensus's neighbour lists where the 2D local check reads them
+
+
+def _global_models(conf, kpts0, kpts1, mask, d0, v0, f_thr, thr, sigmas) -> _GlobalModels:
+    """Step 1 of :func:`run_epipolar_local`: the seeds, the global fundamental matrix and
+    homography fitted on all matches and (where needed) on the seeds, depth's choice between them
+    and its refit of the chosen fundamental matrix."""
+    from .consistency import neighbour_consensus
+    from .epipolar import fit_fundamentals, sampson_distance_sq
+    from .geometry import transfer_error_sq
+    from .parallax import parallax_depth_consistency
+
+    B = kpts0.shape[0]
+    with_depth = d0 is not None
+    fit_kw = dict(method=conf["method"], threshold=thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"],
+                  chunk_budget=conf["chunk_budget"])
+    k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
+    f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"],
+            "bound_sigmas": sigmas if conf["search_noise_bound"] else 0.0}
+    epi_all = fit_fundamentals(kpts0, kpts1, mask, **f_kw)
+    # the seeded fits only where the all-matches model leaves seeds unexplained at the pair's
+    # noise-adaptive gate (see seed_cover); elsewhere the seeded half copies the all-matches
+    # fits (ties go to them: the same result)
+    err_all = sampson_distance_sq(epi_all.F.double(), kpts0.double(), kpts1.double())
+    ok_all = mask & epi_all.success[:, None]
+    gate_all, _ = noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
+    explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)  # the fit's own inliers: at low noise exactly as before
+    if with_depth or not conf["local_without_depth"]:  # no 2D local check to read the consensus's neighbour lists
+        seeds, consensus_nn = _seeds_where_needed(conf, kpts0, kpts1, mask, explained), None
+    else:
+        shared, consensus_nn = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"], return_neighbours=True)
+        seeds = mask & (shared >= conf["seed_shared"])
+    seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
+    cover = (explained & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
+    reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
+    fitted2 = torch.cat([torch.arange(B, device=mask.device), B + torch.nonzero(reseed).flatten()])  # (B + m,), one host read
+    seeded = fitted2[B:] - B
+    epi_seeded = fit_fundamentals(kpts0[seeded], kpts1[seeded], seeds[seeded], **f_kw)
+    epi2 = _two_halves(_joined(epi_all, epi_seeded), fitted2, B)
+    fit_masks = torch.cat([mask, torch.where(reseed[:, None], seeds, mask)], 0)
+    err_seeded = sampson_distance_sq(epi_seeded.F.double(), kpts0[seeded].double(), kpts1[seeded].double()) if seeded.numel() else err_all[:0]
+    f_err2 = _expand_half(torch.cat([err_all, err_seeded]), fitted2, B)
+    f_in2 = (f_err2 <= f_thr * f_thr) & real2 & epi2.success[:, None]
+    plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
+    # the homography's search needs to find only a plane that explains plane_share of the
+    # fundamental matrix's inliers among its rows (COLMAP's min_inlier_ratio, per problem)
+    fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
+    # with search_noise_bound F's inliers are counted within the pair's noise-adaptive gate, as
+    # for F's own bound: a fixed gate undercounts them at high keypoint noise and the plane's
+    # search then runs on for a plane explaining a share of too few
+    f_in_floor = f_in2
+    if conf["search_noise_bound"]:
+        f_in_floor = (f_err2 <= gate_all.repeat(2, 1).square()) & real2 & epi2.success[:, None]
+    plane_floor = conf["plane_share"] * (f_in_floor & fit_masks).sum(-1).to(torch.float64) / fit_n
+    glob2 = _two_halves(fit_homographies(k0x2[fitted2], k1x2[fitted2], fit_masks[fitted2], **{**fit_kw, "max_iters": plane_iters},
+                                         min_inlier_ratio=plane_floor[fitted2]), fitted2, B)
+    h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
+    share2 = None  # with depth: how well each fit's inliers follow its law of parallax in depth
+    if with_depth and (conf["parallax_samples"] or conf["depth_choice_margin"] is not None):
+        depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
+        own_in2 = f_in2 & fit_masks  # each fit's inliers among its own rows
+        share2 = _expand_half(parallax_depth_consistency(epi2.F[fitted2], k0x2[fitted2].double(), k1x2[fitted2].double(),
+                                                         own_in2[fitted2], depth2[fitted2]), fitted2, B)
+        if conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
+            completed = _plane_parallax(epi2, f_err2, own_in2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf,
+                                        fitted=torch.cat([torch.ones_like(reseed), reseed]))
+            epi2, f_err2, share2 = _two_halves(completed[0], fitted2, B), _expand_half(completed[1], fitted2, B), _expand_half(completed[2], fitted2, B)
+    f_ok2 = real2 & epi2.success[:, None]
+    seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
+    if share2 is not None and conf["depth_choice_margin"] is not None:  # ... or by depth, where it tells them apart
+        seeded_f = _depth_choice(share2, seeded_f, conf["depth_choice_margin"], B)
+    f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
+    f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
+    chosen_F = torch.where(seeded_f[:, :, None], epi2.F[B:], epi2.F[:B]).double()
+    if with_depth and conf["depth_refits"]:  # a model that took in repetition's false matches, refitted on those that follow depth
+        # the depth choice's share of the all-matches fit is the chosen model's where that fit is chosen (the seeded
+        # fit's was measured on its seeds only)
+        known = None if share2 is None else (share2[:B], ~seeded_f[:, 0])
+        chosen_F, f_err = _depth_refit(chosen_F, f_err, f_ok, kpts0, kpts1, torch.where(v0, d0, torch.full_like(d0, float("nan"))), f_thr,
+                                       conf["depth_refits"], *(known or ()))
+    return _GlobalModels(epi2, glob2, h_err2, seeded_f, chosen_F, f_err, f_ok, consensus_nn)
+
+
+class _Gate(NamedTuple):
+    """Step 2 of :func:`run_epipolar_local`, per pair."""
+
+    candidates: torch.Tensor  # (B, N) the matches the local check judges
+    planar: torch.Tensor  # (B,) pairs whose homography explains planar_ratio of the candidates (its inliers are the candidates)
+    h_used: torch.Tensor  # (B, 1) pairs whose homography is a plane that matters (plane_support)
+    seeded_h: torch.Tensor  # (B, 1) whether the seeded homography was chosen
+    gate: torch.Tensor  # (B, 1) the noise-adaptive epipolar gate, px
+    tol: torch.Tensor  # (B, 1) the local tolerance, px, grown with the noise
+
+
+def _epipolar_gate(conf, models: _GlobalModels, mask, f_thr, thr, sigmas, tol: float, with_depth: bool) -> _Gate:
+    """Step 2 of :func:`run_epipolar_local`: the candidates within the pair's noise-adaptive gate of
+    the chosen fundamental matrix, with the global homography's inliers where it is a plane that
+    matters; near-planar pairs keep the homography's inliers."""
+    B = mask.shape[0]
+    real2, glob2, h_err2, f_err, f_ok = mask.repeat(2, 1), models.glob2, models.h_err2, models.f_err, models.f_ok
+    h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
+    seeded_h = _best_of_two(h_inl2, B)[:, None]
+    h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
+    gate, sigma = noise_adaptive_gate(f_err, f_ok, f_thr, thr, sigmas)  # (B, 1) px
+    # the local tolerance follows the noise too: a true match misses its neighbours' prediction
+    # by the noise of its own keypoints and theirs (about sqrt(2) sigma per axis)
+    tol = torch.maximum(torch.full_like(gate, tol), 1.5 * sigmas * sigma)
+    f_inl = (f_err <= gate.square()) & f_ok
+    # the homography's inliers join the gate where it is a plane that matters: it explains at
+    # least plane_support of the fundamental matrix's inliers (a minimal sample's homography in a
+    # scene without a dominant plane admits its own four matches, false ones included)
+    h_share = (h_inl & mask).sum(-1).to(torch.float64) / (f_inl & mask).sum(-1).clamp_min(1).to(torch.float64)
+    h_used = (h_share >= conf["plane_support"])[:, None]
+    h_inl = h_inl & h_used
+    candidates = (f_inl | h_inl) & mask
+    explained = (h_inl & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
+    planar_ratio = conf["planar_ratio"] if conf["planar_ratio"] is not None else (1.0 if with_depth else 0.95)
+    planar = explained >= planar_ratio
+    candidates = torch.where(planar[:, None], h_inl, candidates)
+
+    return _Gate(candidates, planar, h_used, seeded_h, gate, tol)
+
+
+def _soft_weights(models: _GlobalModels, gated: _Gate, mask, local_r2, degenerate, thr) -> torch.Tensor:
+    """Soft scores in ``[0, 1]``: the gate (Sampson distance / the pair's gate, or the
+    homography's transfer error / ``threshold``) times the local check (error to the neighbours'
+    prediction / its limit), each ``1 / (1 + r^8)`` (0.5 at the tolerance); 0 on padding, on
+    matches no check could score and in degenerate pairs."""
+    B = mask.shape[0]
+    seeded_h, glob2 = gated.seeded_h, models.glob2
+    f_r2 = models.f_err / gated.gate.square()
+    h_err2_picked = torch.where(seeded_h, models.h_err2[B:], models.h_err2[:B])
+    h_r2 = h_err2_picked / (thr * thr)
+    h_ok = torch.where(seeded_h, glob2.success[B:, None], glob2.success[:B, None])
+    inf = torch.full_like(h_r2, float("inf"))
+    h_r2 = torch.where(h_ok & gated.h_used, h_r2, inf)
+    f_r2 = torch.where(models.f_ok & ~gated.planar[:, None], f_r2, inf)
+    gate_r2 = torch.minimum(f_r2, h_r2)
+    scored = mask & torch.isfinite(gate_r2) & torch.isfinite(local_r2)
+    safe = lambda t: torch.where(scored, t, torch.zeros_like(t))  # no inf in the graph
+    soft = lambda r2: 1.0 / (1.0 + r2.square().square())  # 1 / (1 + r^8): 0.5 at the tolerance
+    scored = scored & ~degenerate[:, None]
+    return torch.where(scored, soft(safe(gate_r2)) * soft(safe(local_r2)), torch.zeros_like(gate_r2)).to(glob2.weights.dtype)
+
+
+def _reported_models(models: _GlobalModels, gated: _Gate, degenerate) -> dict:
+    """The chosen global models, for callers that report them (``fundamental``, ``homography``:
+    NaN where a fit failed or the pair is degenerate)."""
+    B = degenerate.shape[0]
+    epi2, glob2 = models.epi2, models.glob2
+    nan = lambda t: torch.full_like(t, float("nan"))
+    pick = lambda two, seeded: torch.where(seeded[:, :, None], two[B:], two[:B])
+    usable = lambda ok: ok & ~degenerate[:, None, None]
+    return {"fundamental": torch.where(usable(pick(epi2.success[:, None, None], models.seeded_f)), models.chosen_F.to(epi2.F.dtype),
+                                       nan(epi2.F[:B])).detach(),
+            "homography": torch.where(usable(pick(glob2.success[:, None, None], gated.seeded_h)), pick(glob2.H, gated.seeded_h),
+                                      nan(glob2.H[:B])).detach()}
+
+
 def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterResult | None = None, reciprocal=None) -> FilterResult:
     """The ``"epipolar_local"`` strategy, batched over pairs.
 
@@ -456,11 +628,6 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
     ``cluster_ids``, ... the result then carries; the kept matches are decided by steps 1-5 either way.
     ``weights`` are soft scores of steps 2 and 3 (see :class:`FilterResult`).
     """
-    from .consistency import neighbour_consensus
-    from .epipolar import fit_fundamentals, sampson_distance_sq
-    from .geometry import transfer_error_sq
-    from .parallax import parallax_depth_consistency
-
     t_cluster = time.perf_counter()
     B = kpts0.shape[0]
     # padding values never enter the computation (NaN there would poison the fits' normal
@@ -473,137 +640,32 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
     # depth the local model is a plain affine map and needs more room
     f_thr = epipolar_threshold(conf, with_depth)
     tol = conf["local_tolerance"] if conf["local_tolerance"] is not None else (4.0 / 3.0 if with_depth else 8.0 / 3.0) * thr
-    fit_kw = dict(method=conf["method"], threshold=thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"],
-                  chunk_budget=conf["chunk_budget"])
+    sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
 
     # 1. seeds, and the global models fitted on all matches and on the seeds
-    k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
-    sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
-    f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"],
-            "bound_sigmas": sigmas if conf["search_noise_bound"] else 0.0}
-    epi_all = fit_fundamentals(kpts0, kpts1, mask, **f_kw)
-    # the seeded fits only where the all-matches model leaves seeds unexplained at the pair's
-    # noise-adaptive gate (see seed_cover); elsewhere the seeded half copies the all-matches
-    # fits (ties go to them: the same result)
-    err_all = sampson_distance_sq(epi_all.F.double(), kpts0.double(), kpts1.double())
-    ok_all = mask & epi_all.success[:, None]
-    gate_all, _ = noise_adaptive_gate(err_all, ok_all, f_thr, thr, sigmas)
-    explained = epi_all.inliers | ((err_all <= gate_all.square()) & ok_all)  # the fit's own inliers: at low noise exactly as before
-    if with_depth or not conf["local_without_depth"]:  # no 2D local check to read the consensus's neighbour lists
-        seeds, consensus_nn = _seeds_where_needed(conf, kpts0, kpts1, mask, explained), None
-    else:
-        shared, consensus_nn = neighbour_consensus(kpts0, kpts1, mask, k=conf["consensus_k"], return_neighbours=True)
-        seeds = mask & (shared >= conf["seed_shared"])
-    seeds = torch.where((seeds.sum(-1) >= 16)[:, None], seeds, mask)
-    cover = (explained & seeds).sum(-1).to(torch.float64) / seeds.sum(-1).clamp_min(1).to(torch.float64)
-    reseed = (seeds != mask).any(-1) & ~(cover >= conf["seed_cover"])
-    fitted2 = torch.cat([torch.arange(B, device=mask.device), B + torch.nonzero(reseed).flatten()])  # (B + m,), one host read
-    seeded = fitted2[B:] - B
-    epi_seeded = fit_fundamentals(kpts0[seeded], kpts1[seeded], seeds[seeded], **f_kw)
-    epi2 = _two_halves(_joined(epi_all, epi_seeded), fitted2, B)
-    fit_masks = torch.cat([mask, torch.where(reseed[:, None], seeds, mask)], 0)
-    err_seeded = sampson_distance_sq(epi_seeded.F.double(), kpts0[seeded].double(), kpts1[seeded].double()) if seeded.numel() else err_all[:0]
-    f_err2 = _expand_half(torch.cat([err_all, err_seeded]), fitted2, B)
-    f_in2 = (f_err2 <= f_thr * f_thr) & real2 & epi2.success[:, None]
-    plane_iters = conf["max_iters"] if conf["plane_iters"] is None else min(conf["max_iters"], conf["plane_iters"])
-    # the homography's search needs to find only a plane that explains plane_share of the
-    # fundamental matrix's inliers among its rows (COLMAP's min_inlier_ratio, per problem)
-    fit_n = fit_masks.sum(-1).clamp_min(1).to(torch.float64)
-    # with search_noise_bound F's inliers are counted within the pair's noise-adaptive gate, as
-    # for F's own bound: a fixed gate undercounts them at high keypoint noise and the plane's
-    # search then runs on for a plane explaining a share of too few
-    f_in_floor = f_in2
-    if conf["search_noise_bound"]:
-        f_in_floor = (f_err2 <= gate_all.repeat(2, 1).square()) & real2 & epi2.success[:, None]
-    plane_floor = conf["plane_share"] * (f_in_floor & fit_masks).sum(-1).to(torch.float64) / fit_n
-    glob2 = _two_halves(fit_homographies(k0x2[fitted2], k1x2[fitted2], fit_masks[fitted2], **{**fit_kw, "max_iters": plane_iters},
-                                         min_inlier_ratio=plane_floor[fitted2]), fitted2, B)
-    h_err2 = transfer_error_sq(glob2.H.double(), k0x2.double(), k1x2.double())
-    share2 = None  # with depth: how well each fit's inliers follow its law of parallax in depth
-    if with_depth and (conf["parallax_samples"] or conf["depth_choice_margin"] is not None):
-        depth2 = torch.where(v0, d0, torch.full_like(d0, float("nan"))).repeat(2, 1)
-        own_in2 = f_in2 & fit_masks  # each fit's inliers among its own rows
-        share2 = _expand_half(parallax_depth_consistency(epi2.F[fitted2], k0x2[fitted2].double(), k1x2[fitted2].double(),
-                                                         own_in2[fitted2], depth2[fitted2]), fitted2, B)
-        if conf["parallax_samples"]:  # a dominant plane: F completed from it, where depth prefers it
-            completed = _plane_parallax(epi2, f_err2, own_in2, share2, glob2, h_err2, k0x2, k1x2, fit_masks, depth2, f_thr, thr, conf,
-                                        fitted=torch.cat([torch.ones_like(reseed), reseed]))
-            epi2, f_err2, share2 = _two_halves(completed[0], fitted2, B), _expand_half(completed[1], fitted2, B), _expand_half(completed[2], fitted2, B)
-    f_ok2 = real2 & epi2.success[:, None]
-    seeded_f = _best_of_two((f_err2 <= f_thr * f_thr) & f_ok2, B)[:, None]  # the two fits compete at the fixed gate
-    if share2 is not None and conf["depth_choice_margin"] is not None:  # ... or by depth, where it tells them apart
-        seeded_f = _depth_choice(share2, seeded_f, conf["depth_choice_margin"], B)
-    f_err = torch.where(seeded_f, f_err2[B:], f_err2[:B])
-    f_ok = torch.where(seeded_f, f_ok2[B:], f_ok2[:B])
-    chosen_F = torch.where(seeded_f[:, :, None], epi2.F[B:], epi2.F[:B]).double()
-    if with_depth and conf["depth_refits"]:  # a model that took in repetition's false matches, refitted on those that follow depth
-        # the depth choice's share of the all-matches fit is the chosen model's where that fit is chosen (the seeded
-        # fit's was measured on its seeds only)
-        known = None if share2 is None else (share2[:B], ~seeded_f[:, 0])
-        chosen_F, f_err = _depth_refit(chosen_F, f_err, f_ok, kpts0, kpts1, torch.where(v0, d0, torch.full_like(d0, float("nan"))), f_thr,
-                                       conf["depth_refits"], *(known or ()))
-    h_inl2 = (h_err2 < thr * thr if conf["method"] == "magsac++" else h_err2 <= thr * thr) & real2 & glob2.success[:, None]
-    seeded_h = _best_of_two(h_inl2, B)[:, None]
-    h_inl = torch.where(seeded_h, h_inl2[B:], h_inl2[:B])
-    gate, sigma = noise_adaptive_gate(f_err, f_ok, f_thr, thr, sigmas)  # (B, 1) px
-    # the local tolerance follows the noise too: a true match misses its neighbours' prediction
-    # by the noise of its own keypoints and theirs (about sqrt(2) sigma per axis)
-    tol = torch.maximum(torch.full_like(gate, tol), 1.5 * sigmas * sigma)
-    f_inl = (f_err <= gate.square()) & f_ok
-
+    models = _global_models(conf, kpts0, kpts1, mask, d0, v0, f_thr, thr, sigmas)
     # 2. the epipolar gate; near-planar pairs keep the homography's inliers
-    # the homography's inliers join the gate where it is a plane that matters: it explains at
-    # least plane_support of the fundamental matrix's inliers (a minimal sample's homography in a
-    # scene without a dominant plane admits its own four matches, false ones included)
-    h_share = (h_inl & mask).sum(-1).to(torch.float64) / (f_inl & mask).sum(-1).clamp_min(1).to(torch.float64)
-    h_used = (h_share >= conf["plane_support"])[:, None]
-    h_inl = h_inl & h_used
-    candidates = (f_inl | h_inl) & mask
-    explained = (h_inl & candidates).sum(-1).to(torch.float64) / candidates.sum(-1).clamp_min(1).to(torch.float64)
-    planar_ratio = conf["planar_ratio"] if conf["planar_ratio"] is not None else (1.0 if with_depth else 0.95)
-    planar = explained >= planar_ratio
-    candidates = torch.where(planar[:, None], h_inl, candidates)
-
+    gated = _epipolar_gate(conf, models, mask, f_thr, thr, sigmas, tol, with_depth)
+    # 3-5. the local check of every candidate
     if not (with_depth or conf["local_without_depth"]):  # the gate decides alone
-        keep = candidates & mask
+        keep = gated.candidates & mask
         local_r2 = torch.zeros(mask.shape, dtype=torch.float64, device=mask.device)
     else:
-        keep, local_r2 = _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B, reciprocal)
-
+        keep, local_r2 = _local_check(conf, kpts0, kpts1, mask, d0, d1, gated.candidates, models.consensus_nn, gated.tol, with_depth, B,
+                                      reciprocal)
     # 6. a kept set within a line, or on one point, of either image determines no model: an F whose
     # epipole or epipolar line it is explains every match, and the matches agree locally too
-    degenerate = within_a_line(kpts0, kpts1, keep, gate[:, 0])
+    degenerate = within_a_line(kpts0, kpts1, keep, gated.gate[:, 0])
     keep = keep & ~degenerate[:, None]
-
-    # soft scores: the gate (Sampson distance / f_threshold, or the homography's transfer error /
-    # threshold) times the local check (error to the neighbours' prediction / its limit)
-    f_r2 = f_err / gate.square()
-    h_err2_picked = torch.where(seeded_h, h_err2[B:], h_err2[:B])
-    h_r2 = h_err2_picked / (thr * thr)
-    h_ok = torch.where(seeded_h, glob2.success[B:, None], glob2.success[:B, None])
-    inf = torch.full_like(h_r2, float("inf"))
-    h_r2 = torch.where(h_ok & h_used, h_r2, inf)
-    f_r2 = torch.where(f_ok & ~planar[:, None], f_r2, inf)
-    gate_r2 = torch.minimum(f_r2, h_r2)
-    scored = mask & torch.isfinite(gate_r2) & torch.isfinite(local_r2)
-    safe = lambda t: torch.where(scored, t, torch.zeros_like(t))  # no inf in the graph
-    soft = lambda r2: 1.0 / (1.0 + r2.square().square())  # 1 / (1 + r^8): 0.5 at the tolerance
-    scored = scored & ~degenerate[:, None]
-    weights = torch.where(scored, soft(safe(gate_r2)) * soft(safe(local_r2)), torch.zeros_like(gate_r2)).to(glob2.weights.dtype)
-
-    # the global models, for callers that report them (NaN where a fit failed or the pair is degenerate)
-    nan = lambda t: torch.full_like(t, float("nan"))
-    pick = lambda two, seeded: torch.where(seeded[:, :, None], two[B:], two[:B])
-    usable = lambda ok: ok & ~degenerate[:, None, None]
-    models = {"fundamental": torch.where(usable(pick(epi2.success[:, None, None], seeded_f)), chosen_F.to(epi2.F.dtype), nan(epi2.F[:B])).detach(),
-              "homography": torch.where(usable(pick(glob2.success[:, None, None], seeded_h)), pick(glob2.H, seeded_h), nan(glob2.H[:B])).detach()}
+    weights = _soft_weights(models, gated, mask, local_r2, degenerate, thr)
+    reported = _reported_models(models, gated, degenerate)
 
     if mask.device.type == "cuda":
         torch.cuda.synchronize(mask.device)
     fit_s = time.perf_counter() - t_cluster
     if paper is not None:
         timings = {"clustering": paper.timings.get("clustering", 0.0), "fit": paper.timings.get("fit", 0.0) + fit_s}
-        return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings, **models)
+        return dataclasses.replace(paper, inliers=keep, weights=weights, timings=timings, **reported)
     N = mask.shape[1]
     hdtype = kpts0.dtype if kpts0.dtype == torch.float64 else torch.float32
     no_labels = torch.full((B, N), -1, dtype=torch.long, device=mask.device)
@@ -611,5 +673,5 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
         inliers=keep, labels0=no_labels, labels1=no_labels.clone(), weights=weights, inliers0=keep.clone(), inliers1=keep.clone(),
         depth_used=with_depth, homographies=torch.zeros(0, 3, 3, dtype=hdtype, device=mask.device),
         cluster_ids=torch.zeros(0, 3, dtype=torch.long, device=mask.device), cluster_success=torch.zeros(0, dtype=torch.bool, device=mask.device),
-        num_clusters=torch.zeros(B, 2, dtype=torch.long, device=mask.device), timings={"clustering": 0.0, "fit": fit_s}, **models,
+        num_clusters=torch.zeros(B, 2, dtype=torch.long, device=mask.device), timings={"clustering": 0.0, "fit": fit_s}, **reported,
     )

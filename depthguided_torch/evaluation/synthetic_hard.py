@@ -46,18 +46,17 @@ import numpy as np
 
 from ..core.check import InvalidInputError, describe
 from .synthetic import ground_points, in_image
-from .synthetic_render import SKY_COLOR, cast_rays, gaussian_blur, lambert_shade
+from .synthetic_render import (
+    cast_rays,
+    render_surfaces,
+)
 from .synthetic_scene import (
-    FACE_BOTTOM,
-    FACE_MINUS_Y,
-    FACE_ROOF,
     SyntheticPair,
     UrbanScene,
     check_real,
     check_seed,
     check_size,
     intrinsics,
-    to_local,
     uav_pose,
 )
 from .synthetic_textures import (
@@ -65,7 +64,6 @@ from .synthetic_textures import (
     hash01,
     resolve_texture_source,
     sample_mip,
-    texture_bank,
 )
 
 __all__ = ["MAX_ATTEMPTS", "SURVEY_MODES", "HardUrbanScene", "make_hard_scene", "render_hard_pair"]
@@ -379,47 +377,7 @@ def _hard_ground(scene: HardUrbanScene, bank, x: np.ndarray, y: np.ndarray, fp: 
 def _render_hard(scene: HardUrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int,
                  image_noise: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Image and exact depth of one view (as the base renderer, with the hard textures)."""
-    bank = texture_bank(scene.texture_source)
-    hit = cast_rays(scene, K, R, t, np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64), True, w, h)
-    depth, bid, face = hit["depth"].reshape(-1), hit["bid"].reshape(-1), hit["face"].reshape(-1)
-    D, C = hit["D"].reshape(-1, 3), hit["C"]
-    f = float(K[0, 0])
-    color = np.empty((h * w, 3), dtype=np.float32)
-    color[:] = SKY_COLOR
-    dnorm = np.linalg.norm(D, axis=1)
-
-    def footprint(idx, normal_dot):
-        return depth[idx] / f / np.sqrt(np.maximum(np.abs(normal_dot) / dnorm[idx], 0.05))
-
-    up = np.array([0.0, 0.0, 1.0])
-    g = np.flatnonzero(bid == -1)
-    if g.size:
-        P = C + depth[g, None] * D[g]
-        color[g] = _hard_ground(scene, bank, P[:, 0], P[:, 1], footprint(g, D[g, 2])) * lambert_shade(scene, up)
-    r = np.flatnonzero((bid >= 0) & (face == FACE_ROOF))
-    if r.size:
-        b = bid[r].astype(np.int64)
-        P = C + depth[r, None] * D[r]
-        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
-        color[r] = _hard_roof(scene, bank, b, lx, ly, footprint(r, D[r, 2])) * lambert_shade(scene, up)
-    s = np.flatnonzero((bid >= 0) & (face < FACE_BOTTOM))
-    if s.size:
-        b = bid[s].astype(np.int64)
-        fc = face[s].astype(np.int64)
-        P = C + depth[s, None] * D[s]
-        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
-        on_x = fc < FACE_MINUS_Y
-        along = np.where(on_x, ly + scene.half_sizes[b, 1], lx + scene.half_sizes[b, 0])
-        cy, sy = np.cos(scene.yaws[b]), np.sin(scene.yaws[b])
-        sign = np.where(fc % 2 == 0, -1.0, 1.0)
-        normal = np.stack([np.where(on_x, cy, -sy) * sign, np.where(on_x, sy, cy) * sign, np.zeros(len(s))], axis=1)
-        fp = footprint(s, np.sum(normal * D[s], axis=1))
-        color[s] = _hard_facade(scene, bank, b, fc, along, P[:, 2], fp) * lambert_shade(scene, normal)[:, None]
-    image = gaussian_blur(color.reshape(h, w, 3), 0.5)
-    if image_noise > 0:
-        image = image + np.random.default_rng(seed).normal(0.0, image_noise, image.shape).astype(np.float32)
-    image = np.clip(image, 0.0, 1.0).astype(np.float32)
-    return image, np.where(np.isfinite(depth), depth, np.nan).astype(np.float32).reshape(h, w)
+    return render_surfaces(scene, K, R, t, w, h, image_noise, seed, _hard_ground, _hard_roof, _hard_facade)
 
 
 def _draw_survey(rng: np.random.Generator, mode: str | None = None) -> dict[str, float]:

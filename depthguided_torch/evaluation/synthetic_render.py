@@ -43,6 +43,7 @@ __all__ = [
     "gaussian_blur",
     "render_view",
     "render_unchecked",
+    "render_surfaces",
 ]
 
 
@@ -242,6 +243,25 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     return out
 
 
+
+def _facade_hits(scene: UrbanScene, C: np.ndarray, D: np.ndarray, depth: np.ndarray, bid: np.ndarray, face: np.ndarray):
+    """The rays that hit a building's side face (of :func:`cast_rays`' ``depth``, building ids
+    ``bid`` and face codes ``face`` for rays ``C + depth * D``): their indices ``s``, building ids
+    ``b``, face codes, world points ``P (M, 3)``, the distance along the face from its corner (its
+    texture coordinate) and the faces' outward normals ``(M, 3)``."""
+    s = np.flatnonzero((bid >= 0) & (face < FACE_BOTTOM))
+    b = bid[s].astype(np.int64)
+    fc = face[s].astype(np.int64)
+    P = C + depth[s, None] * D[s]
+    lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
+    on_x = fc < FACE_MINUS_Y  # faces normal to local x run along local y
+    along = np.where(on_x, ly + scene.half_sizes[b, 1], lx + scene.half_sizes[b, 0])
+    cy, sy = np.cos(scene.yaws[b]), np.sin(scene.yaws[b])
+    sign = np.where(fc % 2 == 0, -1.0, 1.0)
+    normal = np.stack([np.where(on_x, cy, -sy) * sign, np.where(on_x, sy, cy) * sign, np.zeros(len(s))], axis=1)
+    return s, b, fc, P, along, normal
+
+
 def render_view(scene: UrbanScene, K: Any, R: Any, t: Any, size: Sequence[int] = (800, 600), *,
                 image_noise: float = 0.01, seed: int = 0) -> Tuple[np.ndarray, np.ndarray]:
     """Ray-cast one view (one ray through every pixel centre).
@@ -269,7 +289,18 @@ def render_view(scene: UrbanScene, K: Any, R: Any, t: Any, size: Sequence[int] =
 
 
 def render_unchecked(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int,
-            image_noise: float, seed: int) -> Tuple[np.ndarray, np.ndarray]:
+                     image_noise: float, seed: int) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`render_view` without its checks: image and exact depth of one view."""
+    return render_surfaces(scene, K, R, t, w, h, image_noise, seed, _ground_color, _roof_color, _facade_color)
+
+
+def render_surfaces(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndarray, w: int, h: int, image_noise: float, seed: int,
+                    ground_color, roof_color, facade_color) -> Tuple[np.ndarray, np.ndarray]:
+    """Image ``(h, w, 3)`` and exact depth ``(h, w)`` of one view, each ray's hit coloured by the
+    surface's colour function at its pixel footprint (``ground_color(scene, bank, x, y, fp)``,
+    ``roof_color(scene, bank, b, lx, ly, fp)``, ``facade_color(scene, bank, b, face, along, z,
+    fp)``: the urban scenes' and the hard scenes' textures), Lambert-shaded, blurred by the
+    optics (0.5 px) and given sensor noise ``image_noise`` (``seed``)."""
     bank = texture_bank(scene.texture_source)
     hit = cast_rays(scene, K, R, t, np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64), True, w, h)
     depth = hit["depth"].reshape(-1)
@@ -286,35 +317,21 @@ def render_unchecked(scene: UrbanScene, K: np.ndarray, R: np.ndarray, t: np.ndar
         cos_inc = np.abs(normal_dot) / dnorm[idx]
         return depth[idx] / f / np.sqrt(np.maximum(cos_inc, 0.05))
 
+    up = np.array([0.0, 0.0, 1.0])
     g = np.flatnonzero(bid == -1)
     if g.size:
         P = C + depth[g, None] * D[g]
-        fp = footprint(g, D[g, 2])
-        shade = lambert_shade(scene, np.array([0.0, 0.0, 1.0]))
-        color[g] = _ground_color(scene, bank, P[:, 0], P[:, 1], fp) * shade
+        color[g] = ground_color(scene, bank, P[:, 0], P[:, 1], footprint(g, D[g, 2])) * lambert_shade(scene, up)
     r = np.flatnonzero((bid >= 0) & (face == FACE_ROOF))
     if r.size:
         b = bid[r].astype(np.int64)
         P = C + depth[r, None] * D[r]
         lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
-        fp = footprint(r, D[r, 2])
-        color[r] = _roof_color(scene, bank, b, lx, ly, fp) * lambert_shade(scene, np.array([0.0, 0.0, 1.0]))
-    s = np.flatnonzero((bid >= 0) & (face < FACE_BOTTOM))
+        color[r] = roof_color(scene, bank, b, lx, ly, footprint(r, D[r, 2])) * lambert_shade(scene, up)
+    s, b, fc, P, along, normal = _facade_hits(scene, C, D, depth, bid, face)
     if s.size:
-        b = bid[s].astype(np.int64)
-        fc = face[s].astype(np.int64)
-        P = C + depth[s, None] * D[s]
-        lx, ly = to_local(scene, P[:, 0], P[:, 1], b)
-        on_x = fc < FACE_MINUS_Y  # faces normal to local x run along local y
-        along = np.where(on_x, ly + scene.half_sizes[b, 1], lx + scene.half_sizes[b, 0])
-        yaw = scene.yaws[b]
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        sign = np.where(fc % 2 == 0, -1.0, 1.0)
-        nx = np.where(on_x, cy, -sy) * sign
-        ny = np.where(on_x, sy, cy) * sign
-        normal = np.stack([nx, ny, np.zeros_like(nx)], axis=1)
         fp = footprint(s, np.sum(normal * D[s], axis=1))
-        color[s] = _facade_color(scene, bank, b, fc, along, P[:, 2], fp) * lambert_shade(scene, normal)[:, None]
+        color[s] = facade_color(scene, bank, b, fc, along, P[:, 2], fp) * lambert_shade(scene, normal)[:, None]
     image = gaussian_blur(color.reshape(h, w, 3), 0.5)
     if image_noise > 0:
         rng = np.random.default_rng(seed)

@@ -148,7 +148,7 @@ def _notes(result: dict) -> List[str]:
     if failed:
         notes.append(f"- {len(failed)} pair(s) failed and are left out of every table (--keep-going): "
                      + "; ".join(f"{name} ({msg})" for name, msg in failed.items()) + ".")
-    for name, m in result["methods"].items():
+    for m in result["methods"].values():
         if m["unavailable"]:
             reason = next(iter(m["unavailable"].values()))
             notes.append(f"- {m['label']}: not run on {len(m['unavailable'])} pair(s): {reason}.")

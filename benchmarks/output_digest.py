@@ -128,8 +128,17 @@ def verify() -> str:
 
 def evaluation(data: str) -> dict:
     from depthguided_torch.evaluation import harness
-    from depthguided_torch.evaluation.datasets import load_adelaide, load_dataset, load_suird
-    from depthguided_torch.evaluation.synthetic import keypoint_depth, label_matches, render_pair, simulate_monocular_depth
+    from depthguided_torch.evaluation.datasets import (
+        load_adelaide,
+        load_dataset,
+        load_suird,
+    )
+    from depthguided_torch.evaluation.synthetic import (
+        keypoint_depth,
+        label_matches,
+        render_pair,
+        simulate_monocular_depth,
+    )
     from depthguided_torch.evaluation.synthetic_hard import render_hard_pair
 
     out = {}

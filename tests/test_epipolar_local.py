@@ -52,7 +52,7 @@ def test_local_consistency_rejects_a_displaced_match():
 
 def test_epipolar_local_beats_global_and_paper_on_two_planes():
     s = two_plane_scene(seed=2)
-    kw = dict(depth0=s["depth0"], depth1=s["depth1"], seed=0, method="magsac++")
+    kw = {"depth0": s["depth0"], "depth1": s["depth1"], "seed": 0, "method": "magsac++"}
     ours = pair_metrics(dg.depth_guided_filter(s["kpts0"], s["kpts1"], strategy="epipolar_local", **kw).inliers, s["truth"])
     paper = pair_metrics(dg.depth_guided_filter(s["kpts0"], s["kpts1"], **kw).inliers, s["truth"])
     assert ours.f1 >= paper.f1 - 1e-9 and ours.precision >= 0.98
@@ -290,7 +290,7 @@ def test_epipolar_local_degenerate_input_is_well_formed(n):
     """No matches, one match, too few for a fundamental matrix: shaped results, with and without
     depth, batched with an empty pair beside a full one."""
     k0 = torch.rand(n, 2) * 100
-    for kw in ({}, dict(point_depth0=torch.rand(n), point_depth1=torch.rand(n))):
+    for kw in ({}, {"point_depth0": torch.rand(n), "point_depth1": torch.rand(n)}):
         r = dg.depth_guided_filter(k0, k0 + 1.0, strategy="epipolar_local", seed=0, **kw)
         assert r.inliers.shape == (n,) and r.inliers.dtype == torch.bool
     kb0, mask = torch.zeros(2, 40, 2), torch.zeros(2, 40, dtype=torch.bool)

@@ -7,14 +7,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
 from .degeneracy import within_a_line
 from .filter_result import FilterResult
 from .noise import median_over, noise_adaptive_gate
-from .robust import fit_homographies
+from .robust import HomographyFit, fit_homographies
+
+if TYPE_CHECKING:
+    from .epipolar import FundamentalFit
 
 __all__ = ["epipolar_threshold", "run_epipolar_local"]
 
@@ -370,8 +373,8 @@ class _GlobalModels(NamedTuple):
     """Step 1 of :func:`run_epipolar_local`, per pair (``B`` pairs; ``2B`` rows: the fits on all
     matches first, then those on the seeds)."""
 
-    epi2: object  # FundamentalFit (2B): both halves' fundamental matrices (completed from the plane where depth preferred it)
-    glob2: object  # HomographyFit (2B): both halves' global homographies
+    epi2: FundamentalFit  # (2B): both halves' fundamental matrices (completed from the plane where depth preferred it)
+    glob2: HomographyFit  # (2B): both halves' global homographies
     h_err2: torch.Tensor  # (2B, N) the homographies' squared transfer errors
     seeded_f: torch.Tensor  # (B, 1) whether the seeded fundamental matrix was chosen
     chosen_F: torch.Tensor  # (B, 3, 3) float64, the chosen one (refitted on the matches that follow depth where asked)
@@ -391,8 +394,8 @@ def _global_models(conf, kpts0, kpts1, mask, d0, v0, f_thr, thr, sigmas) -> _Glo
 
     B = kpts0.shape[0]
     with_depth = d0 is not None
-    fit_kw = dict(method=conf["method"], threshold=thr, confidence=conf["confidence"], max_iters=conf["max_iters"], seed=conf["seed"],
-                  chunk_budget=conf["chunk_budget"])
+    fit_kw = {"method": conf["method"], "threshold": thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"],
+              "chunk_budget": conf["chunk_budget"]}
     k0x2, k1x2, real2 = kpts0.repeat(2, 1, 1), kpts1.repeat(2, 1, 1), mask.repeat(2, 1)
     f_kw = {"threshold": f_thr, "confidence": conf["confidence"], "max_iters": conf["max_iters"], "seed": conf["seed"],
             "bound_sigmas": sigmas if conf["search_noise_bound"] else 0.0}

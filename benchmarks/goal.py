@@ -58,6 +58,11 @@ HELDOUT = [
     ("eval_synthetic_hard20_8000_monocular", "Hard urban UAV (20, seeds 8000-, held out), --depth-error monocular"),
     ("eval_synthetic_hard20_9000", "Hard urban UAV (20, seeds 9000-, held out), exact depth"),
     ("eval_synthetic_hard20_9000_monocular", "Hard urban UAV (20, seeds 9000-, held out), --depth-error monocular"),
+    # session 31: two more sets nobody had looked at
+    ("eval_synthetic_hard20_10000", "Hard urban UAV (20, seeds 10000-, held out), exact depth"),
+    ("eval_synthetic_hard20_10000_monocular", "Hard urban UAV (20, seeds 10000-, held out), --depth-error monocular"),
+    ("eval_synthetic_hard20_11000", "Hard urban UAV (20, seeds 11000-, held out), exact depth"),
+    ("eval_synthetic_hard20_11000_monocular", "Hard urban UAV (20, seeds 11000-, held out), --depth-error monocular"),
     # session 28: `depthguided eval --dataset oxford:../shared/data/oxford_graf [--seed 1|2]`, a real planar scene
     ("eval_oxford_graf", "Oxford graf (2 pairs, planar, no depth, held out)"),
 ]

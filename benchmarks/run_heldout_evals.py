@@ -2,8 +2,8 @@
 
 The committed evaluations that ``benchmarks/goal.py`` reads (hard seeds 1000- and 2000-) are the
 sets the strategy's and the verification's defaults were found on. This script evaluates sets
-nobody tuned on, the same way: for every spec (default ``synthetic-hard:20@8000`` and ``@9000``,
-first drawn in session 27), with exact depth and with ``--depth-error monocular``, at evaluation
+nobody tuned on, the same way: for every spec (default ``synthetic-hard:20@8000``, ``@9000``, ``@10000`` and ``@11000``,
+first drawn in sessions 27 and 31), with exact depth and with ``--depth-error monocular``, at evaluation
 seeds ``--seeds`` (default 0, 1, 2), the recommended strategy with and without depth
 (``el-magsac++``, ``el-2d-magsac++``), the verification (``verify``, ``verify-2d``) and every
 peer of the harness at 1.0 / 1.5 / 3.0 px, exactly as ``depthguided eval --methods ...`` would
@@ -30,8 +30,8 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))  # this checkout's package
 
-#: the sets drawn for the check (session 27): never looked at before
-DEFAULT_SPECS = ("synthetic-hard:20@8000", "synthetic-hard:20@9000")
+#: the sets drawn for the check (8000- and 9000- in session 27, 10000- and 11000- in session 31): never looked at before
+DEFAULT_SPECS = ("synthetic-hard:20@8000", "synthetic-hard:20@9000", "synthetic-hard:20@10000", "synthetic-hard:20@11000")
 #: the command line's defaults (depthguided eval --num-features, --sift)
 NUM_FEATURES, SIFT = 4000, "kornia"
 #: the project's methods evaluated beside every peer
@@ -65,6 +65,10 @@ def main(argv=None) -> int:
     methods = [m.name for m in E.resolve_methods([args.methods])]
     ambiguity = {"command": "rigid_alternative(pair) of every pair (benchmarks/run_heldout_evals.py)", "threshold": 1.5, "runs": 3,
                  "datasets": {}}
+    known = os.path.join(args.results, "hard_ambiguity.json")
+    if os.path.exists(known):  # the verdicts of sets evaluated before stay (a run of other --specs adds to them)
+        with open(known) as f:
+            ambiguity["datasets"].update(json.load(f).get("datasets", {}))
     for spec in args.specs:
         for seed in args.seeds:
             result_name(spec, None, seed)  # a bad spec fails before the rendering

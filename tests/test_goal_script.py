@@ -138,6 +138,8 @@ def test_the_held_out_evaluations_are_written_as_the_command_line_writes_them(tm
     goal.py --held-out reads them, with the command line's config; the pairs' ambiguity verdicts."""
     run = load_benchmark_script("run_heldout_evals.py", "run_heldout_evals")
     assert run.result_name("synthetic-hard:20@8000", "monocular", 2) == "eval_synthetic_hard20_8000_monocular_seed2"
+    earlier = {"synthetic-hard:20@9000": {"hard_9000": {"ambiguous": True}}}  # a set evaluated before: its verdicts stay
+    (tmp_path / "hard_ambiguity.json").write_text(json.dumps({"datasets": earlier}))
     assert run.main(["--specs", "synthetic-hard:2@8000", "--seeds", "0", "1", "--methods", "el-magsac++,cv2-f-magsac@1.5",
                      "--results", str(tmp_path)]) == 0
     names = sorted(f for f in os.listdir(tmp_path) if f.startswith("eval_"))
@@ -147,5 +149,7 @@ def test_the_held_out_evaluations_are_written_as_the_command_line_writes_them(tm
     assert mono["config"]["depth_error"] == "monocular" and mono["config"]["seed"] == 1 and mono["seed"] == 1
     assert mono["command"].startswith("depthguided eval --dataset synthetic-hard:2@8000 --depth-error monocular --seed 1")
     assert set(mono["methods"]) == {"el-magsac++", "cv2-f-magsac@1.5"} and len(mono["pairs"]) == 2
-    verdicts = json.loads((tmp_path / "hard_ambiguity.json").read_text())["datasets"]["synthetic-hard:2@8000"]
+    datasets = json.loads((tmp_path / "hard_ambiguity.json").read_text())["datasets"]
+    verdicts = datasets["synthetic-hard:2@8000"]
     assert set(verdicts) == {"hard_8000", "hard_8001"} and all("ambiguous" in v for v in verdicts.values())
+    assert datasets["synthetic-hard:20@9000"] == earlier["synthetic-hard:20@9000"]

@@ -281,7 +281,7 @@ def test_fundamental_refinement_reaches_ground_truth_accuracy():
         k0, k1 = (torch.from_numpy(np.asarray(k, np.float64))[None] for k in (p.kpts0, p.kpts1))
         fit = fit_fundamentals(k0, k1, threshold=1.5, seed=0)
         truth = torch.from_numpy(p.truth)
-        p90 = lambda F: sampson_distance_sq(F, k0, k1)[0].sqrt()[truth].quantile(0.9)
+        p90 = lambda F, k0=k0, k1=k1, truth=truth: sampson_distance_sq(F, k0, k1)[0].sqrt()[truth].quantile(0.9)
         assert fit.success.all() and p90(fit.F) <= 1.1 * p90(torch.from_numpy(F_true)[None]), p.name
 
 

@@ -1,4 +1,4 @@
-"""A small analytic 3D scene: a background plane and a foreground plane patch seen by two cameras."""
+"""Small analytic 3D scenes: a background plane and a foreground patch seen by two cameras, points in a volume, and UAV pairs over a ground plane."""
 
 import numpy as np
 import torch
@@ -193,3 +193,47 @@ def deep_volume_scene(n=2000, outlier_fraction=0.3, noise=0.5, seed=0, size=(400
     d1[n_true:] = rng.uniform(10.0, 40.0, n - n_true)
     t_ = lambda arr: torch.as_tensor(arr, dtype=torch.float32)
     return {"kpts0": t_(k0), "kpts1": t_(k1), "depth0": t_(d0), "depth1": t_(d1), "truth": torch.as_tensor(np.arange(n) < n_true)}
+
+
+def aerial_pair(seed=0, n=600, size=(1600, 1200), outliers=0.4, noise=1.0):
+    """A calibrated UAV pair over a ground plane with box buildings (nadir to 25 degrees of tilt,
+    a baseline of 15-35 % of the altitude): ``kpts0, kpts1 (M, 2)`` float64 (pixel centres),
+    ``truth (M,)`` and the intrinsics ``K (3, 3)`` of both cameras; uniform outliers in image 1.
+    The ground plane holds most matches, so a fundamental matrix fitted on them is nearly
+    degenerate, as over real surveys."""
+    rng = np.random.default_rng(seed)
+    W, H = size
+    f = rng.uniform(1.0, 1.4) * W
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    altitude = rng.uniform(80, 150)
+    X = np.stack([rng.uniform(-100, 100, 6 * n), rng.uniform(-75, 75, 6 * n), np.zeros(6 * n)], 1)
+    for _ in range(rng.integers(3, 9)):  # buildings: their roofs
+        cx, cy = rng.uniform(-70, 70, 2)
+        w, d = rng.uniform(8, 30, 2)
+        X[(abs(X[:, 0] - cx) < w / 2) & (abs(X[:, 1] - cy) < d / 2), 2] = rng.uniform(5, 35)
+    tilt = np.deg2rad(rng.uniform(0, 25))
+
+    def rot(axis, a):
+        i, j = [(1, 2), (0, 2), (0, 1)][axis]
+        R = np.eye(3)
+        R[i, i] = R[j, j] = np.cos(a)
+        R[i, j], R[j, i] = -np.sin(a), np.sin(a)
+        return R
+
+    def view(centre, yaw):
+        R = rot(0, np.pi) @ rot(0, tilt) @ rot(2, yaw)  # looking down
+        Xc = (X - centre) @ R.T
+        uvw = Xc @ K.T
+        return uvw[:, :2] / uvw[:, 2:], Xc[:, 2]
+
+    baseline, heading = rng.uniform(0.15, 0.35) * altitude, rng.uniform(0, 2 * np.pi)
+    u0, z0 = view(np.array([0.0, 0.0, altitude]), 0.0)
+    u1, z1 = view(np.array([baseline * np.cos(heading), baseline * np.sin(heading), altitude]), np.deg2rad(rng.uniform(-15, 15)))
+    inside = lambda u: (u[:, 0] >= 0) & (u[:, 0] < W) & (u[:, 1] >= 0) & (u[:, 1] < H)
+    seen = rng.permutation(np.flatnonzero((z0 > 1) & (z1 > 1) & inside(u0) & inside(u1)))[:n]
+    m = len(seen)
+    true_count = round(m * (1 - outliers))
+    kpts0 = u0[seen] + rng.normal(0, noise, (m, 2))
+    kpts1 = u1[seen] + rng.normal(0, noise, (m, 2))
+    kpts1[true_count:] = rng.uniform([0, 0], [W, H], (m - true_count, 2))
+    return kpts0, kpts1, np.arange(m) < true_count, K

@@ -158,3 +158,67 @@ def test_the_cli_and_the_options_pass_calibrated_search():
     assert VerifyOptions.parse({"calibrated_search": False}, "t").verify_kwargs()["calibrated_search"] is False
     with pytest.raises(SfmInputError, match="calibrated_search must be a bool"):
         VerifyOptions.parse({"calibrated_search": 1}, "t")
+
+
+@pytest.mark.parametrize("seed", [1, 3, 6])
+def test_calibrated_search_reads_its_inliers_at_the_pairs_noise_adaptive_gate(seed):
+    """A UAV pair over a ground plane at 1.2 px of keypoint noise: the filter's F is nearly
+    degenerate, E fitted on its inliers explains fewer than 95 % of them, and the search runs.
+    Its inliers are read at the pair's noise-adaptive gate; at the filter's fixed 2 px gate (as
+    before session 32) the search kept 84-89 % of the true matches of these pairs."""
+    from scenes import aerial_pair
+
+    k0, k1, truth, K_ = aerial_pair(seed, noise=1.2)
+    n = len(k0)
+    pair = PairInput(k0, k1, np.c_[np.arange(n), np.arange(n)], K0=K_, K1=K_)
+    r = verify_pairs([pair])[0]
+    assert (r.inlier_mask & truth).sum() >= 0.99 * truth.sum()
+    assert (r.inlier_mask & truth).sum() >= 0.98 * r.inlier_mask.sum()
+
+
+def test_a_plane_pairs_search_adds_the_matches_off_the_plane_and_drops_none():
+    """Rule 4 on a plane-dominated pair without depth: the kept matches are the plane's (as a
+    degenerate F leaves them, its homography explaining all of them); the five-point search finds
+    the rigid motion, whose inliers off the plane join the kept ones; none of the kept is dropped,
+    and the false matches stay out."""
+    from scenes import aerial_pair
+
+    import depthguided_torch.sfm.verify as V
+    from depthguided_torch.core.geometry import transfer_error_sq
+    from depthguided_torch.core.robust import fit_homographies
+
+    k0, k1, truth, K_ = aerial_pair(3, noise=0.5)
+    x0, x1 = (torch.from_numpy(k)[None] for k in (k0, k1))
+    n = len(k0)
+    mask = torch.ones(1, n, dtype=torch.bool)
+    Kt = torch.from_numpy(K_)[None]
+    H = fit_homographies(x0, x1, mask, method="ransac", threshold=3.0, seed=0).H.double()
+    on_plane = (transfer_error_sq(H, x0, x1) <= 1.0)[0] & torch.from_numpy(truth)
+    off_plane = torch.from_numpy(truth) & ~on_plane
+    assert off_plane.sum() >= 20 and on_plane.sum() >= 2 * off_plane.sum()
+    kept = on_plane[None].clone()
+    n_f = kept.sum(-1)
+    E0, _ = ES.fit_essential(x0, x1, Kt, Kt, kept, 9.0)
+    out_kept, _, _, f_in, n_e = V._calibrated_search(
+        x0, x1, mask, Kt, Kt, torch.tensor([0]), kept, E0, torch.zeros(1, 3, 3, dtype=torch.float64), torch.tensor([True]), kept.clone(),
+        n_f.clone(), n_f.clone(), 0.95, 0.8, {"seed": 0}, False)
+    out_kept = out_kept[0]
+    assert bool(out_kept[on_plane].all())  # none dropped
+    assert out_kept[off_plane].sum() >= 0.97 * off_plane.sum()  # the matches off the plane join
+    assert (out_kept & ~torch.from_numpy(truth)).sum() <= 0.01 * out_kept.sum()
+    assert int(n_e[0]) == int(f_in[0].sum()) == int(out_kept.sum())
+
+
+@pytest.mark.slow
+def test_the_uav_verification_benchmark_runs_and_writes_its_table(tmp_path):
+    import json
+
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("bench_verify_aerial.py", "bench_verify_aerial")
+    out = tmp_path / "a.json"
+    assert bench.main(["--pairs", "2", "--matches", "400", "--noise", "1.0", "--out", str(out)]) == 0
+    (level,) = json.loads(out.read_text())["levels"]
+    assert level["pairs"] == 2 and set(level["rows"]) == {"pycolmap.verify_matches", "epipolar_local 2D", "epipolar_local 2D, COLMAP's rules only"}
+    for row in level["rows"].values():
+        assert 0.5 < row["recall"] <= 1 and 0.5 < row["precision"] <= 1 and row["verify_s"] > 0

@@ -379,11 +379,13 @@ def test_a_plane_dominated_pair_keeps_its_matches_off_the_plane():
     K0, K1, _, _ = pair_pose(pair)
     n = len(pair.kpts0)
     inputs = [PairInput(pair.kpts0, pair.kpts1, np.c_[np.arange(n), np.arange(n)], K0=K0, K1=K1)]
-    planar = verify_pairs(inputs, device="cpu", seed=0, filter_conf={"planar_ratio": None})[0]
+    # COLMAP's rules alone (no calibrated search, whose plane rule would add the matches off the
+    # plane that the rigid motion explains: 2 of them here)
+    planar = verify_pairs(inputs, device="cpu", seed=0, filter_conf={"planar_ratio": None}, calibrated_search=False)[0]
     kept = verify_pairs(inputs, device="cpu", seed=0)[0]
     assert planar.num_inliers == planar.stats["n_H"]  # the plane's matches only
     assert kept.num_inliers >= kept.stats["n_H"] + 10
-    assert (kept.inlier_mask & ~pair.truth).sum() <= 2
+    assert (kept.inlier_mask & ~pair.truth).sum() <= 3  # 2 before the plane rule of the calibrated search (session 32), which adds 1
     assert kept_pose_error(pair, kept.inlier_mask)["error"] < 2.0
     assert kept.config == planar.config == "PLANAR_OR_PANORAMIC"
 

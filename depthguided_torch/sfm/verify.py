@@ -80,24 +80,39 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
    ``K1^-T E K0^-1``, in pixels). The pair is
    ``CALIBRATED`` when ``n_E >= min_E_F_inlier_ratio * n_F`` (COLMAP: 0.95) and ``n_E >=
    min_num_inliers``, else ``UNCALIBRATED`` (E is then not reported);
-4. calibrated search (``calibrated_search=True``, the default; COLMAP has no such step): where a
-   calibrated pair's E explains fewer than ``min_E_F_inlier_ratio`` of F's inliers, the kept
-   matches are not one rigid motion with the cameras' intrinsics. On repetitive scenes the filter's
-   F, with two degrees of freedom more than E, can take in a shifted facade's false matches
-   together with most true ones (the rendered hard scenes: precision 0.69 on one such pair, its
-   E explaining 73 of F's 102 inliers). Then E is searched among all the pair's matches
-   (:func:`~.essential.search_essentials`: five-point RANSAC, batched over those pairs, at the
-   filter's epipolar gate, ``f_threshold``: 1.5 px with depth, 2 px without at the default 3 px);
-   where its model explains more of the pair's matches there than the kept matches' E explains
-   of the kept matches, its inliers become the kept matches, E that model, F ``K1^-T E K0^-1``,
-   and ``n_F = n_E`` their count. Pairs whose kept matches E explains (every pair of pycolmap's
+4. calibrated search (``calibrated_search=True``, the default; COLMAP has no such step), on
+   calibrated pairs where the kept matches may not be the one rigid motion they should be. E is
+   searched among all the pair's matches (:func:`~.essential.search_essentials`: five-point
+   RANSAC, batched over those pairs, at the filter's epipolar gate, ``f_threshold``: 1.5 px with
+   depth, 2 px without at the default 3 px) and its inliers are read at the pair's
+   noise-adaptive gate (:func:`~depthguided_torch.core.noise.noise_adaptive_gate` on its Sampson
+   distances: at 1.2 px of keypoint noise the fixed 2 px gate kept 84-89 % of a UAV pair's true
+   matches, ``tests/test_sfm_essential.py``). Two cases:
+
+   - *a rival motion*: E explains fewer than ``min_E_F_inlier_ratio`` of F's inliers. On
+     repetitive scenes the filter's F, with two degrees of freedom more than E, can take in a
+     shifted facade's false matches together with most true ones (the rendered hard scenes:
+     precision 0.69 on one such pair, its E explaining 73 of F's 102 inliers). Where the searched
+     model explains more of the pair's matches than the kept matches' E explains of the kept
+     matches (at the same gate), its inliers become the kept matches. Where a wrong rigid motion
+     has more support than the true one among the kept matches (repetition), the search keeps the
+     wrong one and the true matches the filter kept with it are lost (docs/sfm.md, docs/results.md:
+     on four sets of rendered hard scenes pose AUC@10 up on seven of eight runs in 2D and with
+     exact depth, recall down by up to 7 points on the two sets drawn for the check);
+   - *a plane* (without depth): the homography explains more than ``max_H_inlier_ratio`` of F's
+     inliers. A fundamental matrix fitted where most matches lie on one plane is degenerate (a
+     family of models explains the plane), and the search can stop at one that misses the matches
+     off the plane; the five-point E is not degenerate there. Where the searched model explains at
+     least ``min_E_F_inlier_ratio`` of the kept matches (the same motion) and others besides,
+     those join the kept matches (none is dropped). With depth the filter completes F from the
+     plane itself (DEGENSAC's plane and parallax, :mod:`~depthguided_torch.core.parallax`).
+     Measured (session 32, docs/results.md): the throughput benchmark's 20 stereo pairs as a
+     calibrated database, recall 0.9851 -> 0.9985 (COLMAP 0.9996).
+
+   E becomes the searched model, F ``K1^-T E K0^-1``, and ``n_F = n_E`` the kept matches' count.
+   Pairs whose kept matches E explains and that no plane dominates (every pair of pycolmap's
    generated scenes at 0.3-1.2 px, with and without depth) never run it: their results are bit
-   for bit those of COLMAP's rules alone. Where a wrong rigid motion has more support than the
-   true one among the kept matches (repetition), the search keeps the wrong one and the true
-   matches the filter kept with it are lost. Measured in ``benchmarks/bench_verify_scenes.py``
-   (docs/sfm.md, docs/results.md: on four sets of rendered hard scenes pose AUC@10 up on seven
-   of eight runs in 2D and with exact depth, recall down by up to 7 points on the two sets drawn
-   for the check);
+   for bit those of COLMAP's rules alone;
 5. ``PLANAR_OR_PANORAMIC`` when ``n_H / max(n_F, n_E) > max_H_inlier_ratio`` (COLMAP: 0.8), as
    COLMAP does without a relative pose;
 6. the inlier matches are the filter's kept matches in every non-degenerate case but those of
@@ -454,8 +469,8 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, calibrated_searc
         n_e[ci] = e_in.sum(-1)
         E[ci] = Ec
         if calibrated_search:
-            kept, E, F, f_in, n_e = _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, min_ef, conf,
-                                                       bool(depth))
+            kept, E, F, f_in, n_e = _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_h, min_ef, max_h,
+                                                       conf, bool(depth))
             n_f, n_h = f_in.sum(-1), _homography_inliers(H, h_ok, x0, x1, kept, thr2).sum(-1)
 
     # one host transfer for the whole batch
@@ -487,33 +502,50 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, calibrated_searc
     return results
 
 
-def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, min_ef, conf, with_depth):
+def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_h, min_ef, max_h, conf, with_depth):
     """Rule 4 of the module doc on the calibrated pairs ``ci`` (intrinsics ``K0``, ``K1`` of
-    those pairs): where E explains fewer than ``min_ef`` of F's inliers among the kept matches,
-    :func:`~.essential.search_essentials` among all the pair's matches at the filter's epipolar
-    gate; where its model explains more matches there than the kept matches' E explains of the
-    kept matches, its inliers
-    become the kept matches, E that model, F ``K1^-T E K0^-1`` and F's and E's inliers those
-    matches. Returns the updated ``kept, E, F, f_in, n_e``."""
+    those pairs). :func:`~.essential.search_essentials` runs among all the pair's matches where E
+    explains fewer than ``min_ef`` of F's inliers among the kept matches (a rival motion's), and
+    in 2D where the homography explains more than ``max_h`` of F's inliers (a plane, on which F
+    is degenerate). Its model's inliers are read at the pair's noise-adaptive gate
+    (:func:`~depthguided_torch.core.noise.noise_adaptive_gate` on their Sampson distances,
+    floored at the filter's epipolar gate). Rival pairs: where it explains more matches than the
+    kept matches' E explains of the kept matches (at the same gate), its inliers become the kept
+    matches. Plane pairs: where it explains at least ``min_ef`` of the kept matches (the same
+    motion) and others besides, those join them. Either way E becomes that model, F
+    ``K1^-T E K0^-1``, and F's and E's inliers the kept matches. Returns the updated ``kept, E,
+    F, f_in, n_e``."""
     from ..core.epipolar import sampson_distance_sq
+    from ..core.noise import noise_adaptive_gate
     from ..core.sampling import resolve_seed
 
     n_f = f_in.sum(-1)
-    suspect = f_ok[ci] & (n_e[ci] < min_ef * n_f[ci])
-    local = torch.nonzero(suspect).flatten()  # one host read
+    rival = f_ok[ci] & (n_e[ci] < min_ef * n_f[ci])
+    planar = f_ok[ci] & (n_h[ci] > max_h * n_f[ci]) & ~rival & (not with_depth)  # with depth the filter completes F from the plane
+    local = torch.nonzero(rival | planar).flatten()  # one host read
     if not local.numel():
         return kept, E, F, f_in, n_e
-    at = ci[local]
+    at, planar = ci[local], planar[local]
     Ka, Kb = K0[local], K1[local]
-    gate = epipolar_threshold({**default_conf, **conf}, with_depth)  # the filter's gate
-    found, inl, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=resolve_seed(conf["seed"]))
+    full = {**default_conf, **conf}
+    gate = epipolar_threshold(full, with_depth)  # the filter's gate before noise widens it
+    sigmas = full["noise_sigmas"] if full["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
+    found, _, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=resolve_seed(full["seed"]))
     to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
-    own = ((sampson_distance_sq(to_F(E[at]), x0[at], x1[at]) <= gate * gate) & kept[at]).sum(-1)
+    err2 = sampson_distance_sq(to_F(found), x0[at], x1[at])
+    real = mask[at] & ok[:, None]
+    noisy_gate, _ = noise_adaptive_gate(err2, real, gate, full["threshold"], sigmas)  # (m, 1) px
+    inl = (err2 <= noisy_gate.square()) & real
+    kept_at = kept[at]
+    own = ((sampson_distance_sq(to_F(E[at]), x0[at], x1[at]) <= noisy_gate.square()) & kept_at).sum(-1)
     wins = ok & (inl.sum(-1) > own)
+    extends = ok & ((inl & kept_at).sum(-1) >= min_ef * kept_at.sum(-1)) & (inl & ~kept_at).any(-1)
+    wins = torch.where(planar, extends, wins)
+    inl = torch.where(planar[:, None], inl | kept_at, inl)
     F_new = to_F(found)
     F_new = F_new / F_new.flatten(1).abs().amax(-1).clamp_min(1e-300)[:, None, None]
     kept, E, F, f_in, n_e = kept.clone(), E.clone(), F.clone(), f_in.clone(), n_e.clone()
-    kept[at] = torch.where(wins[:, None], inl, kept[at])
+    kept[at] = torch.where(wins[:, None], inl, kept_at)
     f_in[at] = torch.where(wins[:, None], inl, f_in[at])
     E[at] = torch.where(wins[:, None, None], found, E[at])
     F[at] = torch.where(wins[:, None, None], F_new.to(F.dtype), F[at])

@@ -19,7 +19,7 @@ from .robust import HomographyFit, fit_homographies
 if TYPE_CHECKING:
     from .epipolar import FundamentalFit
 
-__all__ = ["epipolar_threshold", "run_epipolar_local"]
+__all__ = ["epipolar_threshold", "gate_noise_sigmas", "run_epipolar_local"]
 
 
 #: a seeded global model replaces the one fitted on all matches when it has this many times more inliers
@@ -200,6 +200,13 @@ def epipolar_threshold(conf: dict, with_depth: bool) -> float:
     if conf["f_threshold"] is not None:
         return conf["f_threshold"]
     return (0.5 if with_depth else 2.0 / 3.0) * conf["threshold"]
+
+
+def gate_noise_sigmas(conf: dict, with_depth: bool) -> float:
+    """How many times a pair's keypoint noise the epipolar gate widens to: ``noise_sigmas``, or by
+    default 4 with depth and 3 without (the gate alone decides more there). ``conf``: a complete
+    filter configuration."""
+    return conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
 
 
 def _local_check(conf, kpts0, kpts1, mask, d0, d1, candidates, consensus_nn, tol, with_depth, B, reciprocal=None):
@@ -643,7 +650,7 @@ def run_epipolar_local(conf, kpts0, kpts1, mask, d0, d1, v0, v1, paper: FilterRe
     # depth the local model is a plain affine map and needs more room
     f_thr = epipolar_threshold(conf, with_depth)
     tol = conf["local_tolerance"] if conf["local_tolerance"] is not None else (4.0 / 3.0 if with_depth else 8.0 / 3.0) * thr
-    sigmas = conf["noise_sigmas"] if conf["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
+    sigmas = gate_noise_sigmas(conf, with_depth)
 
     # 1. seeds, and the global models fitted on all matches and on the seeds
     models = _global_models(conf, kpts0, kpts1, mask, d0, v0, f_thr, thr, sigmas)

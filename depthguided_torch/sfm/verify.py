@@ -132,7 +132,7 @@ import numpy as np
 import torch
 
 from ..core.check import describe
-from ..core.epipolar_local import epipolar_threshold
+from ..core.epipolar_local import epipolar_threshold, gate_noise_sigmas
 from ..core.filter import STRATEGIES, default_conf, depth_guided_filter
 from .errors import BadMatchesError, SfmInputError
 from .essential import fit_essential, search_essentials
@@ -529,7 +529,7 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_
     Ka, Kb = K0[local], K1[local]
     full = {**default_conf, **conf}
     gate = epipolar_threshold(full, with_depth)  # the filter's gate before noise widens it
-    sigmas = full["noise_sigmas"] if full["noise_sigmas"] is not None else (4.0 if with_depth else 3.0)
+    sigmas = gate_noise_sigmas(full, with_depth)
     found, _, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=resolve_seed(full["seed"]))
     to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
     err2 = sampson_distance_sq(to_F(found), x0[at], x1[at])

@@ -532,7 +532,8 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_
     sigmas = gate_noise_sigmas(full, with_depth)
     found, _, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=resolve_seed(full["seed"]))
     to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
-    err2 = sampson_distance_sq(to_F(found), x0[at], x1[at])
+    F_found = to_F(found)
+    err2 = sampson_distance_sq(F_found, x0[at], x1[at])
     real = mask[at] & ok[:, None]
     noisy_gate, _ = noise_adaptive_gate(err2, real, gate, full["threshold"], sigmas)  # (m, 1) px
     inl = (err2 <= noisy_gate.square()) & real
@@ -542,8 +543,7 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_
     extends = ok & ((inl & kept_at).sum(-1) >= min_ef * kept_at.sum(-1)) & (inl & ~kept_at).any(-1)
     wins = torch.where(planar, extends, wins)
     inl = torch.where(planar[:, None], inl | kept_at, inl)
-    F_new = to_F(found)
-    F_new = F_new / F_new.flatten(1).abs().amax(-1).clamp_min(1e-300)[:, None, None]
+    F_new = F_found / F_found.flatten(1).abs().amax(-1).clamp_min(1e-300)[:, None, None]
     kept, E, F, f_in, n_e = kept.clone(), E.clone(), F.clone(), f_in.clone(), n_e.clone()
     kept[at] = torch.where(wins[:, None], inl, kept_at)
     f_in[at] = torch.where(wins[:, None], inl, f_in[at])

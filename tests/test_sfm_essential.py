@@ -106,9 +106,11 @@ def test_calibrated_verification_drops_the_false_matches_a_fundamental_matrix_to
     """A rendered pair of repetitive facades (hard scene 1008, no depth): the filter's F takes in
     a shifted facade's false matches with most true ones (precision about 0.7: no rigid motion
     with the camera's intrinsics explains them, E fitted on them explains 73 of F's 102). With
-    ``calibrated_search`` (the default) verification searches E among all the pair's matches and
-    keeps its inliers: every true match and no false one, CALIBRATED; COLMAP's rules alone keep
-    the filter's matches, UNCALIBRATED."""
+    ``calibrated_search`` (the default) verification seeks E among all the pair's matches and
+    keeps its inliers: every true match and at most two false ones (near the true motion's
+    epipolar lines: since session 33 the facade plane's motion, refined, wins over the five-point
+    search's model there, 99 matches against 97, pose error 0.16 against 1.02 degrees),
+    CALIBRATED; COLMAP's rules alone keep the filter's matches, UNCALIBRATED."""
     from depthguided_torch.evaluation.datasets import load_dataset
     from depthguided_torch.evaluation.pose import pair_pose
 
@@ -123,13 +125,13 @@ def test_calibrated_verification_drops_the_false_matches_a_fundamental_matrix_to
     assert plain.config == "UNCALIBRATED" and plain.stats["n_E"] < 0.95 * plain.stats["n_F"]
     assert precision(plain) < 0.8
     assert searched.config == "CALIBRATED" and searched.E is not None
-    assert precision(searched) >= 0.98 and recall(searched) >= 0.98
+    assert (searched.inlier_mask & ~truth).sum() <= 2 and recall(searched) >= 0.98
     assert searched.stats["n_E"] == searched.stats["n_F"] == searched.num_inliers
 
 
 def test_calibrated_search_leaves_consistent_pairs_alone(monkeypatch):
-    """Where E explains the kept matches (the general pair of a volume), the search never runs
-    and the results are those of COLMAP's rules alone."""
+    """Where E explains the kept matches (the general pair of a volume), neither the search nor
+    the plane's motions run and the results are those of COLMAP's rules alone."""
     import depthguided_torch.sfm.verify as V
 
     pair, _, _, _ = _pair(8, outliers=0.4)
@@ -140,6 +142,7 @@ def test_calibrated_search_leaves_consistent_pairs_alone(monkeypatch):
         raise AssertionError("searched a consistent pair")
 
     monkeypatch.setattr(V, "search_essentials", never)
+    monkeypatch.setattr(V, "plane_motion_essentials", never)
     searched = verify_pairs([pair])[0]
     assert plain.config == searched.config == "CALIBRATED"
     assert np.array_equal(plain.inlier_mask, searched.inlier_mask) and np.allclose(plain.E, searched.E)
@@ -163,9 +166,10 @@ def test_the_cli_and_the_options_pass_calibrated_search():
 @pytest.mark.parametrize("seed", [1, 3, 6])
 def test_calibrated_search_reads_its_inliers_at_the_pairs_noise_adaptive_gate(seed):
     """A UAV pair over a ground plane at 1.2 px of keypoint noise: the filter's F is nearly
-    degenerate, E fitted on its inliers explains fewer than 95 % of them, and the search runs.
-    Its inliers are read at the pair's noise-adaptive gate; at the filter's fixed 2 px gate (as
-    before session 32) the search kept 84-89 % of the true matches of these pairs."""
+    degenerate, E fitted on its inliers explains fewer than 95 % of them, and rule 4 runs (since
+    session 33 on the plane's two motions). Its model's inliers are read at the pair's
+    noise-adaptive gate; at the filter's fixed 2 px gate (as before session 32) the search kept
+    84-89 % of the true matches of these pairs."""
     from scenes import aerial_pair
 
     k0, k1, truth, K_ = aerial_pair(seed, noise=1.2)
@@ -176,11 +180,11 @@ def test_calibrated_search_reads_its_inliers_at_the_pairs_noise_adaptive_gate(se
     assert (r.inlier_mask & truth).sum() >= 0.98 * r.inlier_mask.sum()
 
 
-def test_a_plane_pairs_search_adds_the_matches_off_the_plane_and_drops_none():
+def test_a_plane_pairs_search_adds_the_matches_off_the_plane_and_drops_none(monkeypatch):
     """Rule 4 on a plane-dominated pair without depth: the kept matches are the plane's (as a
-    degenerate F leaves them, its homography explaining all of them); the five-point search finds
-    the rigid motion, whose inliers off the plane join the kept ones; none of the kept is dropped,
-    and the false matches stay out."""
+    degenerate F leaves them, its homography explaining all of them); of the plane's two motions
+    the matches off the plane pick the rigid motion, without a five-point search, and its inliers
+    off the plane join the kept ones; none of the kept is dropped, and the false matches stay out."""
     from scenes import aerial_pair
 
     import depthguided_torch.sfm.verify as V
@@ -199,9 +203,10 @@ def test_a_plane_pairs_search_adds_the_matches_off_the_plane_and_drops_none():
     kept = on_plane[None].clone()
     n_f = kept.sum(-1)
     E0, _ = ES.fit_essential(x0, x1, Kt, Kt, kept, 9.0)
+    monkeypatch.setattr(V, "search_essentials", lambda *a, **k: pytest.fail("a plane pair needs no five-point search"))
     out_kept, _, _, f_in, n_e = V._calibrated_search(
-        x0, x1, mask, Kt, Kt, torch.tensor([0]), kept, E0, torch.zeros(1, 3, 3, dtype=torch.float64), torch.tensor([True]), kept.clone(),
-        n_f.clone(), n_f.clone(), 0.95, 0.8, {"seed": 0}, False)
+        x0, x1, mask, Kt, Kt, torch.tensor([0]), kept, E0, torch.zeros(1, 3, 3, dtype=torch.float64), H, torch.tensor([True]),
+        kept.clone(), n_f.clone(), n_f.clone(), 0.95, 0.8, {"seed": 0}, False)
     out_kept = out_kept[0]
     assert bool(out_kept[on_plane].all())  # none dropped
     assert out_kept[off_plane].sum() >= 0.97 * off_plane.sum()  # the matches off the plane join
@@ -222,3 +227,68 @@ def test_the_uav_verification_benchmark_runs_and_writes_its_table(tmp_path):
     assert level["pairs"] == 2 and set(level["rows"]) == {"pycolmap.verify_matches", "epipolar_local 2D", "epipolar_local 2D, COLMAP's rules only"}
     for row in level["rows"].values():
         assert 0.5 < row["recall"] <= 1 and 0.5 < row["precision"] <= 1 and row["verify_s"] > 0
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def test_a_planes_homography_holds_its_two_motions_one_of_them_the_cameras():
+    """:func:`plane_essentials`: for a homography ``K (R + t n^T) K^-1`` (any scale and sign) one of
+    the two essential matrices is ``[t]x R`` (up to scale and sign) and both explain every point of
+    the plane exactly (the twofold ambiguity that only matches off the plane resolve); a pure
+    rotation has none."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    Kn = np.array([[1200.0, 0, 800], [0, 1200, 600], [0, 0, 1]])
+    Hs, truths, planes = [], [], []
+    for _ in range(6):
+        R = Rotation.from_rotvec(rng.normal(0, 0.25, 3)).as_matrix()
+        t, n = rng.normal(size=3), rng.normal(size=3)
+        n = n / np.linalg.norm(n) / rng.uniform(3, 30)  # the plane n^T X = 1 in camera 0's frame
+        Hs.append(rng.choice([-1, 1]) * rng.uniform(0.1, 10) * Kn @ (R + np.outer(t, n)) @ np.linalg.inv(Kn))
+        E = _skew(t) @ R
+        truths.append(E / np.linalg.norm(E))
+        planes.append((R, t, n))
+    Hs.append(Kn @ Rotation.from_rotvec([0.1, -0.2, 0.05]).as_matrix() @ np.linalg.inv(Kn))  # no translation
+    Kt = torch.from_numpy(np.stack([Kn] * len(Hs)))
+    E, ok = ES.plane_essentials(torch.from_numpy(np.stack(Hs)), Kt, Kt)
+    assert E.shape == (7, 2, 3, 3) and ok.shape == (7, 2)
+    assert ok[:6].all() and not ok[6].any() and (E[6] == 0).all()
+    for i, (Et, (R, t, n)) in enumerate(zip(truths, planes)):
+        err = [min(np.abs(E[i, j].numpy() - Et).max(), np.abs(E[i, j].numpy() + Et).max()) for j in range(2)]
+        assert min(err) < 1e-9, err
+        # points on the plane: X = depth * ray with n^T X = 1
+        rays = np.c_[rng.uniform(-0.5, 0.5, (20, 2)), np.ones(20)]
+        X0 = rays / (rays @ n)[:, None]
+        X1 = X0 @ R.T + t
+        x0, x1 = X0 / X0[:, 2:], X1 / X1[:, 2:]
+        for j in range(2):
+            assert np.abs(np.einsum("ki,ij,kj->k", x1, E[i, j].numpy(), x0)).max() < 1e-9
+
+
+def test_the_matches_off_the_plane_pick_the_plane_motion_that_is_the_cameras():
+    """:func:`plane_motion_essentials` on UAV pairs over a ground plane, its prior the plane's
+    *other* motion (what a fit on the plane's matches can land on): the winner explains the true
+    matches off the plane too, and keeps the false ones out."""
+    from scenes import aerial_pair
+
+    from depthguided_torch.core.robust import fit_homographies
+
+    for seed in (1, 5, 7, 13):  # the plane's other motion misses 5-29 % of their true matches
+        k0, k1, truth, K_ = aerial_pair(seed, noise=0.5)
+        x0, x1 = (torch.from_numpy(k)[None] for k in (k0, k1))
+        mask = torch.ones(1, len(k0), dtype=torch.bool)
+        Kt = torch.from_numpy(K_)[None]
+        H = fit_homographies(x0, x1, mask, method="ransac", threshold=3.0, seed=0).H.double()
+        twins, _ = ES.plane_essentials(H, Kt, Kt)
+        truth_t = torch.from_numpy(truth)[None]
+        count = lambda E_, x0=x0, x1=x1, Kt=Kt, truth_t=truth_t: int(
+            ((sampson_distance_sq(ES.pixel_fundamental(E_, Kt, Kt), x0, x1) <= 4.0) & truth_t).sum())
+        wrong = min((twins[:, 0], twins[:, 1]), key=count)
+        assert count(wrong) < 0.95 * truth.sum()  # the other motion misses the matches off the plane
+        _, inl, ok = ES.plane_motion_essentials(x0, x1, mask, Kt, Kt, H, wrong, threshold=2.0)
+        assert bool(ok[0])
+        assert int((inl & truth_t).sum()) >= 0.99 * truth.sum()
+        assert int((inl & ~truth_t).sum()) <= 0.01 * int(inl.sum())

@@ -26,7 +26,7 @@ import torch
 
 from ..core.geometry import cross_matrix
 
-__all__ = ["fit_essential", "search_essentials"]
+__all__ = ["fit_essential", "pixel_fundamental", "plane_essentials", "plane_motion_essentials", "search_essentials"]
 
 
 def _project_essential(E: torch.Tensor) -> torch.Tensor:
@@ -112,8 +112,8 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
     e1 = torch.tensor([1.0, 0, 0], dtype=E.dtype, device=E.device)
     e2 = torch.tensor([0, 1.0, 0], dtype=E.dtype, device=E.device)
 
-    def perturb(R, t, d):  # R (P, 3, 3), t (P, 3), steps d (P, C, 5) -> (P, C, 3, 3), (P, C, 3)
-        R2 = R[:, None] @ _rodrigues(d[..., :3])
+    def perturb(R, t, d, turns=None):  # R (P, 3, 3), t (P, 3), steps d (P, C, 5) -> (P, C, 3, 3), (P, C, 3)
+        R2 = R[:, None] @ (_rodrigues(d[..., :3]) if turns is None else turns)  # turns: _rodrigues(d[..., :3]) if known
         # the translation moves in its tangent plane (two directions orthogonal to t)
         a = torch.where(t[:, :1].abs() < 0.9, e1, e2)
         b1 = torch.linalg.cross(t, a)
@@ -126,11 +126,12 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
     lam = torch.full((P,), 1e-3, dtype=E.dtype, device=E.device)
     eps = 1e-7
     probes = (eps * torch.eye(5, dtype=E.dtype, device=E.device)).expand(P, 5, 5)
+    probe_turns = _rodrigues(probes[..., :3])  # the same every step
     r0 = cost_terms(R[:, None], t[:, None])[:, 0].clamp_min(0).sqrt()
     done = torch.zeros(P, dtype=torch.bool, device=E.device)
     for _ in range(iterations):
         cost = (r0 * r0).sum(-1)
-        J = ((cost_terms(*perturb(R, t, probes)).clamp_min(0).sqrt() - r0[:, None]) / eps).transpose(-1, -2)  # (P, K, 5)
+        J = ((cost_terms(*perturb(R, t, probes, probe_turns)).clamp_min(0).sqrt() - r0[:, None]) / eps).transpose(-1, -2)  # (P, K, 5)
         JtJ = J.transpose(-1, -2) @ J
         g = (J * r0[..., None]).sum(-2)
         A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
@@ -156,21 +157,23 @@ def _normalised(x: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return h[..., :2] / h[..., 2:]
 
 
-def fit_essential(x0, x1, K0, K1, inliers, thr2: float):
+def fit_essential(x0, x1, K0, K1, inliers, thr2: float, start=None, iterations: int = _LM_ITERS):
     """E of calibrated pairs ``(P, K, 2)`` (pixels; intrinsics ``(P, 3, 3)``) from the matches
     ``inliers (P, K)``: a weighted linear 8-point fit in camera coordinates projected onto the
-    essential manifold, then Levenberg-Marquardt on the manifold (Sampson distances in pixels);
-    returns E and those of ``inliers`` it explains (squared Sampson distance <= ``thr2``)."""
+    essential manifold (or ``start (P, 3, 3)``, an essential matrix near the answer), then
+    Levenberg-Marquardt on the manifold (Sampson distances in pixels); returns E and those of
+    ``inliers`` it explains (squared Sampson distance <= ``thr2``). ``iterations``: the
+    refinement's steps at most."""
     from ..core.epipolar import sampson_distance_sq
 
     w = inliers.to(x0.dtype)
-    E = _essential_ls(_normalised(x0, K0), _normalised(x1, K1), w)
+    E = _essential_ls(_normalised(x0, K0), _normalised(x1, K1), w) if start is None else start
     # the refinement reads only the inliers (the weights are 0 elsewhere): compacted, each pair's
     # first, trimmed to the most any pair has (one host read)
     width = max(int(inliers.sum(-1).max()), 1) if inliers.numel() else 1
     rows = torch.argsort((~inliers).to(torch.int8), dim=1, stable=True)[:, :width]
     take = lambda x: x.gather(1, rows[..., None].expand(-1, -1, x.shape[-1]))
-    E = _refine_essential(E, take(x0), take(x1), K0, K1, w.gather(1, rows))
+    E = _refine_essential(E, take(x0), take(x1), K0, K1, w.gather(1, rows), iterations=iterations)
     FE = torch.linalg.inv(K1).transpose(-1, -2) @ E @ torch.linalg.inv(K0)
     return E, (sampson_distance_sq(FE, x0, x1) <= thr2) & inliers
 
@@ -205,11 +208,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
     """
     from kornia.geometry.epipolar.essential import run_5point
 
-    from ..core.epipolar import (
-        sampson_distance_sq,
-        sampson_distance_sq_many,
-        sampson_features,
-    )
+    from ..core.epipolar import sampson_distance_sq_many, sampson_features
     from ..core.sampling import iteration_bound, sample_indices
 
     P, K = mask.shape
@@ -221,7 +220,6 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
     c0, c1 = take(x0), take(x1)
     rows = torch.arange(K, device=dev)[None] < n[:, None]
     y0, y1 = _normalised(c0, K0), _normalised(c1, K1)
-    to_pixels = lambda E, ids: torch.linalg.inv(K1[ids]).transpose(-1, -2)[:, None] @ E @ torch.linalg.inv(K0[ids])[:, None]
     best = torch.zeros(P, dtype=torch.long, device=dev)
     best_E = torch.zeros(P, 3, 3, dtype=dtype, device=dev)
     # hypotheses are ranked on camera coordinates in float32, the threshold divided by the pair's
@@ -261,18 +259,122 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
         size = min(2 * size, _MAX_ROUND)
         bound = iteration_bound(best, n, confidence, max_iters, sample_size=5).tolist()  # one host read a round
         live = [p for p in live if done < bound[p]]
-    success = best >= 5
-    everyone = torch.arange(P, device=dev)
-    d2 = sampson_distance_sq(to_pixels(best_E[:, None], everyone)[:, 0], x0, x1)
-    inl = (d2 <= thr2) & mask & success[:, None]
-    # local optimisation: the least-squares fit and refinement on the winner's inliers replaces it
-    # where it lowers the truncated squared Sampson error of all matches (the MSAC score: a
-    # minimal sample's model is tilted by the noise of its five matches)
-    E_lo, _ = fit_essential(x0, x1, K0, K1, inl, thr2)
-    F_lo = torch.linalg.inv(K1).transpose(-1, -2) @ E_lo @ torch.linalg.inv(K0)
-    d2_lo = sampson_distance_sq(F_lo, x0, x1)
-    msac = lambda d: torch.where(mask, d.nan_to_num(thr2).clamp_max(thr2), torch.zeros_like(d)).sum(-1)
+    return _locally_optimised(best_E, x0, x1, mask, K0, K1, thr2, best >= 5)
+
+
+def pixel_fundamental(E, K0, K1):
+    """``K1^-T E K0^-1``: the fundamental matrix in pixels of ``E (P, ..., 3, 3)`` (intrinsics ``(P, 3, 3)``)."""
+    shape = (-1,) + (1,) * (E.ndim - 3) + (3, 3)
+    return torch.linalg.inv(K1).transpose(-1, -2).reshape(shape) @ E @ torch.linalg.inv(K0).reshape(shape)
+
+
+def _locally_optimised(best_E, x0, x1, mask, K0, K1, thr2: float, success, from_winner: bool = False, fit_thr2=None,
+                       iterations: int = _LM_ITERS):
+    """The winner ``best_E (P, 3, 3)`` of a search and its inliers among the real rows (squared
+    Sampson distance in pixels <= ``thr2``), after its local optimisation: the least-squares fit
+    and refinement on its inliers (:func:`fit_essential`; from the winner itself with
+    ``from_winner``, else from the linear fit) replaces it where that lowers the truncated squared
+    Sampson error of all matches (the MSAC score: a minimal sample's model is tilted by the noise
+    of its five matches). ``fit_thr2``: the fit's matches and the MSAC truncation at this squared
+    distance instead (a wider step of a graduated local optimisation); ``iterations``: the
+    refinement's steps at most. Zero E and no inliers where not ``success``."""
+    from ..core.epipolar import sampson_distance_sq
+
+    wide = thr2 if fit_thr2 is None else fit_thr2
+    d2 = sampson_distance_sq(pixel_fundamental(best_E, K0, K1), x0, x1)
+    E_lo, _ = fit_essential(x0, x1, K0, K1, (d2 <= wide) & mask & success[:, None], thr2, start=best_E if from_winner else None,
+                            iterations=iterations)
+    d2_lo = sampson_distance_sq(pixel_fundamental(E_lo, K0, K1), x0, x1)
+    msac = lambda d: torch.where(mask, d.nan_to_num(wide).clamp_max(wide), torch.zeros_like(d)).sum(-1)
     lo = (msac(d2_lo) < msac(d2)) & torch.isfinite(E_lo).flatten(1).all(-1)
     E = torch.where(lo[:, None, None], E_lo, best_E / best_E.flatten(1).norm(dim=1).clamp_min(1e-300)[:, None, None])
-    inl = torch.where(lo[:, None], (d2_lo <= thr2) & mask & success[:, None], inl)
+    inl = (torch.where(lo[:, None], d2_lo, d2) <= thr2) & mask & success[:, None]
     return torch.where(success[:, None, None], E, torch.zeros_like(E)), inl, success
+
+
+def plane_essentials(H: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor):
+    """The essential matrices of the two rigid motions that carry a plane as the homography
+    ``H (P, 3, 3)`` does (pixels, ``x1 ~ H x0``; intrinsics ``(P, 3, 3)``): ``(E (P, 2, 3, 3), ok
+    (P, 2))``, unit norm, zero where not ``ok``.
+
+    The calibrated homography ``K1^-1 H K0``, scaled to a middle singular value of 1, is ``R + t
+    n^T`` (the plane ``n^T X = 1`` in camera 0's frame), and the decomposition of Ma, Soatto,
+    Kosecka and Sastry (*An Invitation to 3-D Vision*, 2004, section 5.3.3; the same four
+    solutions as Faugeras and Lustman's) gives two motions ``(R, t)`` with their normals, each
+    up to the sign of ``t`` and ``n``, which leaves its E unchanged; ``-H`` gives the same two.
+    Exactly one of them is the cameras' motion: the plane's matches cannot tell which, the
+    matches off the plane can. A pure rotation (all singular values equal: no translation) has
+    none (``ok`` False)."""
+    Hc = torch.linalg.inv(K1) @ H @ K0
+    Hc = Hc / torch.linalg.svdvals(Hc)[:, 1].clamp_min(1e-300)[:, None, None]
+    lam, V = torch.linalg.eigh(Hc.transpose(-1, -2) @ Hc)  # ascending: sigma_3^2 <= 1 <= sigma_1^2
+    v3, v2, v1 = V.unbind(-1)
+    low, high = lam[:, 0], lam[:, 2]
+    a = (1 - low).clamp_min(0).sqrt()[:, None]
+    b = (high - 1).clamp_min(0).sqrt()[:, None]
+    c = (high - low).clamp_min(1e-300).sqrt()[:, None]
+    Hv2 = (Hc @ v2[..., None])[..., 0]
+    out = []
+    for u in ((a * v1 + b * v3) / c, (a * v1 - b * v3) / c):
+        n = torch.linalg.cross(v2, u)
+        Hu = (Hc @ u[..., None])[..., 0]
+        R = torch.stack([Hv2, Hu, torch.linalg.cross(Hv2, Hu)], -1) @ torch.stack([v2, u, n], -1).transpose(-1, -2)
+        E = cross_matrix(((Hc - R) @ n[..., None])[..., 0]) @ R
+        out.append(E / E.flatten(1).norm(dim=1).clamp_min(1e-300)[:, None, None])
+    E = torch.stack(out, 1)
+    ok = torch.isfinite(E).flatten(2).all(-1) & (high - low > 1e-9)[:, None]
+    return torch.where(ok[..., None, None], E, torch.zeros_like(E)), ok
+
+
+#: local optimisations of :func:`plane_motion_essentials`' winner, each from the last on its
+#: inliers: the plane's motion is as good as its homography, and matches far off the plane enter
+#: the gate only as the refinement on the nearer ones improves it
+_PLANE_LO_SCHEDULE = (3.0, 2.0, 1.5, 1.0)
+#: refinement steps of the schedule's wider local optimisations at most
+_PLANE_LO_WIDE_ITERS = 5
+
+
+def plane_motion_essentials(x0, x1, mask, K0, K1, H, E_prior, *, threshold: float):
+    """E of calibrated pairs whose matches lie mostly on one plane, without a search: the two
+    motions of the plane's homography ``H (P, 3, 3)`` (:func:`plane_essentials`) and ``E_prior
+    (P, 3, 3)`` (e.g. the least-squares E of the kept matches) are the candidates, each locally
+    optimised (:func:`_locally_optimised` at ``_PLANE_LO_SCHEDULE`` times ``threshold``, from the
+    last); the one with the lowest MSAC cost (squared Sampson distances in pixels among the real
+    rows ``mask``, truncated at the schedule's widest step) wins. Returns ``(E, inliers within
+    threshold, success)`` as :func:`search_essentials` does (success: the winner explains five
+    matches).
+
+    On a plane a five-point search meets the same twofold ambiguity in every all-plane sample and
+    its stop is reached on the plane's support alone, so it can end at the wrong motion (on UAV
+    pairs over a ground plane with roofs off it: 5-8 % of the true matches 60 px off); here both
+    motions are refined and scored on all the matches, and those off the plane decide. They
+    decide only after the refinement: the plane's motion is as good as its homography, and where
+    the matches off the plane lie far from it, its error there can leave them out of the gate
+    (the right motion explaining no more matches than the wrong one) until the refinement on the
+    nearer ones brings them in."""
+    from ..core.epipolar import sampson_distance_sq
+
+    P, C = H.shape[0], 3
+    E_plane, ok = plane_essentials(H, K0, K1)
+    prior_ok = torch.isfinite(E_prior).flatten(1).all(-1) & (E_prior.flatten(1).abs().amax(-1) > 0)
+    prior = torch.where(prior_ok[:, None, None], E_prior, torch.zeros_like(E_prior))
+    cands = torch.cat([E_plane, (prior / prior.flatten(1).norm(dim=1).clamp_min(1e-300)[:, None, None])[:, None]], 1)
+    usable = torch.cat([ok, prior_ok[:, None]], 1).reshape(P * C)
+    rep = lambda t: t.repeat_interleave(C, 0)  # every candidate a problem of its own
+    xs0, xs1, ms, Ks0, Ks1 = rep(x0), rep(x1), rep(mask), rep(K0), rep(K1)
+    thr2 = float(threshold) ** 2
+    E, inl, ok = cands.reshape(P * C, 3, 3), None, usable
+    for factor in _PLANE_LO_SCHEDULE:  # the wider steps need not converge: a few refinement steps each
+        E, inl, ok = _locally_optimised(E, xs0, xs1, ms, Ks0, Ks1, thr2, ok, from_winner=True, fit_thr2=thr2 * factor**2,
+                                        iterations=_LM_ITERS if factor == 1.0 else _PLANE_LO_WIDE_ITERS)
+    # the winner: the lowest MSAC cost at the schedule's widest step (a count within the gate is
+    # a coin toss between two refined models of the right motion at keypoint noise near the gate;
+    # the one that also explains the matches further out is the better one)
+    wide = thr2 * _PLANE_LO_SCHEDULE[0] ** 2
+    d2 = sampson_distance_sq(pixel_fundamental(E, Ks0, Ks1), xs0, xs1)
+    cost = torch.where(ms, d2.nan_to_num(wide).clamp_max(wide), torch.zeros_like(d2)).sum(-1)
+    cost = torch.where(ok & (inl.sum(-1) >= 5), cost, float("inf")).view(P, C)
+    _, j = cost.min(1)  # ties: the first (the plane's motions before the prior)
+    pick = torch.arange(P, device=H.device) * C + j
+    success = torch.isfinite(cost.gather(1, j[:, None])[:, 0])
+    return (torch.where(success[:, None, None], E[pick], torch.zeros_like(E[pick])), inl[pick] & success[:, None], success)

@@ -109,6 +109,14 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
      Measured (session 32, docs/results.md): the throughput benchmark's 20 stereo pairs as a
      calibrated database, recall 0.9851 -> 0.9985 (COLMAP 0.9996).
 
+   In 2D the model is first sought among the two rigid motions that carry the pair's plane
+   (:func:`~.essential.plane_motion_essentials`: the homography decomposed, the kept matches' E
+   beside them, the matches off the plane deciding): every plane pair, and every rival pair where
+   that motion explains ``min_E_F_inlier_ratio`` of F's inliers, draws no five-point sample. On a
+   plane the kept matches' E and the five-point search can take the plane's other motion, which
+   leaves the matches off the plane out (session 33: UAV pairs' recall at 1.0 / 1.5 px 0.9871 /
+   0.9843 -> 0.9962 / 0.9959, COLMAP 0.9998 / 0.9920, at 1.16-1.32 instead of 1.8-2.4 times its time).
+
    E becomes the searched model, F ``K1^-T E K0^-1``, and ``n_F = n_E`` the kept matches' count.
    Pairs whose kept matches E explains and that no plane dominates (every pair of pycolmap's
    generated scenes at 0.3-1.2 px, with and without depth) never run it: their results are bit
@@ -135,7 +143,12 @@ from ..core.check import describe
 from ..core.epipolar_local import epipolar_threshold, gate_noise_sigmas
 from ..core.filter import STRATEGIES, default_conf, depth_guided_filter
 from .errors import BadMatchesError, SfmInputError
-from .essential import fit_essential, search_essentials
+from .essential import (
+    fit_essential,
+    pixel_fundamental,
+    plane_motion_essentials,
+    search_essentials,
+)
 
 __all__ = ["CONFIGS", "PairInput", "PairVerification", "resolve_device", "verify_pairs"]
 
@@ -469,7 +482,7 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, calibrated_searc
         n_e[ci] = e_in.sum(-1)
         E[ci] = Ec
         if calibrated_search:
-            kept, E, F, f_in, n_e = _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_h, min_ef, max_h,
+            kept, E, F, f_in, n_e = _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, H, f_ok, f_in, n_e, n_h, min_ef, max_h,
                                                        conf, bool(depth))
             n_f, n_h = f_in.sum(-1), _homography_inliers(H, h_ok, x0, x1, kept, thr2).sum(-1)
 
@@ -502,12 +515,12 @@ def _verify_group(group, dev, conf, threshold, min_num_inliers, calibrated_searc
     return results
 
 
-def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_h, min_ef, max_h, conf, with_depth):
+def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, H, f_ok, f_in, n_e, n_h, min_ef, max_h, conf, with_depth):
     """Rule 4 of the module doc on the calibrated pairs ``ci`` (intrinsics ``K0``, ``K1`` of
-    those pairs). :func:`~.essential.search_essentials` runs among all the pair's matches where E
-    explains fewer than ``min_ef`` of F's inliers among the kept matches (a rival motion's), and
-    in 2D where the homography explains more than ``max_h`` of F's inliers (a plane, on which F
-    is degenerate). Its model's inliers are read at the pair's noise-adaptive gate
+    those pairs): where E explains fewer than ``min_ef`` of F's inliers among the kept matches (a
+    rival motion's), and in 2D where the homography ``H`` explains more than ``max_h`` of F's
+    inliers (a plane, on which F is degenerate), a model is sought among all the pair's matches:
+    :func:`_sought_essentials`. Its inliers are read at the pair's noise-adaptive gate
     (:func:`~depthguided_torch.core.noise.noise_adaptive_gate` on their Sampson distances,
     floored at the filter's epipolar gate). Rival pairs: where it explains more matches than the
     kept matches' E explains of the kept matches (at the same gate), its inliers become the kept
@@ -517,7 +530,6 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_
     F, f_in, n_e``."""
     from ..core.epipolar import sampson_distance_sq
     from ..core.noise import noise_adaptive_gate
-    from ..core.sampling import resolve_seed
 
     n_f = f_in.sum(-1)
     rival = f_ok[ci] & (n_e[ci] < min_ef * n_f[ci])
@@ -530,8 +542,9 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_
     full = {**default_conf, **conf}
     gate = epipolar_threshold(full, with_depth)  # the filter's gate before noise widens it
     sigmas = gate_noise_sigmas(full, with_depth)
-    found, _, ok = search_essentials(x0[at], x1[at], mask[at], Ka, Kb, threshold=gate, seed=resolve_seed(full["seed"]))
-    to_F = lambda E_: torch.linalg.inv(Kb).transpose(-1, -2) @ E_ @ torch.linalg.inv(Ka)
+    found, ok = _sought_essentials(x0[at], x1[at], mask[at], Ka, Kb, H[at], E[at], f_in[at], planar, gate, sigmas, min_ef,
+                                   full, with_depth)
+    to_F = lambda E_: pixel_fundamental(E_, Ka, Kb)
     F_found = to_F(found)
     err2 = sampson_distance_sq(F_found, x0[at], x1[at])
     real = mask[at] & ok[:, None]
@@ -551,3 +564,42 @@ def _calibrated_search(x0, x1, mask, K0, K1, ci, kept, E, F, f_ok, f_in, n_e, n_
     F[at] = torch.where(wins[:, None, None], F_new.to(F.dtype), F[at])
     n_e[at] = torch.where(wins, inl.sum(-1), n_e[at])
     return kept, E, F, f_in, n_e
+
+
+def _sought_essentials(x0, x1, mask, K0, K1, H, E, f_in, planar, gate: float, sigmas: float, min_ef: float, full: dict,
+                       with_depth: bool):
+    """The model rule 4 seeks among all the matches of its pairs ``(m, K, 2)`` (``planar (m,)``:
+    the plane pairs, the others rival pairs; ``E``, ``f_in``: the kept matches' E and F's
+    inliers): ``(E (m, 3, 3), ok (m,))``.
+
+    In 2D, first the two rigid motions that carry the pair's plane (its homography ``H``,
+    :func:`~.essential.plane_motion_essentials`, no sample drawn), the kept matches' E beside
+    them, the matches off the plane deciding: the answer of every plane pair, and of a rival pair
+    where it explains ``min_ef`` of F's inliers at its noise-adaptive gate. On a plane the kept
+    matches' E, like a five-point search, can take the plane's other motion, which leaves the
+    matches off the plane (a UAV pair's roofs) out of the gate: the pair then looks like a rival
+    motion's. The other rival pairs, and every rival pair with depth, run the five-point search
+    (:func:`~.essential.search_essentials`) at the filter's gate; in 2D the plane's motion
+    stays where it explains at least as many matches as the search's model."""
+    from ..core.epipolar import sampson_distance_sq
+    from ..core.noise import noise_adaptive_gate
+    from ..core.sampling import resolve_seed
+
+    search = lambda rows: search_essentials(x0[rows], x1[rows], mask[rows], K0[rows], K1[rows], threshold=gate,
+                                            seed=resolve_seed(full["seed"]))
+    if with_depth:  # every pair a rival one
+        found, _, ok = search(slice(None))
+        return found, ok
+    found, _, ok = plane_motion_essentials(x0, x1, mask, K0, K1, H, E, threshold=gate)
+    err2 = sampson_distance_sq(pixel_fundamental(found, K0, K1), x0, x1)
+    noisy_gate, _ = noise_adaptive_gate(err2, mask & ok[:, None], gate, full["threshold"], sigmas)  # (m, 1) px
+    resolved = planar | (ok & (((err2 <= noisy_gate.square()) & f_in).sum(-1) >= min_ef * f_in.sum(-1)))
+    rows = torch.nonzero(~resolved).flatten()  # one host read
+    if rows.numel():
+        searched, _, s_ok = search(rows)
+        support = lambda E_, ok_: ((sampson_distance_sq(pixel_fundamental(E_, K0[rows], K1[rows]), x0[rows], x1[rows])
+                                    <= gate * gate) & mask[rows] & ok_[:, None]).sum(-1)
+        take = support(searched, s_ok) >= support(found[rows], ok[rows])
+        found[rows] = torch.where(take[:, None, None], searched, found[rows])
+        ok[rows] = torch.where(take, s_ok, ok[rows])
+    return found, ok

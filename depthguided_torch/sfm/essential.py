@@ -330,8 +330,9 @@ def plane_essentials(H: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor):
 #: inliers: the plane's motion is as good as its homography, and matches far off the plane enter
 #: the gate only as the refinement on the nearer ones improves it
 _PLANE_LO_SCHEDULE = (3.0, 2.0, 1.5, 1.0)
-#: refinement steps of the schedule's wider local optimisations at most
-_PLANE_LO_WIDE_ITERS = 5
+#: refinement steps of the schedule's wider local optimisations at most (5: the same masks on the
+#: UAV, stereo and hard benchmarks, 10-15 % slower; 2: no faster, the last refinement takes more)
+_PLANE_LO_WIDE_ITERS = 3
 
 
 def plane_motion_essentials(x0, x1, mask, K0, K1, H, E_prior, *, threshold: float):

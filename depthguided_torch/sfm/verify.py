@@ -115,7 +115,7 @@ How the two-view geometry is decided, mirroring COLMAP's estimator
    that motion explains ``min_E_F_inlier_ratio`` of F's inliers, draws no five-point sample. On a
    plane the kept matches' E and the five-point search can take the plane's other motion, which
    leaves the matches off the plane out (session 33: UAV pairs' recall at 1.0 / 1.5 px 0.9871 /
-   0.9843 -> 0.9962 / 0.9959, COLMAP 0.9998 / 0.9920, at 1.16-1.32 instead of 1.8-2.4 times its time).
+   0.9843 -> 0.9962 / 0.9959, COLMAP 0.9998 / 0.9921, at 1.1-1.3 instead of 1.8-2.4 times its time).
 
    E becomes the searched model, F ``K1^-T E K0^-1``, and ``n_F = n_E`` the kept matches' count.
    Pairs whose kept matches E explains and that no plane dominates (every pair of pycolmap's

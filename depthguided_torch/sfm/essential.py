@@ -174,8 +174,7 @@ def fit_essential(x0, x1, K0, K1, inliers, thr2: float, start=None, iterations: 
     rows = torch.argsort((~inliers).to(torch.int8), dim=1, stable=True)[:, :width]
     take = lambda x: x.gather(1, rows[..., None].expand(-1, -1, x.shape[-1]))
     E = _refine_essential(E, take(x0), take(x1), K0, K1, w.gather(1, rows), iterations=iterations)
-    FE = torch.linalg.inv(K1).transpose(-1, -2) @ E @ torch.linalg.inv(K0)
-    return E, (sampson_distance_sq(FE, x0, x1) <= thr2) & inliers
+    return E, (sampson_distance_sq(pixel_fundamental(E, K0, K1), x0, x1) <= thr2) & inliers
 
 
 #: hypotheses (five-point samples) of the first round of :func:`search_essentials`; each later
@@ -259,7 +258,7 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
         size = min(2 * size, _MAX_ROUND)
         bound = iteration_bound(best, n, confidence, max_iters, sample_size=5).tolist()  # one host read a round
         live = [p for p in live if done < bound[p]]
-    return _locally_optimised(best_E, x0, x1, mask, K0, K1, thr2, best >= 5)
+    return _locally_optimised(best_E, x0, x1, mask, K0, K1, thr2, best >= 5)[:3]
 
 
 def pixel_fundamental(E, K0, K1):
@@ -277,19 +276,21 @@ def _locally_optimised(best_E, x0, x1, mask, K0, K1, thr2: float, success, from_
     Sampson error of all matches (the MSAC score: a minimal sample's model is tilted by the noise
     of its five matches). ``fit_thr2``: the fit's matches and the MSAC truncation at this squared
     distance instead (a wider step of a graduated local optimisation); ``iterations``: the
-    refinement's steps at most. Zero E and no inliers where not ``success``."""
-    from ..core.epipolar import sampson_distance_sq
+    refinement's steps at most. Zero E and no inliers where not ``success``; also the squared
+    Sampson distances ``(P, K)`` of the model returned."""
+    from ..core.epipolar import msac_cost, sampson_distance_sq
 
     wide = thr2 if fit_thr2 is None else fit_thr2
     d2 = sampson_distance_sq(pixel_fundamental(best_E, K0, K1), x0, x1)
     E_lo, _ = fit_essential(x0, x1, K0, K1, (d2 <= wide) & mask & success[:, None], thr2, start=best_E if from_winner else None,
                             iterations=iterations)
     d2_lo = sampson_distance_sq(pixel_fundamental(E_lo, K0, K1), x0, x1)
-    msac = lambda d: torch.where(mask, d.nan_to_num(wide).clamp_max(wide), torch.zeros_like(d)).sum(-1)
+    msac = lambda d: msac_cost(d.nan_to_num(wide), mask, wide)
     lo = (msac(d2_lo) < msac(d2)) & torch.isfinite(E_lo).flatten(1).all(-1)
     E = torch.where(lo[:, None, None], E_lo, best_E / best_E.flatten(1).norm(dim=1).clamp_min(1e-300)[:, None, None])
-    inl = (torch.where(lo[:, None], d2_lo, d2) <= thr2) & mask & success[:, None]
-    return torch.where(success[:, None, None], E, torch.zeros_like(E)), inl, success
+    d2 = torch.where(lo[:, None], d2_lo, d2)
+    inl = (d2 <= thr2) & mask & success[:, None]
+    return torch.where(success[:, None, None], E, torch.zeros_like(E)), inl, success, d2
 
 
 def plane_essentials(H: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor):
@@ -353,7 +354,7 @@ def plane_motion_essentials(x0, x1, mask, K0, K1, H, E_prior, *, threshold: floa
     the matches off the plane lie far from it, its error there can leave them out of the gate
     (the right motion explaining no more matches than the wrong one) until the refinement on the
     nearer ones brings them in."""
-    from ..core.epipolar import sampson_distance_sq
+    from ..core.epipolar import msac_cost
 
     P, C = H.shape[0], 3
     E_plane, ok = plane_essentials(H, K0, K1)
@@ -364,17 +365,15 @@ def plane_motion_essentials(x0, x1, mask, K0, K1, H, E_prior, *, threshold: floa
     rep = lambda t: t.repeat_interleave(C, 0)  # every candidate a problem of its own
     xs0, xs1, ms, Ks0, Ks1 = rep(x0), rep(x1), rep(mask), rep(K0), rep(K1)
     thr2 = float(threshold) ** 2
-    E, inl, ok = cands.reshape(P * C, 3, 3), None, usable
+    E, ok = cands.reshape(P * C, 3, 3), usable
     for factor in _PLANE_LO_SCHEDULE:  # the wider steps need not converge: a few refinement steps each
-        E, inl, ok = _locally_optimised(E, xs0, xs1, ms, Ks0, Ks1, thr2, ok, from_winner=True, fit_thr2=thr2 * factor**2,
+        E, inl, ok, d2 = _locally_optimised(E, xs0, xs1, ms, Ks0, Ks1, thr2, ok, from_winner=True, fit_thr2=thr2 * factor**2,
                                         iterations=_LM_ITERS if factor == 1.0 else _PLANE_LO_WIDE_ITERS)
     # the winner: the lowest MSAC cost at the schedule's widest step (a count within the gate is
     # a coin toss between two refined models of the right motion at keypoint noise near the gate;
     # the one that also explains the matches further out is the better one)
     wide = thr2 * _PLANE_LO_SCHEDULE[0] ** 2
-    d2 = sampson_distance_sq(pixel_fundamental(E, Ks0, Ks1), xs0, xs1)
-    cost = torch.where(ms, d2.nan_to_num(wide).clamp_max(wide), torch.zeros_like(d2)).sum(-1)
-    cost = torch.where(ok & (inl.sum(-1) >= 5), cost, float("inf")).view(P, C)
+    cost = torch.where(ok & (inl.sum(-1) >= 5), msac_cost(d2.nan_to_num(wide), ms, wide), float("inf")).view(P, C)
     _, j = cost.min(1)  # ties: the first (the plane's motions before the prior)
     pick = torch.arange(P, device=H.device) * C + j
     success = torch.isfinite(cost.gather(1, j[:, None])[:, 0])

@@ -597,9 +597,9 @@ def _sought_essentials(x0, x1, mask, K0, K1, H, E, f_in, planar, gate: float, si
     rows = torch.nonzero(~resolved).flatten()  # one host read
     if rows.numel():
         searched, _, s_ok = search(rows)
-        support = lambda E_, ok_: ((sampson_distance_sq(pixel_fundamental(E_, K0[rows], K1[rows]), x0[rows], x1[rows])
-                                    <= gate * gate) & mask[rows] & ok_[:, None]).sum(-1)
-        take = support(searched, s_ok) >= support(found[rows], ok[rows])
+        support = lambda d2, ok_: ((d2 <= gate * gate) & mask[rows] & ok_[:, None]).sum(-1)
+        s_err2 = sampson_distance_sq(pixel_fundamental(searched, K0[rows], K1[rows]), x0[rows], x1[rows])
+        take = support(s_err2, s_ok) >= support(err2[rows], ok[rows])
         found[rows] = torch.where(take[:, None, None], searched, found[rows])
         ok[rows] = torch.where(take, s_ok, ok[rows])
     return found, ok

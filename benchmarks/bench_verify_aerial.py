@@ -7,10 +7,15 @@ verifier. Most matches lie on the plane, where a fundamental matrix is nearly de
 where COLMAP's five-point E holds and an 8-point F search can stop at a model that misses the
 matches off the plane (docs/results.md, session 32).
 
-Figures per level: wall time of the verification call, recall and precision of the inlier matches
-over all pairs against the true ones, and the ratios to pycolmap.
+Figures per level: wall time of the verification call (the median of ``--repeats`` runs of every
+verifier, interleaved, after one untimed warm-up of each in the process), recall and precision of
+the inlier matches over all pairs against the true ones (of the first run), and the ratios to
+pycolmap. ``epipolar_local`` runs in one process (two torch threads) and, with ``--processes``,
+in a pool of that many CPU processes, which is what ``verify_colmap_database`` does by default
+on a CPU (pycolmap uses every core as well).
 
-    python benchmarks/bench_verify_aerial.py [--pairs 30] [--first-seed 2000] [--noise 0.5,1.0,1.5] [--out JSON]
+    python benchmarks/bench_verify_aerial.py [--pairs 120] [--first-seed 2000] [--noise 0.5,1.0,1.5]
+        [--processes 2] [--repeats 3] [--out JSON]
 """
 
 from __future__ import annotations
@@ -69,6 +74,24 @@ def scores(path, ids, pairs) -> dict:
     return {"recall": tp / max(true, 1), "precision": tp / max(kept, 1), "true_positives": tp, "kept": kept, "true": true}
 
 
+def warm_up(work) -> None:
+    """One untimed verification of a small database by each verifier: the first call in a process
+    pays imports and first-use costs that a run over thousands of pairs does not notice."""
+    import pycolmap
+
+    pairs = [aerial_pair(seed, n=300) for seed in range(4)]
+    base = os.path.join(work, "warm_up.db")
+    write_database(base, pairs)
+    pairs_txt = os.path.join(work, "warm_up.txt")
+    with open(pairs_txt, "w") as f:
+        f.writelines(f"{i}/0 {i}/1\n" for i in range(len(pairs)))
+    for verify in (lambda p: pycolmap.verify_matches(p, pairs_txt), lambda p: dg.verify_colmap_database(p, progress=False, processes=1)):
+        path = base + ".copy.db"
+        shutil.copy(base, path)
+        verify(path)
+        os.remove(path)
+
+
 def run_level(noise, args, work) -> dict:
     import pycolmap
 
@@ -78,16 +101,27 @@ def run_level(noise, args, work) -> dict:
     pairs_txt = os.path.join(work, "pairs.txt")
     with open(pairs_txt, "w") as f:
         f.writelines(f"{i}/0 {i}/1\n" for i in range(len(pairs)))
+    runs = {"pycolmap.verify_matches": None, "epipolar_local 2D": {"processes": 1}}
+    if args.processes > 1:
+        runs[f"epipolar_local 2D, {args.processes} processes"] = {"processes": args.processes}
+    runs["epipolar_local 2D, COLMAP's rules only"] = {"processes": 1, "calibrated_search": False}
+    times = {label: [] for label in runs}
     rows = {}
-    for label in ("pycolmap.verify_matches", "epipolar_local 2D", "epipolar_local 2D, COLMAP's rules only"):
-        path = os.path.join(work, f"{noise}_{len(rows)}.db")
-        shutil.copy(base, path)
-        t = time.perf_counter()
-        if label.startswith("pycolmap"):
-            pycolmap.verify_matches(path, pairs_txt)
-        else:
-            dg.verify_colmap_database(path, progress=False, processes=args.processes, calibrated_search="rules only" not in label)
-        rows[label] = {"verify_s": time.perf_counter() - t, **scores(path, ids, pairs)}
+    for repeat in range(args.repeats):  # interleaved: a slow phase of the machine hits every verifier
+        for i, (label, kwargs) in enumerate(runs.items()):
+            path = os.path.join(work, f"{noise}_{i}_{repeat}.db")
+            shutil.copy(base, path)
+            t = time.perf_counter()
+            if kwargs is None:
+                pycolmap.verify_matches(path, pairs_txt)
+            else:
+                dg.verify_colmap_database(path, progress=False, **kwargs)
+            times[label].append(time.perf_counter() - t)
+            if repeat == 0:  # every run writes the same geometries but pycolmap's (its RANSAC draws anew): the first run's
+                rows[label] = scores(path, ids, pairs)
+            os.remove(path)
+    for label, row in rows.items():
+        row.update({"verify_s": float(np.median(times[label])), "verify_s_runs": times[label]})
     ref = rows["pycolmap.verify_matches"]
     for row in rows.values():
         row["time_ratio_vs_colmap"] = row["verify_s"] / ref["verify_s"]
@@ -98,15 +132,18 @@ def run_level(noise, args, work) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--pairs", type=int, default=30)
+    ap.add_argument("--pairs", type=int, default=120)
     ap.add_argument("--matches", type=int, default=1500, help="matches per pair at most")
     ap.add_argument("--first-seed", type=int, default=2000)
     ap.add_argument("--noise", default="0.5,1.0,1.5")
-    ap.add_argument("--processes", type=int, default=1)
+    ap.add_argument("--processes", type=int, default=2, help="also run epipolar_local in a pool of this many CPU processes "
+                    "(one torch thread each; the default of verify_colmap_database on this 2-core machine; 1: not)")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of every verifier a level, interleaved; the median time")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "bench_verify_aerial.json"))
     args = ap.parse_args(argv)
     levels = []
     with tempfile.TemporaryDirectory(prefix="bench_verify_aerial_") as work:
+        warm_up(work)
         for noise in (float(v) for v in args.noise.split(",")):
             levels.append(run_level(noise, args, work))
     header = f"{'noise':>5} {'verifier':<40} {'s':>6} {'x colmap':>8} {'recall':>7} {'precision':>9} {'R - colmap':>10}"
@@ -120,7 +157,7 @@ def main(argv=None) -> int:
 
     meta = {"command": " ".join(["python", "benchmarks/bench_verify_aerial.py", *(argv if argv is not None else sys.argv[1:])]),
             "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "load_average": os.getloadavg(),
-            "machine": platform.platform(), "processes": args.processes}
+            "machine": platform.platform(), "processes": args.processes, "repeats": args.repeats, "pairs": args.pairs}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"meta": meta, "levels": levels, "table": "\n".join(lines)}, f, indent=1)

@@ -12,8 +12,9 @@ from depthguided_torch.sfm.verify import PairInput, verify_pairs
 
 def test_the_essential_refinement_stops_at_the_minimum_of_a_full_run(monkeypatch):
     """The Levenberg-Marquardt refinement of E runs on the F inliers only (compacted) and stops
-    once every pair's step is below ``_LM_STEP_TOL``: the same E (to 1e-5) and Sampson cost (to
-    1e-9 relative) as all ten iterations on every row, whatever the noise."""
+    once every pair's step is below ``_LM_STEP_TOL`` or a step gains less than ``_LM_COST_TOL``
+    of its cost: the same E (to 1e-5) and Sampson cost (to 1e-9 relative) as all ten iterations
+    on every row, whatever the noise."""
     pairs = [_pair(seed, noise=noise) for seed, noise in ((10, 0.3), (11, 1.0), (12, 1.5))]
     n = max(len(p.matches) for p, *_ in pairs)
     pad = lambda rows: torch.from_numpy(np.stack([np.pad(r, ((0, n - len(r)), (0, 0))) for r in rows]))
@@ -28,6 +29,7 @@ def test_the_essential_refinement_stops_at_the_minimum_of_a_full_run(monkeypatch
         return (sampson_distance_sq(F, x0, x1) * inliers).sum(-1)
 
     monkeypatch.setattr(ES, "_LM_STEP_TOL", 0.0)  # never stops early
+    monkeypatch.setattr(ES, "_LM_COST_TOL", 0.0)
     w = inliers.double()
     normalised = lambda x: (torch.cat([x, torch.ones_like(x[..., :1])], -1) @ torch.linalg.inv(K0).transpose(-1, -2))[..., :2]
     E_full = ES._refine_essential(ES._essential_ls(normalised(x0), normalised(x1), w), x0, x1, K0, K1, w, iterations=10)
@@ -36,6 +38,33 @@ def test_the_essential_refinement_stops_at_the_minimum_of_a_full_run(monkeypatch
     assert torch.all((cost(E) - cost(E_full)).abs() <= 1e-9 * cost(E_full))
     assert e_in.sum() > 0.95 * inliers.sum()
 
+
+
+def test_the_essential_refinement_stops_where_its_steps_gain_nothing(monkeypatch):
+    """On UAV pairs over a ground plane the refinement can crawl along a flat valley in steps just
+    above ``_LM_STEP_TOL`` (seed 2006: 24 steps, 2035: all 30); the cost tolerance stops it after
+    a step that gains less than ``_LM_COST_TOL`` of the cost (fewer than half the steps) at the
+    same E (to 1e-5) and cost (to 1e-7 relative)."""
+    from scenes import aerial_pair
+
+    steps, tolerance = [], ES._LM_COST_TOL
+    solve = torch.linalg.solve
+    monkeypatch.setattr(torch.linalg, "solve", lambda *a, **k: (steps.append(1), solve(*a, **k))[1])  # one per step
+    for seed in (2006, 2035):
+        k0, k1, truth, K_ = aerial_pair(seed, n=1500, noise=0.5)
+        x0, x1, inl = torch.from_numpy(k0)[None], torch.from_numpy(k1)[None], torch.from_numpy(truth)[None]
+        Ks = torch.from_numpy(K_)[None]
+        found = {}
+        for tol in (tolerance, 0.0):
+            monkeypatch.setattr(ES, "_LM_COST_TOL", tol)
+            steps.clear()
+            E, _ = ES.fit_essential(x0, x1, Ks, Ks, inl, 4.0)
+            cost = (sampson_distance_sq(ES.pixel_fundamental(E, Ks, Ks), x0, x1) * inl).sum().item()
+            found[tol] = (len(steps), E, cost)
+        (n_tol, E_tol, c_tol), (n_full, E_full, c_full) = found.values()
+        assert n_full >= 20 and n_tol <= n_full / 2, seed
+        assert min((E_tol - E_full).abs().max(), (E_tol + E_full).abs().max()) < 1e-5
+        assert abs(c_tol - c_full) <= 1e-7 * c_full
 
 def _padded(pairs):
     n = max(len(p.matches) for p, *_ in pairs)
@@ -222,11 +251,12 @@ def test_the_uav_verification_benchmark_runs_and_writes_its_table(tmp_path):
 
     bench = load_benchmark_script("bench_verify_aerial.py", "bench_verify_aerial")
     out = tmp_path / "a.json"
-    assert bench.main(["--pairs", "2", "--matches", "400", "--noise", "1.0", "--out", str(out)]) == 0
+    # one process (a pool forked inside the test runner is not something the suite does)
+    assert bench.main(["--pairs", "2", "--matches", "400", "--noise", "1.0", "--processes", "1", "--repeats", "2", "--out", str(out)]) == 0
     (level,) = json.loads(out.read_text())["levels"]
     assert level["pairs"] == 2 and set(level["rows"]) == {"pycolmap.verify_matches", "epipolar_local 2D", "epipolar_local 2D, COLMAP's rules only"}
     for row in level["rows"].values():
-        assert 0.5 < row["recall"] <= 1 and 0.5 < row["precision"] <= 1 and row["verify_s"] > 0
+        assert 0.5 < row["recall"] <= 1 and 0.5 < row["precision"] <= 1 and row["verify_s"] > 0 and len(row["verify_s_runs"]) == 2
 
 
 def _skew(v):

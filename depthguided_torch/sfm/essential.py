@@ -83,6 +83,11 @@ def _pose_from_essential(E: torch.Tensor):
 #: on their 12-image scenes at 0.7 and 1.2 px the stopped and the 10-iteration E agree to 5e-8,
 #: with the same inliers and configurations on every pair)
 _LM_STEP_TOL = 1e-7
+#: ... or once a step it took lowered its cost by less than this share (the function tolerance
+#: of Ceres and of MINPACK's LM): on plane-dominated UAV pairs a pair can crawl along a flat
+#: valley in steps just above ``_LM_STEP_TOL``, each gaining 1e-8 of its cost or less, for the
+#: rest of its ``_LM_ITERS``, and its batch waits for it (E moves by a few 1e-6 on such a crawl)
+_LM_COST_TOL = 1e-8
 #: steps at most: a pair that has not converged by then keeps its last model. 10 (before session
 #: 22) left a pair of a 12-image scene 1.76 degrees off in batches of 16 (0.03 alone or in other
 #: batchings): its linear start differs by the rounding of its batch's sums, and from the one of
@@ -94,9 +99,10 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
     """Levenberg-Marquardt on the essential manifold (rotation and unit translation, 5 dof),
     minimising the weighted squared Sampson distances in pixels; batched over pairs (and the
     five finite-difference directions of the Jacobian evaluated in one call). At most
-    ``iterations`` steps; a pair stops once its step is below ``_LM_STEP_TOL`` (it keeps that
-    model while the others go on: its result does not depend on its batch-mates), the batch once
-    every pair has (one host read per step, whatever the batch)."""
+    ``iterations`` steps; a pair stops once its step is below ``_LM_STEP_TOL`` or a step it took
+    gained less than ``_LM_COST_TOL`` of its cost (it keeps that model while the others go on:
+    its result does not depend on its batch-mates), the batch once every pair has (one host read
+    per step, whatever the batch)."""
     from ..core.epipolar import sampson_distance_sq_many, sampson_features
 
     K0i, K1i = torch.linalg.inv(K0)[:, None], torch.linalg.inv(K1).transpose(-1, -2)[:, None]
@@ -137,8 +143,6 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
         A = JtJ + lam[:, None, None] * torch.diag_embed(torch.diagonal(JtJ, dim1=-2, dim2=-1).clamp_min(1e-12))
         step = -torch.linalg.solve(A, g[..., None])[..., 0]
         done = done | ~(step.abs().amax(-1) > _LM_STEP_TOL)  # converged (NaN steps count as done)
-        if bool(done.all()):
-            break
         R2, t2 = perturb(R, t, step[:, None])
         terms2 = cost_terms(R2, t2)[:, 0]
         cost2 = terms2.sum(-1)
@@ -148,6 +152,9 @@ def _refine_essential(E, x0, x1, K0, K1, weights, iterations: int = _LM_ITERS):
         t = torch.where(better[:, None], t2, t)
         r0 = torch.where(better[:, None], terms2.clamp_min(0).sqrt(), r0)  # the residuals of (R, t)
         lam = torch.where(better, lam * 0.3, lam * 10).clamp(1e-9, 1e6)
+        done = done | (better & (cost - cost2 <= _LM_COST_TOL * cost))  # it took that step, and stops
+        if bool(done.all()):
+            break
     return _project_essential(model(R, t))
 
 

@@ -117,7 +117,7 @@ def run_level(noise, args, work) -> dict:
             else:
                 dg.verify_colmap_database(path, progress=False, **kwargs)
             times[label].append(time.perf_counter() - t)
-            if repeat == 0:  # every run writes the same geometries but pycolmap's (its RANSAC draws anew): the first run's
+            if repeat == 0:  # scored once: our runs repeat their geometries bit for bit; pycolmap's RANSAC draws anew, its first run counts
                 rows[label] = scores(path, ids, pairs)
             os.remove(path)
     for label, row in rows.items():

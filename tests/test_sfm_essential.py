@@ -322,3 +322,26 @@ def test_the_matches_off_the_plane_pick_the_plane_motion_that_is_the_cameras():
         assert bool(ok[0])
         assert int((inl & truth_t).sum()) >= 0.99 * truth.sum()
         assert int((inl & ~truth_t).sum()) <= 0.01 * int(inl.sum())
+
+
+def test_the_searchs_pretest_keeps_its_answer(monkeypatch):
+    """At 80 % false matches (600 matches: the pre-test scores every model on 128 of them and
+    only the 128 best of a slice on all), the search ends at the model it finds scoring every
+    model on every match; fewer of them are scored in full."""
+    from depthguided_torch.core import epipolar as EP
+
+    scored, original = [], EP.sampson_distance_sq_many  # (models x matches) scored, summed over the calls
+    monkeypatch.setattr(EP, "sampson_distance_sq_many", lambda F, *a: scored.append(F.shape[1] * a[-1].shape[1]) or original(F, *a))
+    results = []
+    for keep in (ES._PRETEST_KEEP, 10**9):
+        monkeypatch.setattr(ES, "_PRETEST_KEEP", keep)
+        scored.clear()
+        for seed in (100, 101, 102):
+            pair, truth, _, _ = _pair(seed, n=600, outliers=0.8, noise=0.5)
+            x0, x1, mask, _, Ks = _padded([(pair, truth)])
+            results.append(ES.search_essentials(x0, x1, mask, Ks, Ks, threshold=1.5, seed=0))
+        results.append(sum(scored))
+    with_pretest, without = results[:4], results[4:]
+    for (E, inl, ok), (E2, inl2, ok2) in zip(with_pretest[:3], without[:3]):
+        assert bool(ok) and bool(ok2) and torch.equal(inl, inl2)
+    assert with_pretest[3] < 0.4 * without[3]

@@ -193,6 +193,12 @@ _MAX_ROUND = 1024
 _FIVE_POINT_SALT = 0x5F3759DF
 #: memory bound of a scoring slice: models times matches scored at once (float32)
 _SCORE_BUDGET = 2**23
+#: the search's pre-test (pairs of more than twice _PRETEST_ROWS matches): every model of a slice
+#: is scored on _PRETEST_ROWS of the pair's matches spread evenly, and only the _PRETEST_KEEP best
+#: on all of them (the preemptive scoring of :func:`~depthguided_torch.core.epipolar.fit_fundamentals`;
+#: a slice holds up to 10,000 models of up to 1,024 samples)
+_PRETEST_ROWS = 128
+_PRETEST_KEEP = 128
 
 
 def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: float = 0.999, max_iters: int = 10000,
@@ -254,8 +260,17 @@ def search_essentials(x0, x1, mask, K0, K1, *, threshold: float, confidence: flo
             first = torch.argsort((~good).to(torch.int8), dim=1, stable=True)[:, : max(int(good.sum(-1).max()), 1)]
             E, good = E.gather(1, first[..., None, None].expand(-1, -1, 3, 3)), good.gather(1, first)
             E = torch.where(good[..., None, None], E, torch.zeros_like(E))
-            d2 = sampson_distance_sq_many(E.float(), None, None, cam_features[ids, :width])  # (Pa, models, width)
-            count = ((d2 <= cam_thr2[ids, None, None]) & rows[ids, None, :width] & good[..., None]).sum(-1)
+            feats, thr = cam_features[ids, :width], cam_thr2[ids, None, None]
+            if width > 2 * _PRETEST_ROWS and E.shape[1] > _PRETEST_KEEP:
+                # the pre-test: every model on _PRETEST_ROWS real rows spread evenly, the
+                # _PRETEST_KEEP best of the slice (ties: the earlier model) on all of them
+                sub = ((torch.arange(_PRETEST_ROWS, device=dev)[None] + 0.5) * n[ids, None] / _PRETEST_ROWS).long()
+                d2s = sampson_distance_sq_many(E.float(), None, None, feats.gather(1, sub[..., None].expand(-1, -1, feats.shape[-1])))
+                pre = ((d2s <= thr) & good[..., None]).sum(-1)  # (Pa, models)
+                top = torch.sort(pre, dim=1, descending=True, stable=True).indices[:, :_PRETEST_KEEP]
+                E, good = E.gather(1, top[..., None, None].expand(-1, -1, 3, 3)), good.gather(1, top)
+            d2 = sampson_distance_sq_many(E.float(), None, None, feats)  # (Pa, models, width)
+            count = ((d2 <= thr) & rows[ids, None, :width] & good[..., None]).sum(-1)
             c, j = count.max(1)
             better = c > best[ids]
             best[ids] = torch.where(better, c, best[ids])

@@ -15,22 +15,26 @@ whose determinant is a polynomial of degree ten, its real roots, and ``x, y`` fr
 vector of that matrix at each root.
 
 Where the two solvers differ is the roots. kornia takes the eigenvalues of the polynomial's
-companion matrix (LAPACK, one ``10 x 10`` nonsymmetric eigenproblem a sample: more than half of
-its time on the CPU, and most of verification's on pairs with few true matches, where the search
-draws up to 10,000 samples). Here only the real roots are sought, with a fixed number of batched
-elementwise steps: the polynomial ``p(z)`` on ``[-1, 1]`` and its reversal ``q(w) = w^10 p(1/w)``
-on ``[-1, 1]`` (``|z| >= 1``) are evaluated on a grid of ``_GRID`` cells each; every cell where
-the sign changes brackets a root, which the Illinois variant of regula falsi (``_ILLINOIS_STEPS``
-steps) converges to machine precision. Two real roots closer together than a cell (a nearly
-double root: a nearly degenerate sample) are missed, as kornia misses those whose rounding makes
-them a complex pair; ``tests/test_five_point.py`` measures how often on random and on rigid
-samples, and that the true motion is found whenever it is (the solvers agree on the solutions
-of all but a few samples in 10,000).
+companion matrix (LAPACK, one ``10 x 10`` nonsymmetric eigenproblem a sample: about half of its
+time on the CPU, and the largest share of verification's on pairs with few true matches, where
+the search draws up to 10,000 samples). Here only the real roots are sought, with a fixed number
+of batched steps: the polynomial ``p(z)`` on ``[-1, 1]`` and its reversal ``q(w) = w^10 p(1/w)``
+on ``[-1, 1]`` (``|z| >= 1``) are evaluated on a grid of ``_GRID`` cells each (one matrix
+product); every cell where the sign changes brackets a root, which ``_NEWTON_STEPS`` safeguarded
+Newton steps (bisection where a step leaves the bracket) take to machine precision. A cell can
+hold two or three roots (a cluster: common on rigid samples, whose roots often crowd together far
+from zero) where the grid sees one sign change or none; the polynomial's Sturm sequence, evaluated
+at -inf, -1, 1 and +inf, counts the distinct real roots of both halves exactly, and a polynomial
+whose cells do not number them (about 3 % of random samples, 10 % of rigid ones) takes the
+companion matrix's eigenvalues instead. ``tests/test_five_point.py`` checks the solutions against
+kornia's (the same number, the same matrices for all but a few ill-conditioned roots in 1,000)
+and the true motion found as often. About 1.3-1.5x kornia's speed at 256-4,096 samples a call on
+this 2-core CPU, the same at 64 (``docs/performance.md``).
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from itertools import product
 
 import torch
@@ -57,7 +61,7 @@ _LINEAR = ((1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0))  # x, y, z, 1
 _QUADRATIC = tuple(sorted({tuple(a + b for a, b in zip(u, v)) for u in _LINEAR for v in _LINEAR}, reverse=True))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _tables(device: torch.device):
     """One-hot product tables (float64): linear x linear -> quadratic ``(16, 10)``, quadratic x
     linear -> cubic ``(40, 20)``; the grid ``(_GRID + 1,)`` and the Vandermonde matrices of the

@@ -4,29 +4,11 @@ against kornia's ``run_5point`` (companion-matrix eigenvalues), which it replace
 import numpy as np
 import pytest
 import torch
+from five_point_cases import matched_share, rigid_samples
 from kornia.geometry.epipolar.essential import run_5point
 
 from depthguided_torch.sfm import five_point as FP
 from depthguided_torch.sfm.five_point import five_point_essentials
-
-
-def _rigid_samples(B: int, seed: int):
-    """``B`` minimal samples of a random rigid motion (rotation up to 0.5 rad, unit translation,
-    five points 4-8 units in front of camera 0), in camera coordinates, with the true E."""
-    g = torch.Generator().manual_seed(seed)
-    axis = torch.randn(B, 3, generator=g, dtype=torch.float64)
-    w = axis / axis.norm(dim=1, keepdim=True) * torch.rand(B, 1, generator=g, dtype=torch.float64) * 0.5
-    W = torch.zeros(B, 3, 3, dtype=torch.float64)
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    R = torch.matrix_exp(W - W.mT)
-    t = torch.randn(B, 3, generator=g, dtype=torch.float64)
-    t = t / t.norm(dim=1, keepdim=True)
-    X = torch.cat([torch.randn(B, 5, 2, generator=g, dtype=torch.float64), 4 + 4 * torch.rand(B, 5, 1, generator=g, dtype=torch.float64)], -1)
-    Y = X @ R.mT + t[:, None]
-    T = torch.zeros(B, 3, 3, dtype=torch.float64)
-    T[:, 0, 1], T[:, 0, 2], T[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    E = (T - T.mT) @ R
-    return X[..., :2] / X[..., 2:], Y[..., :2] / Y[..., 2:], E / E.flatten(1).norm(dim=1)[:, None, None]
 
 
 def _distance_to(Es, E):
@@ -35,16 +17,8 @@ def _distance_to(Es, E):
     return torch.nan_to_num(d, nan=float("inf"))
 
 
-def _matched(A, B, tol):
-    """Share of the solutions of ``A`` with one of ``B`` (the same sample) within ``tol``, up to sign."""
-    d = torch.minimum((A[:, :, None] - B[:, None]).flatten(3).norm(dim=-1), (A[:, :, None] + B[:, None]).flatten(3).norm(dim=-1))
-    near = torch.nan_to_num(d, nan=float("inf")).amin(2) < tol
-    real = torch.isfinite(A).flatten(2).all(-1)
-    return (near & real).sum().item() / max(real.sum().item(), 1)
-
-
 def test_the_solver_finds_the_true_motion_as_often_as_kornias():
-    y0, y1, E = _rigid_samples(4000, seed=0)
+    y0, y1, E = rigid_samples(4000, seed=0)
     ours, theirs = _distance_to(five_point_essentials(y0, y1), E).amin(1), _distance_to(run_5point(y0, y1), E).amin(1)
     for tol in (1e-4, 1e-2):
         assert (ours < tol).float().mean() >= 0.995
@@ -56,14 +30,14 @@ def test_the_solver_returns_kornias_solutions(kind):
     """The same number of real solutions, and (all but a few ill-conditioned ones) the same
     matrices, on exact rigid samples and on samples of random correspondences."""
     if kind == "rigid":
-        y0, y1, _ = _rigid_samples(3000, seed=1)
+        y0, y1, _ = rigid_samples(3000, seed=1)
     else:
         g = torch.Generator().manual_seed(2)
         y0, y1 = (0.5 * torch.randn(3000, 5, 2, generator=g, dtype=torch.float64) for _ in range(2))
     ours, theirs = five_point_essentials(y0, y1), run_5point(y0, y1)
     n_ours, n_theirs = torch.isfinite(ours).flatten(2).all(-1).sum(), torch.isfinite(theirs).flatten(2).all(-1).sum()
     assert abs(int(n_ours) - int(n_theirs)) <= 0.001 * int(n_theirs)
-    assert _matched(theirs, ours, 1e-5) >= 0.995 and _matched(ours, theirs, 1e-5) >= 0.995
+    assert matched_share(theirs, ours, 1e-5) >= 0.995 and matched_share(ours, theirs, 1e-5) >= 0.995
 
 
 def test_every_solution_is_an_essential_matrix_of_its_sample():
@@ -104,10 +78,24 @@ def test_clustered_roots_are_all_found(monkeypatch):
 
 
 def test_degenerate_and_empty_samples():
-    y0, y1, _ = _rigid_samples(3, seed=4)
+    y0, y1, _ = rigid_samples(3, seed=4)
     y0[1, 4], y1[1, 4] = y0[1, 3], y1[1, 3]  # a repeated correspondence: no unique solution
     Es = five_point_essentials(y0, y1)
     assert Es.shape == (3, 10, 3, 3)
     assert torch.isnan(Es[1]).all() and torch.isfinite(Es[0]).flatten(1).all(-1).any()
     assert five_point_essentials(y0[:0], y1[:0]).shape == (0, 10, 3, 3)
     assert five_point_essentials(y0.float(), y1.float()).dtype == torch.float32
+
+
+def test_the_solver_benchmark_runs_and_writes_its_table(tmp_path):
+    import json
+
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("bench_five_point.py", "bench_five_point")
+    out = tmp_path / "f.json"
+    assert bench.main(["--sizes", "32", "--repeats", "2", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["samples"], r["kind"]) for r in rows] == [(32, "rigid"), (32, "random")]
+    for r in rows:
+        assert r["solutions_ours"] == r["solutions_kornia"] > 0 and r["kornia_matched_by_ours"] > 0.9 and r["ours_ms"] > 0

@@ -345,3 +345,20 @@ def test_the_searchs_pretest_keeps_its_answer(monkeypatch):
     for (E, inl, ok), (E2, inl2, ok2) in zip(with_pretest[:3], without[:3]):
         assert bool(ok) and bool(ok2) and torch.equal(inl, inl2)
     assert with_pretest[3] < 0.4 * without[3]
+
+
+def test_the_unrelated_pairs_benchmark_runs_and_writes_its_table(tmp_path):
+    import json
+
+    from benchmark_scripts import load_benchmark_script
+
+    bench = load_benchmark_script("bench_verify_unrelated.py", "bench_verify_unrelated")
+    out = tmp_path / "u.json"
+    # one process (a pool forked inside the test runner is not something the suite does)
+    assert bench.main(["--pairs", "2", "--matches", "300", "--processes", "1", "--repeats", "2", "--out", str(out)]) == 0
+    (size,) = json.loads(out.read_text())["sizes"]
+    assert size["pairs"] == 2 and size["matches_per_pair"] == 300
+    assert set(size["rows"]) == {"pycolmap.verify_matches", "epipolar_local 2D"}
+    for row in size["rows"].values():
+        assert 0 <= row["accepted_pairs"] <= 2 and row["kept_matches"] <= 2 * 300 and len(row["verify_s_runs"]) == 2
+    assert size["rows"]["pycolmap.verify_matches"]["time_ratio_vs_colmap"] == 1.0

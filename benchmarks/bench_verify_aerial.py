@@ -21,21 +21,18 @@ on a CPU (pycolmap uses every core as well).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import shutil
 import sys
 import tempfile
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
 from scenes import aerial_pair
-
-import depthguided_torch as dg
+from verify_timing import run_verifier, time_verifiers, write_results
 
 
 def write_database(path, pairs):
@@ -77,24 +74,20 @@ def scores(path, ids, pairs) -> dict:
 def warm_up(work) -> None:
     """One untimed verification of a small database by each verifier: the first call in a process
     pays imports and first-use costs that a run over thousands of pairs does not notice."""
-    import pycolmap
-
     pairs = [aerial_pair(seed, n=300) for seed in range(4)]
     base = os.path.join(work, "warm_up.db")
     write_database(base, pairs)
     pairs_txt = os.path.join(work, "warm_up.txt")
     with open(pairs_txt, "w") as f:
         f.writelines(f"{i}/0 {i}/1\n" for i in range(len(pairs)))
-    for verify in (lambda p: pycolmap.verify_matches(p, pairs_txt), lambda p: dg.verify_colmap_database(p, progress=False, processes=1)):
+    for kwargs in (None, {"processes": 1}):
         path = base + ".copy.db"
         shutil.copy(base, path)
-        verify(path)
+        run_verifier(path, pairs_txt, kwargs)
         os.remove(path)
 
 
 def run_level(noise, args, work) -> dict:
-    import pycolmap
-
     pairs = [aerial_pair(seed, n=args.matches, noise=noise) for seed in range(args.first_seed, args.first_seed + args.pairs)]
     base = os.path.join(work, f"base_{noise}.db")
     ids = write_database(base, pairs)
@@ -105,26 +98,9 @@ def run_level(noise, args, work) -> dict:
     if args.processes > 1:
         runs[f"epipolar_local 2D, {args.processes} processes"] = {"processes": args.processes}
     runs["epipolar_local 2D, COLMAP's rules only"] = {"processes": 1, "calibrated_search": False}
-    times = {label: [] for label in runs}
-    rows = {}
-    for repeat in range(args.repeats):  # interleaved: a slow phase of the machine hits every verifier
-        for i, (label, kwargs) in enumerate(runs.items()):
-            path = os.path.join(work, f"{noise}_{i}_{repeat}.db")
-            shutil.copy(base, path)
-            t = time.perf_counter()
-            if kwargs is None:
-                pycolmap.verify_matches(path, pairs_txt)
-            else:
-                dg.verify_colmap_database(path, progress=False, **kwargs)
-            times[label].append(time.perf_counter() - t)
-            if repeat == 0:  # scored once: our runs repeat their geometries bit for bit; pycolmap's RANSAC draws anew, its first run counts
-                rows[label] = scores(path, ids, pairs)
-            os.remove(path)
-    for label, row in rows.items():
-        row.update({"verify_s": float(np.median(times[label])), "verify_s_runs": times[label]})
+    rows = time_verifiers(runs, base, pairs_txt, work, args.repeats, lambda path: scores(path, ids, pairs), tag=str(noise))
     ref = rows["pycolmap.verify_matches"]
     for row in rows.values():
-        row["time_ratio_vs_colmap"] = row["verify_s"] / ref["verify_s"]
         row["recall_minus_colmap_points"] = 100 * (row["recall"] - ref["recall"])
         row["precision_minus_colmap"] = row["precision"] - ref["precision"]
     return {"noise_px": noise, "pairs": len(pairs), "matches_per_pair": float(np.mean([len(p[0]) for p in pairs])), "rows": rows}
@@ -152,16 +128,7 @@ def main(argv=None) -> int:
         for label, r in lv["rows"].items():
             lines.append(f"{lv['noise_px']:5.1f} {label:<40} {r['verify_s']:6.2f} {r['time_ratio_vs_colmap']:8.2f} {r['recall']:7.4f} "
                          f"{r['precision']:9.4f} {r['recall_minus_colmap_points']:+10.2f}")
-    print("\n".join(lines))
-    import torch
-
-    meta = {"command": " ".join(["python", "benchmarks/bench_verify_aerial.py", *(argv if argv is not None else sys.argv[1:])]),
-            "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "load_average": os.getloadavg(),
-            "machine": platform.platform(), "processes": args.processes, "repeats": args.repeats, "pairs": args.pairs}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"meta": meta, "levels": levels, "table": "\n".join(lines)}, f, indent=1)
-    print(f"wrote {args.out}")
+    write_results(args.out, "bench_verify_aerial.py", argv, args, "levels", levels, lines)
     return 0
 
 

@@ -22,19 +22,17 @@ CPU; pycolmap uses every core as well).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import shutil
 import sys
 import tempfile
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
 
-import depthguided_torch as dg
+from verify_timing import run_verifier, time_verifiers, write_results
 
 WIDTH, HEIGHT, FOCAL = 1600, 1200, 1200.0
 
@@ -76,8 +74,6 @@ def accepted(path: str, ids: list) -> dict:
 
 
 def run_size(matches: int, args, work: str) -> dict:
-    import pycolmap
-
     base = os.path.join(work, f"base_{matches}.db")
     ids = write_database(base, args.pairs, matches, seed=args.seed + matches)
     pairs_txt = os.path.join(work, "pairs.txt")
@@ -93,30 +89,9 @@ def run_size(matches: int, args, work: str) -> dict:
     for kwargs in runs.values():
         path = warm + ".copy.db"
         shutil.copy(warm, path)
-        if kwargs is None:
-            pycolmap.verify_matches(path, os.path.join(work, "warm.txt"))
-        else:
-            dg.verify_colmap_database(path, progress=False, **kwargs)
+        run_verifier(path, os.path.join(work, "warm.txt"), kwargs)
         os.remove(path)
-    times = {label: [] for label in runs}
-    rows = {}
-    for repeat in range(args.repeats):  # interleaved: a slow phase of the machine hits every verifier
-        for i, (label, kwargs) in enumerate(runs.items()):
-            path = os.path.join(work, f"{matches}_{i}_{repeat}.db")
-            shutil.copy(base, path)
-            t = time.perf_counter()
-            if kwargs is None:
-                pycolmap.verify_matches(path, pairs_txt)
-            else:
-                dg.verify_colmap_database(path, progress=False, **kwargs)
-            times[label].append(time.perf_counter() - t)
-            if repeat == 0:
-                rows[label] = accepted(path, ids)
-            os.remove(path)
-    ref = float(np.median(times["pycolmap.verify_matches"]))
-    for label, row in rows.items():
-        row.update({"verify_s": float(np.median(times[label])), "verify_s_runs": times[label]})
-        row["time_ratio_vs_colmap"] = row["verify_s"] / ref
+    rows = time_verifiers(runs, base, pairs_txt, work, args.repeats, lambda path: accepted(path, ids), tag=str(matches))
     return {"matches_per_pair": matches, "pairs": args.pairs, "rows": rows}
 
 
@@ -139,16 +114,7 @@ def main(argv=None) -> int:
         for label, r in sz["rows"].items():
             lines.append(f"{sz['matches_per_pair']:7d} {label:<32} {r['verify_s']:6.2f} {r['time_ratio_vs_colmap']:8.2f} "
                          f"{r['accepted_pairs']:>8d} of {sz['pairs']:<3d} {r['kept_matches']:12d}")
-    print("\n".join(lines))
-    import torch
-
-    meta = {"command": " ".join(["python", "benchmarks/bench_verify_unrelated.py", *(argv if argv is not None else sys.argv[1:])]),
-            "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "load_average": os.getloadavg(),
-            "machine": platform.platform(), "processes": args.processes, "repeats": args.repeats, "pairs": args.pairs}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump({"meta": meta, "sizes": sizes, "table": "\n".join(lines)}, f, indent=1)
-    print(f"wrote {args.out}")
+    write_results(args.out, "bench_verify_unrelated.py", argv, args, "sizes", sizes, lines)
     return 0
 
 

@@ -6,9 +6,10 @@ distances in pixels): verification's E of the matches the filter kept.
 
 :func:`search_essentials` finds E among all the matches of a pair: five-point RANSAC
 (Nister's solver, :func:`~.five_point.five_point_essentials`: up to ten models a sample; it
-replaced kornia's ``run_5point``, the same solutions at about 1.4x its speed), batched over pairs, the models ranked by their inliers in Sampson distance on camera
+replaced kornia's ``run_5point``: the same solutions, 1.3-1.8x its speed at 256-4,096 samples a
+call), batched over pairs, the models ranked by their inliers in Sampson distance on camera
 coordinates (float32, the threshold over the mean focal length, as OpenCV and PoseLib rank
-them), with the project's counter-based sampler
+them; on pairs of more than 256 matches after a pre-test on 128 of them), with the project's counter-based sampler
 (:func:`~depthguided_torch.core.sampling.sample_indices`: a pair's samples depend on its seed and
 match count only, not on its batch) and the usual adaptive stop (an all-inlier sample of five
 drawn with ``confidence``); the winner's inliers are those in pixels (Sampson distance of

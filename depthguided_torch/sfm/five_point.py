@@ -28,8 +28,8 @@ at -inf, -1, 1 and +inf, counts the distinct real roots of both halves exactly, 
 whose cells do not number them (about 3 % of random samples, 10 % of rigid ones) takes the
 companion matrix's eigenvalues instead. ``tests/test_five_point.py`` checks the solutions against
 kornia's (the same number, the same matrices for all but a few ill-conditioned roots in 1,000)
-and the true motion found as often. About 1.3-1.5x kornia's speed at 256-4,096 samples a call on
-this 2-core CPU, the same at 64 (``docs/performance.md``).
+and the true motion found as often. On this 2-core CPU (``benchmarks/bench_five_point.py``) it
+takes kornia's time at 64 samples a call, 0.8x at 256 and 0.55-0.6x at 1,024-4,096.
 """
 
 from __future__ import annotations
@@ -64,8 +64,8 @@ _QUADRATIC = tuple(sorted({tuple(a + b for a, b in zip(u, v)) for u in _LINEAR f
 @cache
 def _tables(device: torch.device):
     """One-hot product tables (float64): linear x linear -> quadratic ``(16, 10)``, quadratic x
-    linear -> cubic ``(40, 20)``; the grid ``(_GRID + 1,)`` and the Vandermonde matrices of the
-    grid for a polynomial of degree ten and for its derivative ``(11, _GRID + 1)``."""
+    linear -> cubic ``(40, 20)``; the grid ``(_GRID + 1,)`` and its Vandermonde matrix for a
+    polynomial of degree ten ``(11, _GRID + 1)``."""
     def table(left, right, out):
         t = torch.zeros(len(left) * len(right), len(out), dtype=torch.float64)
         for i, (u, v) in enumerate(product(left, right)):
@@ -73,11 +73,8 @@ def _tables(device: torch.device):
         return t.to(device)
 
     grid = torch.linspace(-1.0, 1.0, _GRID + 1, dtype=torch.float64)
-    k = torch.arange(11, dtype=torch.float64)[:, None]
-    vandermonde = grid[None, :] ** k
-    slope = k * grid[None, :] ** (k - 1).clamp_min(0)
-    return (table(_LINEAR, _LINEAR, _QUADRATIC), table(_QUADRATIC, _LINEAR, _CUBIC), grid.to(device), vandermonde.to(device),
-            slope.to(device))
+    vandermonde = grid[None, :] ** torch.arange(11, dtype=torch.float64)[:, None]
+    return table(_LINEAR, _LINEAR, _QUADRATIC), table(_QUADRATIC, _LINEAR, _CUBIC), grid.to(device), vandermonde.to(device)
 
 
 def _outer_sum(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
@@ -110,7 +107,7 @@ def _constraints(N: torch.Tensor) -> torch.Tensor:
     """The ten cubic constraints ``(B, 10, 20)`` (coefficients over ``_CUBIC``) on ``(x, y, z)``
     of ``E = x X + y Y + z Z + W``, from the null space ``N (B, 9, 4)`` (row-major entries of E
     as linear forms over ``_LINEAR``)."""
-    LL, QL, _, _, _ = _tables(N.device)
+    LL, QL, _, _ = _tables(N.device)
     B = N.shape[0]
     E = N.reshape(B, 3, 3, 4)
     # E E^T (entry (i, k) = sum_j E_ij E_kj, quadratic), then M = 2 E E^T - tr(E E^T) I
@@ -142,17 +139,10 @@ def _polynomial_matrix(X: torch.Tensor):
     return column(0, 2), column(3, 2), column(6, 3)
 
 
-def _evaluate(coeffs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Horner's rule: polynomials ``coeffs (d + 1, ...)`` (ascending powers first, each power's
-    coefficients contiguous) at ``t (...)``, one fused multiply-add a power."""
-    out = coeffs[-1]
-    for k in range(coeffs.shape[0] - 2, -1, -1):
-        out = torch.addcmul(coeffs[k], out, t)
-    return out
-
-
 def _evaluate_with_slope(coeffs: torch.Tensor, t: torch.Tensor):
-    """:func:`_evaluate` and the derivative at ``t``, by the same recursion."""
+    """Polynomials ``coeffs (d + 1, ...)`` (ascending powers first, each power's coefficients
+    contiguous) and their derivatives at ``t (...)``: Horner's rule, one fused multiply-add a
+    power for each."""
     out, slope = coeffs[-1], torch.zeros_like(t)
     for k in range(coeffs.shape[0] - 2, -1, -1):
         slope = torch.addcmul(out, slope, t)
@@ -207,11 +197,12 @@ def _sturm_counts(c: torch.Tensor):
 def _real_roots(c: torch.Tensor):
     """Real roots of the polynomials ``c (B, 11)`` (ascending powers of ``z``), at most ten a
     polynomial: ``(row (M,), slot (M,), z (M,))``, the polynomial, its slot (0-9, in grid order)
-    and the root (see module doc). Where the
-    bracketing cells of ``[-1, 1]`` or of the reversal's do not number the distinct real roots
-    that the Sturm sequence counts there (two or three roots in one cell, a multiple root), the
-    polynomial's roots come from :func:`_companion_roots` instead. Two host reads."""
-    _, _, grid, vandermonde, _ = _tables(c.device)
+    and the root (see module doc). Where the bracketing cells of ``[-1, 1]`` or of the
+    reversal's do not number the distinct real roots that the Sturm sequence counts there (two
+    or three roots in one cell, a multiple root), the polynomial's roots come from
+    :func:`_companion_roots` instead. A fixed number of host reads (the compactions' sizes),
+    whatever ``B``."""
+    _, _, grid, vandermonde = _tables(c.device)
     B, dev = c.shape[0], c.device
     c = c / c.abs().amax(-1, keepdim=True).clamp_min(1e-300)
     both = torch.stack([c, c.flip(-1)], 1)  # (B, 2, 11): p on |z| <= 1, q(w) = w^10 p(1/w) on |z| >= 1
@@ -223,7 +214,7 @@ def _real_roots(c: torch.Tensor):
     doubtful = ~generic | (found[:, 0] != inside) | (found[:, 1] != outside)
     change &= ~doubtful[:, None, None]
     # every bracketing cell, row-major: its polynomial, domain and slot (its rank in its row)
-    hits = torch.nonzero(change.view(B, -1))  # (M, 2), the first host read
+    hits = torch.nonzero(change.view(B, -1))  # (M, 2)
     row, cell = hits[:, 0], hits[:, 1]
     per_row = change.view(B, -1).sum(-1)
     slot = torch.arange(row.numel(), device=dev) - (per_row.cumsum(0) - per_row)[row]
@@ -248,7 +239,7 @@ def _real_roots(c: torch.Tensor):
     ok = ~(in_q & (root == 0)) & (slot < 10)
     z = torch.where(in_q, 1.0 / torch.where(root != 0, root, 1.0), root)
     row, slot, z = row[ok], slot[ok], z[ok]
-    redo = torch.nonzero(doubtful).flatten()  # the second host read
+    redo = torch.nonzero(doubtful).flatten()
     if redo.numel():
         z_c, valid_c = _companion_roots(c[redo])
         at = torch.nonzero(valid_c)  # (m, 2): sample among redo, slot

@@ -33,6 +33,7 @@ step "strategies" 150 python benchmarks/bench_strategies.py --device cuda --repe
 step "batch 64x2000" 120 python benchmarks/bench_strategies.py --device cuda --repeats 3 --no-motorcycle --sizes "" --ragged 0 --batch 64 --batch-matches 2000 --out "$DEST/bench_batch64_cuda.json"
 step "pipeline" 60 python benchmarks/bench_pipeline.py --device cuda --repeats 2 --out "$DEST/bench_pipeline_cuda.json"
 # issue 14's GPU goal: verify_colmap_database on the device against pycolmap.verify_matches (CPU)
+step "five-point solver" 40 python benchmarks/bench_five_point.py --device cuda --repeats 5 --out "$DEST/bench_five_point_cuda.json"
 step "verify" 150 python benchmarks/bench_verify.py --quick --device cuda --out "$DEST/bench_verify_cuda.json"
 echo "=== done $(date +%T), status $status" | tee -a "$LOG"
 exit $status

@@ -99,3 +99,16 @@ def test_the_solver_benchmark_runs_and_writes_its_table(tmp_path):
     assert [(r["samples"], r["kind"]) for r in rows] == [(32, "rigid"), (32, "random")]
     for r in rows:
         assert r["solutions_ours"] == r["solutions_kornia"] > 0 and r["kornia_matched_by_ours"] > 0.9 and r["ours_ms"] > 0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_the_solver_on_cuda_returns_the_cpus_solutions():
+    y0, y1, E = rigid_samples(2000, seed=5)
+    on_cpu = five_point_essentials(y0, y1)
+    on_gpu = five_point_essentials(y0.cuda(), y1.cuda())
+    assert on_gpu.device.type == "cuda"
+    on_gpu = on_gpu.cpu()
+    assert int(torch.isfinite(on_gpu).flatten(2).all(-1).sum()) == int(torch.isfinite(on_cpu).flatten(2).all(-1).sum())
+    assert matched_share(on_cpu, on_gpu, 1e-6) >= 0.999
+    assert (_distance_to(on_gpu, E).amin(1) < 1e-4).float().mean() >= 0.995

@@ -25,8 +25,8 @@ Newton steps (bisection where a step leaves the bracket) take to machine precisi
 hold two or three roots (a cluster: common on rigid samples, whose roots often crowd together far
 from zero) where the grid sees one sign change or none; the polynomial's Sturm sequence, evaluated
 at -inf, -1, 1 and +inf, counts the distinct real roots of both halves exactly, and a polynomial
-whose cells do not number them (about 3 % of random samples, 10 % of rigid ones) takes the
-companion matrix's eigenvalues instead. ``tests/test_five_point.py`` checks the solutions against
+whose cells do not number them (about 3 % of random samples, 10 % of exact rigid ones, 3.3-3.6 %
+of the search's samples on the rendered hard sets) takes the companion matrix's eigenvalues instead. ``tests/test_five_point.py`` checks the solutions against
 kornia's (the same number, the same matrices for all but a few ill-conditioned roots in 1,000)
 and the true motion found as often. On this 2-core CPU (``benchmarks/bench_five_point.py``) it
 takes kornia's time at 64 samples a call, 0.8x at 256 and 0.55-0.6x at 1,024-4,096.
